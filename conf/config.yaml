@@ -1,0 +1,27 @@
+# The ovmap main job: map every scene of the dataset, score it, draw it.
+# `ovmap` with no arguments runs the default synthetic scene; override any group, e.g.
+#   ovmap dataset.preset=tiny segmenter.noise=0
+defaults:
+  - dataset: synthetic
+  - segmenter: simulated
+  - lift: projection
+  - pipeline: frame_baseline
+  - eval: class_agnostic
+  - _self_
+  - experiment: null
+  - sweep: null
+  - optional local: default
+
+seed: 0
+device: cpu
+save_maps: true
+pictures: true
+
+hydra:
+  run:
+    dir: outputs/${now:%Y-%m-%d}/${now:%H-%M-%S}
+  sweep:
+    dir: multirun/${now:%Y-%m-%d}/${now:%H-%M-%S}
+    subdir: ${hydra.job.num}
+  job:
+    chdir: false

@@ -1,0 +1,7 @@
+# CropFormer-like class-agnostic masks simulated from synthetic instance images.
+# noise=0 gives perfect masks; noise scales every corruption.
+defaults:
+  - simulated_schema
+  - _self_
+noise: 1.0
+seed: ${seed}

@@ -1,0 +1,5 @@
+"""``python -m eval``: the ``ovmap-eval`` command."""
+
+from eval.cli import main
+
+raise SystemExit(main())

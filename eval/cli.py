@@ -1,0 +1,68 @@
+"""The ``ovmap-eval`` command: score a ScanNet-format prediction folder against a GT folder."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import warnings
+from pathlib import Path
+
+from eval.api import EvalResult, evaluate
+from eval.benchmarks import AGNOSTIC_BASES, BENCHMARK_NAMES, get_benchmark
+from eval.errors import EvalInputError
+from eval.io import atomic_write_bytes, find_scene_files, iter_scenes
+
+PROG = "ovmap-eval"
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The command's arguments (a public interface: keep names and flags stable)."""
+    parser = argparse.ArgumentParser(
+        prog=PROG,
+        description="ScanNet-protocol instance segmentation AP / AP50 / AP25 of ScanNet "
+        "benchmark-format predictions (<scene>.txt + pred_mask/) against GT <scene>.txt files.",
+    )
+    parser.add_argument(
+        "--pred-dir", type=Path, required=True, help="folder of <scene>.txt prediction lists"
+    )
+    parser.add_argument("--gt-dir", type=Path, required=True, help="folder of <scene>.txt GT ids")
+    parser.add_argument("--benchmark", choices=BENCHMARK_NAMES, required=True)
+    parser.add_argument(
+        "--agnostic-base",
+        choices=AGNOSTIC_BASES,
+        default="scannet200",
+        help="for class_agnostic: whose classes count as GT (default: scannet200)",
+    )
+    parser.add_argument("--out", type=Path, help="write the metrics JSON here (atomically)")
+    return parser
+
+
+def run(pred_dir: Path, gt_dir: Path, benchmark: str, agnostic_base: str) -> EvalResult:
+    """Evaluates every GT scene of ``gt_dir`` (sorted) against ``pred_dir``, streaming."""
+    bench = get_benchmark(benchmark, base=agnostic_base)
+    return evaluate(iter_scenes(find_scene_files(gt_dir, pred_dir)), bench)
+
+
+def _print_warning(message, category, filename, lineno, file=None, line=None) -> None:
+    """Shows a warning as one ``ovmap-eval: warning: ...`` line on stderr, as it happens."""
+    print(f"{PROG}: warning: {message}", file=sys.stderr)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Runs the command; returns the exit code (0 = ok, 2 = bad input)."""
+    args = build_parser().parse_args(argv)
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("always")
+            warnings.showwarning = _print_warning
+            result = run(args.pred_dir, args.gt_dir, args.benchmark, args.agnostic_base)
+        print(result.table())
+        if args.out is not None:
+            text = json.dumps(result.to_dict(), indent=2) + "\n"
+            args.out.parent.mkdir(parents=True, exist_ok=True)
+            atomic_write_bytes(args.out, text.encode())
+    except (EvalInputError, OSError) as error:
+        print(f"{PROG}: error: {error}", file=sys.stderr)
+        return 2
+    return 0

@@ -1,0 +1,130 @@
+"""Hydra structured-config schemas: a typo'd key or a wrong type fails when the config is composed.
+
+Each option YAML under ``conf/<group>/`` starts with ``defaults: [<option>_schema, _self_]``; the
+schema is a dataclass built from the target class's constructor signature (names, types and
+defaults), so the signature stays the one source of truth.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import inspect
+import types
+import typing
+from dataclasses import field
+from functools import cache
+from pathlib import Path
+from typing import Any
+
+from hydra.core.config_store import ConfigStore
+
+CONF_DIR = Path(__file__).resolve().parents[2] / "conf"
+"""The Hydra config folder of the checkout (top-level ``conf/``)."""
+
+_SIMPLE = (int, float, str, bool)
+
+
+def _omegaconf_type(tp: Any) -> Any:
+    """Maps an annotation to one OmegaConf can validate; anything else becomes ``Any``."""
+    if tp in _SIMPLE:
+        return tp
+    origin = typing.get_origin(tp)
+    args = [a for a in typing.get_args(tp) if a is not type(None)]
+    if origin in (typing.Union, types.UnionType):
+        if len(args) == 1 and args[0] in _SIMPLE:
+            return typing.Optional[args[0]]  # noqa: UP045 - OmegaConf wants typing.Optional
+        return Any
+    if origin in (list, tuple, typing.Sequence) or tp in (list, tuple):
+        inner = typing.get_args(tp)
+        if inner and all(a in _SIMPLE for a in inner if a is not Ellipsis):
+            return list[inner[0]]
+        return list[Any]
+    if origin is dict or tp is dict:
+        return dict[str, Any]
+    return Any
+
+
+def _default(value: Any) -> Any:
+    if isinstance(value, list | tuple):
+        return field(default_factory=lambda v=list(value): list(v))
+    if isinstance(value, dict):
+        return field(default_factory=lambda v=dict(value): dict(v))
+    if value is None or isinstance(value, _SIMPLE):
+        return value
+    return field(default_factory=lambda v=value: v)
+
+
+def schema_of(
+    target: type | typing.Callable,
+    exclude: tuple[str, ...] = (),
+    field_schemas: dict[str, type] | None = None,
+) -> type:
+    """A dataclass schema with ``_target_`` and one field per constructor parameter of ``target``.
+
+    Parameters without a default are required (``???``); ``exclude`` names parameters filled in
+    by the caller at instantiate time (e.g. injected models); ``field_schemas`` gives a nested
+    dataclass schema to a parameter whose annotation is too loose to check (a dict of options).
+    """
+    field_schemas = field_schemas or {}
+    hints = typing.get_type_hints(target.__init__ if inspect.isclass(target) else target)
+    params = inspect.signature(target).parameters
+    path = f"{target.__module__}.{target.__qualname__}"
+    fields: list[tuple] = [("_target_", str, field(default=path))]
+    for name, p in params.items():
+        if name in exclude or p.kind in (p.VAR_POSITIONAL, p.VAR_KEYWORD):
+            continue
+        if name in field_schemas:
+            nested = _mutable_schema(field_schemas[name])
+            fields.append((name, nested, field(default_factory=nested)))
+            continue
+        tp = _omegaconf_type(hints.get(name, Any))
+        if p.default is inspect.Parameter.empty:
+            fields.append((name, tp, field(default="???")))
+        else:
+            fields.append((name, tp, _default(p.default)))
+    return dataclasses.make_dataclass(f"{target.__name__}Conf", fields)
+
+
+def _mutable_schema(cls: type) -> type:
+    """A non-frozen copy of dataclass ``cls`` (OmegaConf makes frozen dataclasses read-only)."""
+    hints = typing.get_type_hints(cls)
+    fields = [
+        (f.name, _omegaconf_type(hints[f.name]), _default(f.default))
+        for f in dataclasses.fields(cls)
+    ]
+    return dataclasses.make_dataclass(f"{cls.__name__}Conf", fields)
+
+
+@dataclasses.dataclass
+class EvalConf:
+    """How a run is scored (``eval=`` group).
+
+    Attributes:
+        benchmark: ``class_agnostic``, ``scannet200`` or ``replica``.
+        base: class list whose classes count as objects for ``class_agnostic``.
+        uniform_scores: score every prediction 1.0, as OV-MAP and OpenMask3D do.
+    """
+
+    benchmark: str = "class_agnostic"
+    base: str = "scannet200"
+    uniform_scores: bool = True
+
+
+@cache
+def register_configs() -> None:
+    """Stores every schema in Hydra's ConfigStore (idempotent)."""
+    from ovmap.data.synthetic import SensorArtefacts, SyntheticDataset
+    from ovmap.pipeline import FrameBaselinePipeline
+    from ovmap.segment2d import SimulatedSegmenter
+    from ovmap.stages import LiftStage
+
+    cs = ConfigStore.instance()
+    cs.store(
+        group="dataset",
+        name="synthetic_schema",
+        node=schema_of(SyntheticDataset, field_schemas={"artefacts": SensorArtefacts}),
+    )
+    cs.store(group="segmenter", name="simulated_schema", node=schema_of(SimulatedSegmenter))
+    cs.store(group="pipeline", name="frame_baseline_schema", node=schema_of(FrameBaselinePipeline))
+    cs.store(group="lift", name="projection_schema", node=schema_of(LiftStage))
+    cs.store(group="eval", name="eval_schema", node=EvalConf)

@@ -1,0 +1,13 @@
+"""Scenes in: core types, loaders and the embedded synthetic benchmark."""
+
+from ovmap.data.base import Dataset
+from ovmap.data.types import (
+    Frame,
+    FrameSource,
+    GroundTruth,
+    ListFrameSource,
+    Masks2D,
+    Scene,
+)
+
+__all__ = ["Dataset", "Frame", "FrameSource", "GroundTruth", "ListFrameSource", "Masks2D", "Scene"]

@@ -1,0 +1,221 @@
+"""`make_synthetic_scene` and `SyntheticDataset`: the embedded benchmark as `Scene`s."""
+
+from __future__ import annotations
+
+import dataclasses
+import re
+from collections.abc import Mapping, Sequence
+
+import numpy as np
+import torch
+
+from ovmap.data.base import Dataset
+from ovmap.data.synthetic.artefacts import SensorArtefacts
+from ovmap.data.synthetic.layout import Layout, make_layout
+from ovmap.data.synthetic.mesh import SyntheticMesh, build_mesh
+from ovmap.data.synthetic.objects import class_ids
+from ovmap.data.synthetic.presets import SyntheticPreset, resolve_preset
+from ovmap.data.synthetic.render import SyntheticFrameSource
+from ovmap.data.synthetic.trajectory import make_trajectory, scannet_intrinsics
+from ovmap.data.types import GroundTruth, Scene
+from ovmap.errors import InputError
+
+# independent random streams per scene seed, so e.g. a colour change leaves the layout alone
+_LAYOUT, _COLORS, _CAMERA = 0, 1, 2
+
+
+def _rng(seed: int, stream: int) -> np.random.Generator:
+    return np.random.default_rng([int(seed), stream])
+
+
+def _check_seed(seed: object) -> int:
+    if isinstance(seed, bool) or not isinstance(seed, int | np.integer) or int(seed) < 0:
+        raise InputError(f"synthetic scene seed must be an int >= 0; got {seed!r}")
+    return int(seed)
+
+
+def object_table(layout: Layout, mesh: SyntheticMesh) -> dict[int, dict]:
+    """Per instance number: class, label id, GT id, world bbox, reflective flag and support.
+
+    Walls and floor are listed too (``structure: True``). ``bbox`` is ``[[x0, y0, z0],
+    [x1, y1, z1]]`` metres of the instance's mesh vertices; ``support`` is the instance it rests
+    on, 0 for the floor, -1 for a wall.
+    """
+    ids = mesh.vertex_ids
+    inst = ids % 1000
+    order = torch.argsort(inst)
+    counts = torch.bincount(inst, minlength=int(inst.max()) + 1)
+    starts = torch.cumsum(counts, 0) - counts
+    table: dict[int, dict] = {}
+    names = {v: k for k, v in class_ids().items()}
+    placed = {o.instance: o for o in layout.objects}
+    for k in mesh.instances.tolist():
+        rows = order[int(starts[k]) : int(starts[k] + counts[k])]
+        v = mesh.vertices[rows]
+        label = int(ids[rows[0]]) // 1000
+        entry = {
+            "class": names[label],
+            "label_id": label,
+            "gt_id": label * 1000 + k,
+            "bbox": [v.min(0).values.tolist(), v.max(0).values.tolist()],
+            "num_vertices": len(rows),
+            "reflective": bool(placed[k].spec.reflective) if k in placed else False,
+            "structure": k not in placed,
+        }
+        if k in placed:
+            entry["support"] = int(placed[k].support)
+        table[k] = entry
+    return table
+
+
+def make_synthetic_layout(
+    preset: str | SyntheticPreset = "default", seed: int = 0, **overrides
+) -> Layout:
+    """The furnished room of ``make_synthetic_scene(preset, seed, **overrides)``, without mesh or frames.
+
+    Example:
+        >>> layout = make_synthetic_layout("scannet", seed=3)
+        >>> 15 <= len(layout.objects) <= 40
+        True
+    """
+    return make_layout(resolve_preset(preset, overrides), _rng(_check_seed(seed), _LAYOUT))
+
+
+def make_synthetic_scene(
+    preset: str | SyntheticPreset = "default",
+    seed: int = 0,
+    artefacts: SensorArtefacts | Mapping | None = None,
+    **overrides,
+) -> Scene:
+    """Generates a furnished room, its dense mesh with GT and a lazy handheld RGB-D scan of it.
+
+    The same (preset, seed, overrides) always give the same mesh, GT, poses and frames.
+
+    Args:
+        preset: a preset name (``tiny``, ``default``, ``scannet``) or a ``SyntheticPreset``.
+        seed: scene seed (>= 0).
+        artefacts: depth-sensor artefacts of ``frames.load``; None = the defaults (all on),
+            ``SensorArtefacts.none()`` = clean depth; a mapping of field names is accepted.
+        **overrides: ``SyntheticPreset`` fields to change (``frames=20``, ``image_size=(120, 160)``).
+
+    Returns:
+        A ``Scene`` named ``synthetic_<preset>_s<seed>`` with points (N, 3) float32 metres
+        (Z up, floor at z = 0), colors (N, 3) uint8, faces (F, 3) int64, gt (per-vertex
+        ``label_id * 1000 + instance``; walls label 1, floor label 3), frames a
+        ``SyntheticFrameSource`` and ``meta`` holding ``preset``, ``seed``, ``params`` (the
+        preset's fields), ``artefacts``, ``room_size`` and ``objects`` (see ``object_table``)
+        and ``contacts`` ((a, b, "on" | "against") instance pairs).
+
+    Raises:
+        InputError: unknown preset (the message lists the valid ones), bad override or seed.
+
+    Example:
+        >>> scene = make_synthetic_scene("tiny", seed=0, frames=2)
+        >>> scene.name, len(scene.frames)
+        ('synthetic_tiny_s0', 2)
+    """
+    params = resolve_preset(preset, overrides)
+    seed = _check_seed(seed)
+    if artefacts is None:
+        artefacts = SensorArtefacts()
+    elif isinstance(artefacts, Mapping):
+        artefacts = SensorArtefacts.from_dict(artefacts)
+    elif not isinstance(artefacts, SensorArtefacts):
+        raise InputError(
+            f"artefacts must be SensorArtefacts, a dict or None; got {type(artefacts).__name__}"
+        )
+    layout = make_synthetic_layout(params, seed)
+    mesh = build_mesh(layout, params.spacing, _rng(seed, _COLORS))
+    poses = make_trajectory(
+        layout,
+        params.frames,
+        params.loops,
+        params.camera_height,
+        params.pitch_deg,
+        _rng(seed, _CAMERA),
+    )
+    h, w = params.image_size
+    frames = SyntheticFrameSource(
+        mesh,
+        torch.from_numpy(poses).to(torch.float32),
+        scannet_intrinsics(h, w),
+        (h, w),
+        artefacts,
+        seed,
+    )
+    meta = {
+        "generator": "ovmap.data.synthetic",
+        "preset": params.name,
+        "seed": seed,
+        "params": dataclasses.asdict(params),
+        "artefacts": dataclasses.asdict(artefacts),
+        "room_size": [float(x) for x in layout.size],
+        "objects": object_table(layout, mesh),
+        "contacts": [list(c) for c in layout.contacts],
+    }
+    return Scene(
+        name=f"synthetic_{params.name}_s{seed}",
+        points=mesh.vertices,
+        colors=mesh.colors,
+        faces=mesh.faces,
+        frames=frames,
+        gt=GroundTruth(mesh.vertex_ids),
+        meta=meta,
+    )
+
+
+class SyntheticDataset(Dataset):
+    """The embedded synthetic benchmark: one generated scene per seed (``dataset=synthetic``).
+
+    Args:
+        preset: preset name (``tiny``, ``default``, ``scannet``).
+        seeds: scene seeds, one scene each, in run order.
+        artefacts: ``SensorArtefacts`` fields to change from their defaults, e.g.
+            ``{"reflective_holes": false}``; None = defaults.
+        preset_overrides: ``SyntheticPreset`` fields to change (for Hydra, which cannot pass
+            ``**overrides``), merged under ``**overrides``.
+        **overrides: ``SyntheticPreset`` fields to change (``frames=20``).
+
+    Example:
+        >>> ds = SyntheticDataset("tiny", seeds=(0, 1), frames=2)
+        >>> ds.scene_names()
+        ['synthetic_tiny_s0', 'synthetic_tiny_s1']
+    """
+
+    name = "synthetic"
+
+    def __init__(
+        self,
+        preset: str = "default",
+        seeds: tuple[int, ...] = (0,),
+        artefacts: dict | None = None,
+        preset_overrides: dict | None = None,
+        **overrides,
+    ):
+        merged = {**dict(preset_overrides or {}), **overrides}
+        merged = {
+            k: list(v) if isinstance(v, Sequence) and not isinstance(v, str) else v
+            for k, v in merged.items()
+        }  # Hydra ListConfig → list
+        self.params = resolve_preset(preset, merged)
+        if isinstance(seeds, int | np.integer):
+            seeds = (seeds,)
+        self.seeds = tuple(_check_seed(s) for s in seeds)
+        if len(set(self.seeds)) != len(self.seeds):
+            raise InputError(f"synthetic seeds must be distinct; got {list(self.seeds)}")
+        if artefacts is None or isinstance(artefacts, SensorArtefacts):
+            self.artefacts = artefacts or SensorArtefacts()
+        else:
+            self.artefacts = SensorArtefacts.from_dict(dict(artefacts))
+
+    def scene_names(self) -> list[str]:
+        return [f"synthetic_{self.params.name}_s{s}" for s in self.seeds]
+
+    def load_scene(self, name: str) -> Scene:
+        match = re.fullmatch(rf"synthetic_{re.escape(self.params.name)}_s(\d+)", name)
+        if match is None or int(match.group(1)) not in self.seeds:
+            raise InputError(
+                f"unknown scene {name!r} in the synthetic dataset (preset {self.params.name}); "
+                f"valid: {', '.join(self.scene_names())}"
+            )
+        return make_synthetic_scene(self.params, int(match.group(1)), self.artefacts)

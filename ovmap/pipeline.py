@@ -1,0 +1,120 @@
+"""Pipelines: compose the stages over a scene's frames and return its InstanceMap."""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Iterator
+
+import torch
+from torch import Tensor
+
+from ovmap.data.types import Frame, Masks2D, Scene
+from ovmap.errors import InputError
+from ovmap.map import InstanceMap
+from ovmap.ops.postprocess import relabel_instances
+from ovmap.ops.scatter import scatter_max
+from ovmap.segment2d.base import Segmenter
+from ovmap.stages.lift import LiftStage
+
+log = logging.getLogger(__name__)
+
+
+def iter_frame_batches(
+    scene: Scene, segmenter: Segmenter, batch_size: int, log_every: int = 0
+) -> Iterator[tuple[list[Frame], list[Masks2D]]]:
+    """Yields (frames, masks) in batches of ``batch_size``, reading frames lazily.
+
+    Frames without any valid depth are skipped with one warning that counts them at the end.
+    """
+    n = len(scene.frames)
+    if n == 0:
+        raise InputError(f"scene {scene.name} has no frames")
+    skipped: list[str] = []
+    frames: list[Frame] = []
+    masks: list[Masks2D] = []
+    start = time.perf_counter()
+    for i in range(n):
+        frame = scene.frames[i]
+        if not bool((frame.depth > 0).any()):
+            skipped.append(frame.name)
+        else:
+            frames.append(frame)
+            masks.append(segmenter(frame))
+        if len(frames) == batch_size or (i == n - 1 and frames):
+            yield frames, masks
+            frames, masks = [], []
+        if log_every and ((i + 1) % log_every == 0 or i == n - 1):
+            log.info("%s: %d/%d frames (%.1f s)", scene.name, i + 1, n, time.perf_counter() - start)
+    if skipped:
+        log.warning(
+            "%s: skipped %d frame(s) with no valid depth: %s",
+            scene.name,
+            len(skipped),
+            ", ".join(skipped[:10]) + (" ..." if len(skipped) > 10 else ""),
+        )
+    if len(skipped) == n:
+        raise InputError(f"scene {scene.name}: none of its {n} frames has valid depth")
+
+
+class FrameBaselinePipeline:
+    """The trivial baseline: every frame's masks lifted without merging.
+
+    Each point keeps the highest-scoring 3D mask that covers it over all frames; each surviving
+    mask becomes an instance. It is the floor the OV-MAP pipeline (merge + superpoint voting)
+    must beat, and exercises loading, segmentation, lifting, the map and the evaluator for real.
+
+    Args:
+        lift: the lift stage.
+        batch_size: frames lifted together.
+        min_points: instances with fewer points are dropped.
+        log_every: progress line every this many frames (0 = none).
+    """
+
+    name = "frame_baseline"
+
+    def __init__(
+        self, lift: LiftStage, batch_size: int = 8, min_points: int = 100, log_every: int = 20
+    ):
+        self.lift = lift
+        self.batch_size = batch_size
+        self.min_points = min_points
+        self.log_every = log_every
+
+    def run(self, scene: Scene, segmenter: Segmenter) -> InstanceMap:
+        """Builds the instance map of ``scene`` with masks from ``segmenter``."""
+        points = scene.points
+        n = scene.num_points
+        best_score = torch.full((n,), -1.0)
+        best_mask = torch.full((n,), -1, dtype=torch.int64)
+        mask_frames: list[Tensor] = []
+        mask_scores: list[Tensor] = []
+        offset = 0
+        for frames, masks in iter_frame_batches(scene, segmenter, self.batch_size, self.log_every):
+            res = self.lift(points, frames, masks)
+            g = res.lifted.num_masks
+            entry_score = res.scores[res.lifted.mask_idx]  # (E,)
+            score, arg = scatter_max(entry_score, res.lifted.point_idx, n, fill=-1.0)
+            better = score > best_score
+            best_score = torch.where(better, score, best_score)
+            winner = offset + res.lifted.mask_idx[arg.clamp_min(0)]
+            best_mask = torch.where(better, winner, best_mask)
+            mask_frames.append(res.frame_index)
+            mask_scores.append(res.scores)
+            offset += g
+        frame_of = torch.cat(mask_frames) if mask_frames else torch.zeros(0, dtype=torch.int64)
+        score_of = torch.cat(mask_scores) if mask_scores else torch.zeros(0)
+        point_instance, kept = relabel_instances(best_mask, offset, self.min_points)
+        return InstanceMap(
+            scene_name=scene.name,
+            points=points,
+            colors=scene.colors,
+            point_instance=point_instance,
+            scores=score_of[kept].to(torch.float32),
+            best_view=frame_of[kept],
+            provenance={
+                "pipeline": self.name,
+                "num_frames": len(scene.frames),
+                "num_masks_3d": int(offset),
+            },
+        )

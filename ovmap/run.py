@@ -1,0 +1,126 @@
+"""The `ovmap` main job: compose → instantiate → map every scene → evaluate → write run folder."""
+
+from __future__ import annotations
+
+import itertools
+import logging
+import sys
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import hydra
+import torch
+from hydra.core.hydra_config import HydraConfig
+from hydra.utils import instantiate
+from omegaconf import DictConfig, OmegaConf
+
+from eval import EvalScene, evaluate, get_benchmark
+from ovmap.config import CONF_DIR, register_configs
+from ovmap.data.base import Dataset
+from ovmap.errors import InputError, OvmapError
+from ovmap.map import InstanceMap
+from ovmap.ops.geometry import vertex_normals
+from ovmap.utils.io import write_json_atomic, write_text_atomic
+from ovmap.viz import save_instance_picture
+
+log = logging.getLogger("ovmap")
+
+
+def eval_scene_of(imap: InstanceMap, gt_ids: torch.Tensor, uniform_scores: bool) -> EvalScene:
+    """The evaluator's view of a map: one prediction per instance (label 0: class-agnostic)."""
+    k = imap.num_instances
+    scores = torch.ones(k) if uniform_scores else imap.scores
+    return EvalScene.from_instance_ids(
+        imap.scene_name,
+        gt_ids.numpy(),
+        imap.point_instance.numpy(),
+        labels=torch.zeros(k, dtype=torch.int64).numpy(),
+        scores=scores.numpy(),
+    )
+
+
+def _map_scenes(cfg: DictConfig, dataset: Dataset, out: Path, timings: dict) -> Iterator[EvalScene]:
+    segmenter = instantiate(cfg.segmenter)
+    pipeline = instantiate(cfg.pipeline)
+    resolved = OmegaConf.to_container(cfg, resolve=True)
+    names = dataset.scene_names()
+    for i, name in enumerate(names, 1):
+        log.info("scene %d/%d: %s", i, len(names), name)
+        t0 = time.perf_counter()
+        scene = dataset.load_scene(name)
+        imap = pipeline.run(scene, segmenter)
+        imap.config = resolved
+        timings[name] = round(time.perf_counter() - t0, 3)
+        if cfg.save_maps:
+            imap.save(out / "maps" / f"{name}.npz")
+        if cfg.pictures:
+            gt = scene.gt.instance_ids if scene.gt is not None else None
+            normals = vertex_normals(scene.points, scene.faces) if scene.faces is not None else None
+            save_instance_picture(
+                out / "pictures" / f"{name}.png",
+                imap.points,
+                imap.point_instance,
+                gt,
+                title=name,
+                normals=normals,
+            )
+        log.info("%s: %d instances in %.1f s", name, imap.num_instances, timings[name])
+        if scene.gt is not None:
+            yield eval_scene_of(imap, scene.gt.instance_ids, cfg.eval.uniform_scores)
+
+
+def run(cfg: DictConfig, out_dir: str | Path | None = None) -> float:
+    """Runs the job described by ``cfg`` and returns the headline metric (AP) for sweepers.
+
+    Args:
+        cfg: the composed config (``conf/config.yaml`` and overrides).
+        out_dir: run folder; None = Hydra's run folder of the current job.
+    """
+    torch.manual_seed(int(cfg.seed))
+    out = Path(out_dir) if out_dir is not None else Path(HydraConfig.get().runtime.output_dir)
+    write_text_atomic(out / "config.yaml", OmegaConf.to_yaml(cfg, resolve=True))
+    dataset: Dataset = instantiate(cfg.dataset)
+    benchmark = get_benchmark(cfg.eval.benchmark, base=cfg.eval.base)
+    timings: dict[str, float] = {}
+    scored = _map_scenes(cfg, dataset, out, timings)
+    first = next(scored, None)  # maps scene by scene; evaluation streams behind it
+    if first is None:  # the generator ran every scene and none had ground truth
+        log.warning("no scene of this dataset has ground truth: maps written, nothing scored")
+        write_json_atomic(out / "metrics.json", {"benchmark": None, "scene_seconds": timings})
+        print(f"run folder: {out}")
+        return float("nan")
+    result = evaluate(itertools.chain([first], scored), benchmark)
+    metrics = {**result.to_dict(), "scene_seconds": timings}
+    write_json_atomic(out / "metrics.json", metrics)
+    print(result.table())
+    print(f"run folder: {out}")
+    ap = metrics.get("ap")
+    return float("nan") if ap is None else float(ap)
+
+
+register_configs()
+
+
+@hydra.main(version_base="1.3", config_path=str(CONF_DIR), config_name="config")
+def _hydra_main(cfg: DictConfig) -> float:
+    try:
+        return run(cfg)
+    except OvmapError as exc:  # a user's input is wrong: say so plainly, no traceback
+        log.error("%s", exc)
+        print(f"ovmap: error: {exc}", file=sys.stderr)
+        sys.exit(2)
+
+
+def main() -> None:
+    """Console entry point `ovmap` (Hydra parses the command line)."""
+    if not CONF_DIR.is_dir():
+        raise InputError(
+            f"ovmap's Hydra configs are missing (looked in {CONF_DIR}); "
+            "install the project with `pip install -e .` from its clone"
+        )
+    _hydra_main()
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,14 @@
+"""Class-agnostic 2D masks per frame: the segmenter interface, mask sources and mask filters."""
+
+from ovmap.segment2d.base import Segmenter, format_cache_key
+from ovmap.segment2d.filters import border_band, filter_masks
+from ovmap.segment2d.simulated import SimulatedMasks, SimulatedSegmenter
+
+__all__ = [
+    "Segmenter",
+    "SimulatedMasks",
+    "SimulatedSegmenter",
+    "border_band",
+    "filter_masks",
+    "format_cache_key",
+]

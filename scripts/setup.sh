@@ -1,0 +1,31 @@
+#!/usr/bin/env bash
+# Sets up ./.venv with everything ovmap needs (idempotent; `make setup` calls it).
+# Order matters: torch + torchvision first (pinned, taken from this machine's wheel cache),
+# then torch-scatter built against that torch (no wheel on PyPI; ~6.5 min once, then pip's
+# wheel cache), then the package itself with its dev extras.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+VENV=${VENV:-.venv}
+PYTHON=${PYTHON:-python3}
+
+# open3d needs libusb at import; its offscreen renderer needs Vulkan (used in a subprocess only).
+APT_PKGS="libusb-1.0-0 libgomp1 libvulkan1 mesa-vulkan-drivers"
+missing=""
+for p in $APT_PKGS; do dpkg -s "$p" >/dev/null 2>&1 || missing="$missing $p"; done
+if [ -n "$missing" ]; then
+  echo "setup: installing Debian packages:$missing"
+  SUDO=""; [ "$(id -u)" -ne 0 ] && SUDO="sudo"
+  $SUDO apt-get update -qq
+  DEBIAN_FRONTEND=noninteractive $SUDO apt-get install -y -qq $missing >/dev/null
+fi
+
+[ -x "$VENV/bin/python" ] || "$PYTHON" -m venv "$VENV"
+PIP="$VENV/bin/python -m pip"
+$PIP install -q --upgrade pip
+$VENV/bin/python -c "import torch, torchvision; assert torch.__version__.startswith('2.14.1')" 2>/dev/null \
+  || $PIP install -q torch==2.14.1 torchvision==0.29.1
+$VENV/bin/python -c "import torch_scatter" 2>/dev/null \
+  || { echo "setup: building torch-scatter (about 6.5 min the first time)"; \
+       $PIP install -q torch-scatter --no-build-isolation; }
+$PIP install -q -e '.[dev]'
+$VENV/bin/python -c "import ovmap, eval, open3d, kornia, open_clip, torch_scatter; print('setup: ok')"

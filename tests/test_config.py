@@ -1,0 +1,59 @@
+"""Every config option composes against its schema and instantiates; typos fail at compose time."""
+
+from pathlib import Path
+
+import pytest
+from hydra import compose, initialize_config_dir
+from hydra.errors import ConfigCompositionException
+from hydra.utils import instantiate
+from omegaconf import OmegaConf
+from omegaconf.errors import ConfigKeyError, ValidationError
+
+from ovmap.config import CONF_DIR, register_configs, schema_of
+from ovmap.segment2d import SimulatedSegmenter
+
+register_configs()
+
+
+def _compose(overrides=()):
+    with initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):
+        return compose(config_name="config", overrides=list(overrides))
+
+
+def _options(group):
+    return sorted(p.stem for p in (Path(CONF_DIR) / group).glob("*.yaml"))
+
+
+@pytest.mark.parametrize("group", ["dataset", "segmenter", "lift", "pipeline", "eval"])
+def test_every_group_option_composes_and_instantiates(group):
+    for option in _options(group):
+        cfg = _compose([f"{group}={option}", "dataset.preset=tiny"])
+        node = cfg[group]
+        if "_target_" in node:
+            assert instantiate(node) is not None
+
+
+@pytest.mark.parametrize("experiment", _options("experiment"))
+def test_every_experiment_composes(experiment):
+    cfg = _compose([f"+experiment={experiment}"])
+    instantiate(cfg.pipeline)
+
+
+def test_typo_and_wrong_type_fail_at_compose():
+    # A typo'd key in an option or experiment YAML is merged into the schema and rejected.
+    schema = OmegaConf.structured(schema_of(SimulatedSegmenter))
+    with pytest.raises(ConfigKeyError, match="nosie"):
+        OmegaConf.merge(schema, {"nosie": 0.5})
+    with pytest.raises(ValidationError):
+        OmegaConf.merge(schema, {"noise": "lots"})
+    with pytest.raises(ConfigCompositionException) as e:
+        _compose(["lift.depth_tolerance=three"])
+    assert isinstance(e.value.__cause__, ValidationError)
+    with pytest.raises(ConfigCompositionException):
+        _compose(["dataset.artefacts.reflective_holes=maybe"])
+
+
+def test_defaults_are_the_demo():
+    cfg = _compose()
+    assert cfg.dataset.preset == "default" and cfg.segmenter.noise == 1.0
+    assert cfg.eval.benchmark == "class_agnostic" and cfg.eval.uniform_scores
