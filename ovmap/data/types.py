@@ -215,6 +215,7 @@ class Scene:
         faces: (F, 3) int64 mesh triangles indexing ``points``; None for a bare cloud.
         frames: the posed RGB-D frames.
         gt: per-point ground truth, None when the scene has none.
+        superpoints: (N,) int64 precomputed segment id per point (ScanNet's segs.json), or None.
         meta: free-form provenance (generator preset, source files, ...).
     """
 
@@ -224,6 +225,7 @@ class Scene:
     faces: Tensor | None
     frames: FrameSource
     gt: GroundTruth | None = None
+    superpoints: Tensor | None = None
     meta: dict = field(default_factory=dict)
 
     def __post_init__(self) -> None:
@@ -246,6 +248,9 @@ class Scene:
                 f"{where}: gt.instance_ids has {self.gt.instance_ids.shape[0]} entries "
                 f"but the scene has {n} points"
             )
+
+        if self.superpoints is not None:
+            check_tensor("superpoints", self.superpoints, (n,), (torch.int64,), where)
 
     @property
     def num_points(self) -> int:
