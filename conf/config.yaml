@@ -4,8 +4,13 @@
 defaults:
   - dataset: synthetic
   - segmenter: simulated
+  - depth: supplemented
   - lift: projection
-  - pipeline: frame_baseline
+  - merge: ovmap
+  - superpoints: felzenszwalb
+  - vote: dominant
+  - postprocess: default
+  - pipeline: ovmap
   - eval: class_agnostic
   - _self_
   - experiment: null

@@ -12,10 +12,16 @@ from torch import Tensor
 from ovmap.data.types import Frame, Masks2D, Scene
 from ovmap.errors import InputError
 from ovmap.map import InstanceMap
+from ovmap.ops.merge import groups_per_frame
 from ovmap.ops.postprocess import relabel_instances
 from ovmap.ops.scatter import scatter_max
 from ovmap.segment2d.base import Segmenter
+from ovmap.stages.depth import DepthStage
 from ovmap.stages.lift import LiftStage
+from ovmap.stages.merge import MergeStage
+from ovmap.stages.postprocess import PostprocessStage
+from ovmap.stages.superpoints import SuperpointStage
+from ovmap.stages.vote import VoteStage
 
 log = logging.getLogger(__name__)
 
@@ -30,6 +36,7 @@ def iter_frame_batches(
     n = len(scene.frames)
     if n == 0:
         raise InputError(f"scene {scene.name} has no frames")
+    segmenter.prepare(scene)
     skipped: list[str] = []
     frames: list[Frame] = []
     masks: list[Masks2D] = []
@@ -116,5 +123,107 @@ class FrameBaselinePipeline:
                 "pipeline": self.name,
                 "num_frames": len(scene.frames),
                 "num_masks_3d": int(offset),
+            },
+        )
+
+
+class StageTimer:
+    """Accumulates wall time per stage name (seconds) for the run's provenance and benchmarks."""
+
+    def __init__(self) -> None:
+        self.seconds: dict[str, float] = {}
+
+    def add(self, name: str, start: float) -> float:
+        now = time.perf_counter()
+        self.seconds[name] = self.seconds.get(name, 0.0) + now - start
+        return now
+
+
+class OVMapPipeline:
+    """OV-MAP (paper Sec. III): depth → lift → pairwise tree merge → superpoint voting → cleanup.
+
+    Frames stream through in batches; the merge tree holds O(log T) partial nodes, so no stage
+    keeps all frames (or all frames' masks) in memory.
+
+    Args:
+        depth: which depth the lift uses (raw / synthetic / supplemented, paper eq. 1).
+        lift: 2D masks → 3D masks on P, scored α·pixels + β·points (eq. 5).
+        merge: the OR-rule tree merge (eq. 3–4), or the SAM3D rule, or none.
+        superpoints: mesh segments voted on (Felzenszwalb, precomputed, none).
+        vote: dominant-group voting inside each superpoint (eq. 2).
+        postprocess: DBSCAN split, small-instance removal, optional kNN smoothing.
+        batch_size: frames lifted together.
+        log_every: progress line every this many frames (0 = none).
+    """
+
+    name = "ovmap"
+
+    def __init__(
+        self,
+        depth: DepthStage,
+        lift: LiftStage,
+        merge: MergeStage,
+        superpoints: SuperpointStage,
+        vote: VoteStage,
+        postprocess: PostprocessStage,
+        batch_size: int = 8,
+        log_every: int = 50,
+    ):
+        self.depth = depth
+        self.lift = lift
+        self.merge = merge
+        self.superpoints = superpoints
+        self.vote = vote
+        self.postprocess = postprocess
+        self.batch_size = batch_size
+        self.log_every = log_every
+
+    def run(self, scene: Scene, segmenter: Segmenter) -> InstanceMap:
+        """Builds the instance map of ``scene`` with masks from ``segmenter``."""
+        timer = StageTimer()
+        t = time.perf_counter()
+        superpoint = self.superpoints(scene)  # (N,) 0..S-1
+        t = timer.add("superpoints", t)
+        self.depth.prepare(scene)
+        t = timer.add("depth", t)
+        merger = self.merge.start()
+        points = scene.points
+        batches = iter_frame_batches(scene, segmenter, self.batch_size, self.log_every)
+        while True:
+            batch = next(batches, None)
+            t = timer.add("load+segment", t)
+            if batch is None:
+                break
+            frames, masks = batch
+            depth = self.depth(points, frames)  # (B, H, W)
+            t = timer.add("depth", t)
+            res = self.lift(points, frames, masks, depths=list(depth))
+            t = timer.add("lift", t)
+            for groups in groups_per_frame(res, num_frames=len(frames)):
+                merger.push(groups)
+            t = timer.add("merge", t)
+        groups = merger.finish()
+        t = timer.add("merge", t)
+        groups = self.merge.refine(groups, points)
+        t = timer.add("merge", t)
+        voted = self.vote(superpoint, groups)  # each superpoint's dominant group
+        t = timer.add("vote", t)
+        post = self.postprocess.run(points, voted.point_group)
+        timer.add("postprocess", t)
+        # Each instance is a piece of one group: it inherits that group's score and best view.
+        group_of = post.source  # (K,)
+        return InstanceMap(
+            scene_name=scene.name,
+            points=points,
+            colors=scene.colors,
+            point_instance=post.point_instance,
+            scores=groups.score[group_of].to(torch.float32),
+            best_view=groups.best_frame[group_of],
+            provenance={
+                "pipeline": self.name,
+                "num_frames": len(scene.frames),
+                "num_groups": int(groups.score.shape[0]),
+                "num_superpoints": int(superpoint.max()) + 1 if superpoint.numel() else 0,
+                "stage_seconds": {k_: round(v, 4) for k_, v in timer.seconds.items()},
             },
         )

@@ -35,7 +35,7 @@ def test_every_group_option_composes_and_instantiates(group):
 
 @pytest.mark.parametrize("experiment", _options("experiment"))
 def test_every_experiment_composes(experiment):
-    cfg = _compose([f"+experiment={experiment}"])
+    cfg = _compose([f"experiment={experiment}"])
     instantiate(cfg.pipeline)
 
 

@@ -114,9 +114,16 @@ class EvalConf:
 def register_configs() -> None:
     """Stores every schema in Hydra's ConfigStore (idempotent)."""
     from ovmap.data.synthetic import SensorArtefacts, SyntheticDataset
-    from ovmap.pipeline import FrameBaselinePipeline
+    from ovmap.pipeline import FrameBaselinePipeline, OVMapPipeline
     from ovmap.segment2d import SimulatedSegmenter
-    from ovmap.stages import LiftStage
+    from ovmap.stages import (
+        DepthStage,
+        LiftStage,
+        MergeStage,
+        PostprocessStage,
+        SuperpointStage,
+        VoteStage,
+    )
 
     cs = ConfigStore.instance()
     cs.store(
@@ -126,5 +133,11 @@ def register_configs() -> None:
     )
     cs.store(group="segmenter", name="simulated_schema", node=schema_of(SimulatedSegmenter))
     cs.store(group="pipeline", name="frame_baseline_schema", node=schema_of(FrameBaselinePipeline))
+    cs.store(group="pipeline", name="ovmap_schema", node=schema_of(OVMapPipeline))
+    cs.store(group="depth", name="depth_schema", node=schema_of(DepthStage))
     cs.store(group="lift", name="projection_schema", node=schema_of(LiftStage))
+    cs.store(group="merge", name="merge_schema", node=schema_of(MergeStage))
+    cs.store(group="superpoints", name="superpoints_schema", node=schema_of(SuperpointStage))
+    cs.store(group="vote", name="vote_schema", node=schema_of(VoteStage))
+    cs.store(group="postprocess", name="postprocess_schema", node=schema_of(PostprocessStage))
     cs.store(group="eval", name="eval_schema", node=EvalConf)

@@ -156,6 +156,37 @@ class FrameSource(abc.ABC):
         """(T, 3, 3) depth intrinsics of every frame (default: loads each frame)."""
         return torch.stack([self.load(i).K for i in range(len(self))])
 
+    def subset(self, indices: Sequence[int]) -> FrameSource:
+        """A lazy view of some frames (e.g. ``range(0, len(src), 10)`` for a stride of 10).
+
+        Frames keep their own ``index`` and ``name``.
+        """
+        return SubsetFrameSource(self, indices)
+
+
+class SubsetFrameSource(FrameSource):
+    """A lazy view of selected frames of another source."""
+
+    def __init__(self, source: FrameSource, indices: Sequence[int]):
+        n = len(source)
+        self.indices = [int(i) for i in indices]
+        bad = [i for i in self.indices if not 0 <= i < n]
+        if bad:
+            raise InputError(f"frame indices {bad[:5]} out of range for {n} frames")
+        self.source = source
+
+    def __len__(self) -> int:
+        return len(self.indices)
+
+    def load(self, i: int) -> Frame:
+        return self.source.load(self.indices[i])
+
+    def poses(self) -> Tensor:
+        return self.source.poses()[self.indices]
+
+    def intrinsics(self) -> Tensor:
+        return self.source.intrinsics()[self.indices]
+
 
 class ListFrameSource(FrameSource):
     """Frames held in a list (tests, tiny scenes) or made by a callable ``make(i) -> Frame``."""

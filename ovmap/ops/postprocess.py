@@ -1,9 +1,20 @@
-"""Instance post-processing: relabelling, small-instance removal."""
+"""Instance post-processing: relabelling, DBSCAN splitting, small-instance removal, kNN smoothing.
+
+Neighbour searches run on the CPU (scipy's cKDTree, float64); labels come back on the input's
+device. Reductions go through ovmap.ops.scatter.
+"""
 
 from __future__ import annotations
 
+import numpy as np
 import torch
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
+from scipy.spatial import cKDTree
 from torch import Tensor
+
+from ovmap.errors import InputError
+from ovmap.ops.scatter import scatter_count, scatter_max, scatter_min
 
 
 def relabel_instances(
@@ -33,3 +44,210 @@ def relabel_instances(
     ok[assigned] = keep[point_group[assigned]]
     out[ok] = new_id[point_group[ok]]
     return out, keep.nonzero().squeeze(1)
+
+
+def remove_small(point_instance: Tensor, min_points: int = 50) -> Tensor:
+    """Drops instances with fewer than ``min_points`` points and renumbers the rest 0..K-1.
+
+    Args:
+        point_instance: (N,) int64 instance per point, -1 = none.
+        min_points: smallest instance kept.
+
+    Returns:
+        (N,) int64, surviving instances renumbered in the order of their old ids.
+
+    Example:
+        >>> remove_small(torch.tensor([3, 3, 1, -1, 3]), min_points=2).tolist()
+        [0, 0, -1, -1, 0]
+    """
+    _check_labels(point_instance)
+    num = int(point_instance.max()) + 1 if point_instance.numel() else 0
+    return relabel_instances(point_instance, max(num, 0), min_points)[0]
+
+
+def instance_source(before: Tensor, after: Tensor, num_instances: int | None = None) -> Tensor:
+    """Which old label each new instance came from (e.g. the group of each DBSCAN piece).
+
+    Args:
+        before: (N,) int64 labels before a step, -1 = none.
+        after: (N,) int64 labels after it (each new instance lying inside one old label).
+        num_instances: K; defaults to ``after.max() + 1``.
+
+    Returns:
+        (K,) int64 old label of each new instance (the largest one among its points if they
+        disagree), -1 for an instance with no point.
+
+    Example:
+        >>> instance_source(torch.tensor([7, 7, 4, 4]), torch.tensor([1, 0, 2, -1])).tolist()
+        [7, 7, 4]
+    """
+    if num_instances is None:
+        num_instances = int(after.max()) + 1 if after.numel() else 0
+    ok = after >= 0
+    src, _ = scatter_max(before[ok], after[ok], num_instances, fill=-1)
+    return src
+
+
+def split_disconnected(
+    points: Tensor,
+    point_instance: Tensor,
+    eps: float = 0.1,
+    min_samples: int = 5,
+    min_fraction: float | None = None,
+) -> Tensor:
+    """DBSCAN inside every instance at once; each connected piece becomes its own instance.
+
+    DBSCAN (Ester et al. 1996) per instance: a point is *core* when at least ``min_samples``
+    points of its instance (itself included) lie within ``eps``; core points within ``eps`` of
+    each other form one cluster (connected components of the core radius graph); a non-core
+    point within ``eps`` of a core point joins the cluster of its nearest such core point (ties:
+    lowest index — sklearn instead takes whichever cluster reaches it first); the rest is noise
+    (-1). All instances run in one radius search: the instance rank is a 4th coordinate spaced
+    further apart than ``eps``, so only same-instance pairs are found and their distances are
+    exactly the 3D ones.
+
+    Args:
+        points: (N, 3) float scene cloud, metres.
+        point_instance: (N,) int64 instance per point, -1 = none (left out).
+        eps: neighbourhood radius in metres (the reference: 0.1).
+        min_samples: points within ``eps`` (self included) that make a core point (reference: 5).
+        min_fraction: when set, pieces smaller than this fraction of their instance's largest
+            piece are dropped (the reference drops clusters < 0.6 × the largest per mask).
+
+    Returns:
+        (N,) int64 new instances 0..K'-1 ordered by (old instance, lowest point index of the
+        piece); noise and dropped pieces -1.
+
+    Example:
+        >>> pts = torch.tensor([[0.0, 0, 0], [0.05, 0, 0], [1.0, 0, 0], [1.05, 0, 0]])
+        >>> split_disconnected(pts, torch.tensor([3, 3, 3, 3]), eps=0.1, min_samples=2).tolist()
+        [0, 0, 1, 1]
+    """
+    _check_cloud(points, point_instance)
+    if not eps > 0:
+        raise InputError(f"DBSCAN eps must be > 0 metres; got {eps}")
+    if isinstance(min_samples, bool) or not isinstance(min_samples, int) or min_samples < 1:
+        raise InputError(f"DBSCAN min_samples must be an int >= 1; got {min_samples!r}")
+    if min_fraction is not None and not 0 < min_fraction <= 1:
+        raise InputError(f"min_fraction must be in (0, 1] or None; got {min_fraction}")
+    device = point_instance.device
+    out = torch.full_like(point_instance, -1)
+    sel = (point_instance >= 0).nonzero().squeeze(1).cpu()  # (n,) assigned points
+    n = int(sel.shape[0])
+    if n == 0:
+        return out
+    xyz = points.detach().cpu()[sel].to(torch.float64).numpy()  # (n, 3)
+    _, inst = torch.unique(point_instance.cpu()[sel], return_inverse=True)  # (n,) rank
+    spacing = 2.0 * eps + float(np.ptp(xyz, axis=0).max())
+    coords = np.concatenate([xyz, inst.numpy()[:, None] * spacing], axis=1)  # (n, 4)
+    pairs = torch.from_numpy(
+        cKDTree(coords).query_pairs(eps, output_type="ndarray").astype(np.int64)
+    ).reshape(-1, 2)  # (M, 2), same-instance pairs with |pi - pj| <= eps
+    i, j = pairs[:, 0], pairs[:, 1]
+    core = scatter_count(pairs.reshape(-1), n) + 1 >= min_samples  # (n,)
+
+    cc = core[i] & core[j]
+    ci, cj = i[cc].numpy(), j[cc].numpy()
+    graph = coo_matrix((np.ones(ci.shape[0], np.int8), (ci, cj)), shape=(n, n))
+    _, comp = connected_components(graph, directed=False)
+    comp = torch.from_numpy(comp.astype(np.int64))
+    label = torch.where(core, comp, -1)  # (n,)
+
+    # Border points: nearest core neighbour (entries sorted by core index so ties go lowest).
+    b1, b2 = ~core[i] & core[j], core[i] & ~core[j]
+    border = torch.cat([i[b1], j[b2]])
+    anchor = torch.cat([j[b1], i[b2]])
+    if border.numel():
+        order = torch.argsort(anchor, stable=True)
+        border, anchor = border[order], anchor[order]
+        dist = torch.from_numpy(np.linalg.norm(xyz[border.numpy()] - xyz[anchor.numpy()], axis=1))
+        _, arg = scatter_min(dist, border, n)  # (n,) entry of the nearest core, -1 if none
+        has = arg >= 0
+        label[has] = comp[anchor[arg[has]]]
+
+    # Pieces → instances ordered by (instance, first point), optionally dropping small ones.
+    piece_ids, first = _first_index(label)  # pieces present, their lowest point position
+    keep = torch.ones(piece_ids.shape[0], dtype=torch.bool)
+    piece_inst = inst[first]
+    if min_fraction is not None:
+        size = scatter_count(label[label >= 0], int(comp.max()) + 1)[piece_ids]
+        largest, _ = scatter_max(size, piece_inst, int(inst.max()) + 1, fill=0)
+        keep = size >= min_fraction * largest[piece_inst]
+    order = torch.argsort(piece_inst * n + first)  # (instance, first point)
+    order = order[keep[order]]
+    new_of_piece = torch.full((int(comp.max()) + 1,), -1, dtype=torch.int64)
+    new_of_piece[piece_ids[order]] = torch.arange(order.shape[0])
+    new = torch.where(label >= 0, new_of_piece[label.clamp_min(0)], -1)
+    out[sel.to(device)] = new.to(device)
+    return out
+
+
+def knn_smooth(points: Tensor, point_instance: Tensor, k: int = 20) -> Tensor:
+    """One vectorised pass of kNN majority smoothing of the instance labels.
+
+    Each point takes the most frequent label among its k nearest points of the cloud (itself
+    normally among them). Unassigned neighbours (-1) count as a label of their own, so a point
+    deep in unassigned space becomes unassigned; -1 is also the lowest id. Ties: a point keeps
+    its own label when that label is among the most frequent, else takes the lowest tied id.
+
+    Args:
+        points: (N, 3) float scene cloud, metres.
+        point_instance: (N,) int64 label per point, -1 = none.
+        k: neighbours (clamped to N); the reference smooths with k = 80 after voting.
+
+    Returns:
+        (N,) int64 smoothed labels (same ids, nothing renumbered).
+
+    Example:
+        >>> pts = torch.tensor([[0.0, 0, 0], [0.1, 0, 0], [0.2, 0, 0], [5.0, 0, 0]])
+        >>> knn_smooth(pts, torch.tensor([1, 2, 1, 2]), k=3).tolist()
+        [1, 1, 1, 2]
+    """
+    _check_cloud(points, point_instance)
+    if isinstance(k, bool) or not isinstance(k, int) or k < 1:
+        raise InputError(f"knn smoothing k must be an int >= 1; got {k!r}")
+    n = int(point_instance.shape[0])
+    k = min(k, n)
+    if n == 0 or k == 1:
+        return point_instance.clone()
+    xyz = points.detach().cpu().to(torch.float64).numpy()
+    _, nbr = cKDTree(xyz).query(xyz, k=k, workers=-1)  # (N, k) by distance
+    labels = point_instance.cpu()[torch.from_numpy(nbr.astype(np.int64))]  # (N, k)
+    ordered = torch.sort(labels, dim=1).values  # (N, k) each row ascending
+    count = torch.searchsorted(ordered, ordered, right=True) - torch.searchsorted(
+        ordered, ordered
+    )  # (N, k) frequency of each entry's label in its row
+    own = point_instance.cpu()[:, None]
+    vote = 2 * count + (ordered == own)  # own label wins ties; argmax takes the first (lowest)
+    best = torch.gather(ordered, 1, torch.argmax(vote, dim=1, keepdim=True)).squeeze(1)
+    return best.to(point_instance.device)
+
+
+def _first_index(label: Tensor) -> tuple[Tensor, Tensor]:
+    """Labels >= 0 present in ``label`` (sorted) and the position of each one's first point."""
+    ok = (label >= 0).nonzero().squeeze(1)
+    if ok.numel() == 0:
+        return ok, ok
+    num = int(label.max()) + 1
+    first, _ = scatter_min(ok, label[ok], num, fill=label.shape[0])
+    present = first < label.shape[0]
+    return present.nonzero().squeeze(1), first[present]
+
+
+def _check_labels(point_instance: Tensor) -> None:
+    if point_instance.ndim != 1 or point_instance.dtype not in (torch.int32, torch.int64):
+        raise InputError(
+            f"point_instance must be (N,) int64; got {tuple(point_instance.shape)} "
+            f"{point_instance.dtype}"
+        )
+    if point_instance.numel() and int(point_instance.min()) < -1:
+        raise InputError(f"point_instance ids must be >= -1; got {int(point_instance.min())}")
+
+
+def _check_cloud(points: Tensor, point_instance: Tensor) -> None:
+    _check_labels(point_instance)
+    if points.ndim != 2 or points.shape[1] != 3 or points.shape[0] != point_instance.shape[0]:
+        raise InputError(
+            f"points must be (N, 3) with N = len(point_instance) = {point_instance.shape[0]}; "
+            f"got {tuple(points.shape)}"
+        )

@@ -5,7 +5,7 @@ from __future__ import annotations
 import abc
 from collections.abc import Mapping
 
-from ovmap.data.types import Frame, Masks2D
+from ovmap.data.types import Frame, Masks2D, Scene
 
 
 class Segmenter(abc.ABC):
@@ -32,6 +32,9 @@ class Segmenter(abc.ABC):
             ``Masks2D`` with ``labels`` (H, W) int32 (0 = no mask, 1..M) and ``scores`` (M,)
             float32, at the colour image's size.
         """
+
+    def prepare(self, scene: Scene) -> None:  # noqa: B027 - an optional hook, empty by default
+        """Called once per scene before its frames are segmented (e.g. to find its mask folder)."""
 
     @abc.abstractmethod
     def cache_key(self) -> str:

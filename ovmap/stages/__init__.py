@@ -1,5 +1,17 @@
 """Thin stage classes, one per paper step, built by Hydra from plain hyperparameters."""
 
+from ovmap.stages.depth import DepthStage
 from ovmap.stages.lift import LiftStage
+from ovmap.stages.merge import MergeStage
+from ovmap.stages.postprocess import PostprocessStage
+from ovmap.stages.superpoints import SuperpointStage
+from ovmap.stages.vote import VoteStage
 
-__all__ = ["LiftStage"]
+__all__ = [
+    "DepthStage",
+    "LiftStage",
+    "MergeStage",
+    "PostprocessStage",
+    "SuperpointStage",
+    "VoteStage",
+]

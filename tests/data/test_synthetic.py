@@ -100,7 +100,7 @@ def test_instance_counts_and_no_interpenetration(preset):
 
 def test_presets_have_the_advertised_scale():
     tiny, default, scannet = PRESETS["tiny"], PRESETS["default"], PRESETS["scannet"]
-    assert tiny.image_size == (120, 160) and 8 <= tiny.frames <= 12
+    assert tiny.image_size == (240, 320) and tiny.frames == 20
     assert default.frames == 60 and scannet.frames == 300 and scannet.image_size == (480, 640)
 
 
@@ -217,11 +217,11 @@ def test_intrinsics_are_scannet_like_scaled():
 
 def test_frame_fields(scene):
     f = scene.frames[3]
-    assert f.rgb.shape == (120, 160, 3) and f.rgb.dtype == torch.uint8
-    assert f.depth.shape == (120, 160) and f.depth.dtype == torch.float32
+    assert f.rgb.shape == (240, 320, 3) and f.rgb.dtype == torch.uint8
+    assert f.depth.shape == (240, 320) and f.depth.dtype == torch.float32
     assert f.instance_ids.dtype == torch.int64 and f.rgb_K is None
     assert f.name == "000003" and f.index == 3
-    assert torch.equal(f.K, scannet_intrinsics(120, 160))
+    assert torch.equal(f.K, scannet_intrinsics(240, 320))
     assert torch.equal(f.cam_to_world, scene.frames.poses()[3])
     assert torch.equal(scene.frames.intrinsics(), f.K.expand(len(scene.frames), 3, 3))
 

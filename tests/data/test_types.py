@@ -83,3 +83,12 @@ def test_masks2d_paint_and_checks():
     assert masks.to_binary().shape == (3, 2, 2)
     with pytest.raises(InputError, match="ids up to 3 but only 2 scores"):
         Masks2D(torch.tensor([[3]], dtype=torch.int32), torch.ones(2))
+
+
+def test_subset_keeps_frame_identity_and_checks_range():
+    src = ListFrameSource([_frame(i) for i in range(10)])
+    sub = src.subset(range(0, 10, 3))
+    assert len(sub) == 4 and [f.index for f in sub] == [0, 3, 6, 9]
+    assert sub.poses().shape == (4, 4, 4)
+    with pytest.raises(InputError, match="out of range"):
+        src.subset([0, 10])

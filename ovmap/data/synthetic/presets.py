@@ -87,8 +87,8 @@ PRESETS: dict[str, SyntheticPreset] = {
         wall_height=(2.2, 2.4),
         instances=(15, 17),
         spacing=0.03,
-        frames=10,
-        image_size=(120, 160),
+        frames=20,  # 10 frames at 160x120 under-sample thin objects (books): AP50 0.72 w/ perfect masks
+        image_size=(240, 320),
     ),
     "default": SyntheticPreset(
         name="default",

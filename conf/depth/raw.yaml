@@ -1,0 +1,5 @@
+# Depth the lift uses: the sensor's raw depth I_d.
+defaults:
+  - depth_schema
+  - _self_
+mode: raw

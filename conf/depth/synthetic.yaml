@@ -1,0 +1,5 @@
+# Depth the lift uses: synthetic depth I_d' splatted from the scene cloud P.
+defaults:
+  - depth_schema
+  - _self_
+mode: synthetic

@@ -1,0 +1,7 @@
+# No merging: every frame's 3D masks are kept as groups (voting alone decides).
+defaults:
+  - merge_schema
+  - _self_
+rule: none
+threshold: null
+refine_voxel: null

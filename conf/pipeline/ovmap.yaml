@@ -1,0 +1,12 @@
+# The OV-MAP pipeline: depth → lift → tree merge → superpoint voting → post-processing.
+defaults:
+  - ovmap_schema
+  - _self_
+depth: ${depth}
+lift: ${lift}
+merge: ${merge}
+superpoints: ${superpoints}
+vote: ${vote}
+postprocess: ${postprocess}
+batch_size: 8
+log_every: 50

@@ -1,0 +1,8 @@
+# Split spatially disconnected instances (DBSCAN), drop tiny ones, optional kNN smoothing.
+defaults:
+  - postprocess_schema
+  - _self_
+dbscan_eps: 0.1
+dbscan_min_samples: 5
+min_points: 50
+knn_smoothing_k: 0

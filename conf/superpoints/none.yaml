@@ -1,0 +1,5 @@
+# No superpoints: every point votes for itself (ablation).
+defaults:
+  - superpoints_schema
+  - _self_
+method: none

@@ -1,0 +1,441 @@
+"""Mesh superpoints: Felzenszwalb segmentation on vertex normals (ScanNet Segmentator semantics).
+
+``segment_mesh`` reproduces ``segmentator.cpp``, the C++ tool ScanNet used to make its
+``*.segs.json`` files, step by step:
+
+1. face unit normals ``n_f = normalize(cross(p1 - p0, p2 - p0))``;
+2. vertex normals: the running mean ``n_v += (n_f - n_v) / count_v`` of the incident unit face
+   normals, **not** renormalised (a vertex on a fold has ``|n_v| < 1``; a vertex without faces
+   keeps 0);
+3. three directed edges per face, in face order, exactly as the tool lists them:
+   ``(v0, v1), (v0, v2), (v2, v1)`` (edges shared by two faces appear twice). The weight of
+   ``(a, b)`` is ``w = 1 - n_a · n_b``, squared when ``n_b · normalize(p_b - p_a) > 0`` (the
+   tool's convex case: squaring lowers weights below 1, so convex folds join more readily than
+   concave ones);
+4. edges sorted by ascending weight;
+5. Felzenszwalb's union-find: a component of size s has threshold ``w_last + k_thresh / s``
+   (initially ``k_thresh``); an edge joins its two components when its weight is <= both
+   thresholds (union by rank, as the reference implementation);
+6. a second pass over the sorted edges joins every edge whose two components are not both of
+   ``seg_min_verts`` vertices or more;
+7. each vertex's segment is its component's root vertex index (ScanNet's ``segIndices``).
+
+Arithmetic runs in the points' dtype, op for op as the tool writes it (float32 points give the
+tool's float32 weights bit for bit; the vertex-normal mean is its running ``lerp``, which a
+sum / count would not round alike). Where we differ from the C++ tool:
+
+* **Ties (our tie rule).** The tool sorts with ``std::sort``, which is not stable, so the order
+  of edges of exactly equal weight is whatever its introsort leaves. We sort stably: equal
+  weights keep face order (edge ``3 f + j``). Our output is the tool's with ``std::stable_sort``.
+  Edges of equal weight are mostly the two copies of one shared edge, whose order changes the
+  root ids but not the partition; on meshes with many exactly flat regions (synthetic scenes)
+  distinct edges tie too, and partitions can differ from ``std::sort``'s.
+* **Degenerate faces** (zero area) give NaN normals in the tool, which poison the vertex normals
+  and leave ``std::sort``'s order undefined. Here such a face adds no normal (and is not counted
+  in the mean); its edges are kept. A zero-length edge (two vertices at the same place) is never
+  convex, as in the tool (its NaN direction fails the ``> 0`` test).
+
+The union-find pass and the running normal mean are sequential: they run as numba kernels over
+numpy arrays on the CPU; the rest is vectorised numpy. Results come back on the points' device.
+Reading and writing ScanNet's ``segs.json`` format also lives here (``read_segs_json``,
+``write_segs_json``).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+from typing import NamedTuple
+
+import numba
+import numpy as np
+import torch
+from torch import Tensor
+
+from ovmap.errors import InputError
+from ovmap.ops.scatter import scatter_min
+from ovmap.utils.io import write_text_atomic
+
+#: The ``params`` ScanNet's released ``*.segs.json`` files carry, as strings (the segmentation
+#: tool of the ScanNet toolkit writes them so). Only kThresh and segMinVerts are ours.
+SEGS_JSON_DEFAULT_PARAMS = {
+    "kThresh": "0.0001",
+    "segMinVerts": "20",
+    "minPoints": "750",
+    "maxPoints": "30000",
+    "thinThresh": "0.05",
+    "flatThresh": "0.001",
+    "minLength": "0.02",
+    "maxLength": "1",
+}
+
+_NO_FACES = (
+    "superpoints=felzenszwalb needs a mesh with faces; this scene has a bare cloud (no faces)"
+)
+
+
+class MeshEdges(NamedTuple):
+    """The Segmentator's directed edge list, three per face in face order.
+
+    Edge ``3 f + j`` of face f = (v0, v1, v2) is (v0, v1), (v0, v2), (v2, v1) for j = 0, 1, 2.
+
+    Attributes:
+        a: (3F,) int64 first vertex of each edge.
+        b: (3F,) int64 second vertex.
+        weight: (3F,) float, points' dtype: ``1 - n_a · n_b``, squared on convex edges.
+    """
+
+    a: Tensor
+    b: Tensor
+    weight: Tensor
+
+
+def _check_mesh(points: Tensor, faces: Tensor | None) -> Tensor:
+    if not isinstance(points, Tensor) or points.ndim != 2 or points.shape[1] != 3:
+        shape = tuple(points.shape) if isinstance(points, Tensor) else type(points).__name__
+        raise InputError(f"points must be an (N, 3) tensor; got {shape}")
+    if points.dtype not in (torch.float32, torch.float64):
+        raise InputError(f"points must be float32 or float64; got {points.dtype}")
+    if faces is None or not isinstance(faces, Tensor) or faces.numel() == 0:
+        raise InputError(_NO_FACES)
+    if faces.ndim != 2 or faces.shape[1] != 3:
+        raise InputError(f"faces must be (F, 3) triangles; got {tuple(faces.shape)}")
+    if faces.is_floating_point() or faces.is_complex() or faces.dtype == torch.bool:
+        raise InputError(f"faces must be an integer tensor; got {faces.dtype}")
+    n = points.shape[0]
+    lo, hi = int(faces.min()), int(faces.max())
+    if lo < 0 or hi >= n:
+        raise InputError(f"faces index vertices {lo}..{hi}, outside 0..{n - 1} (N = {n} points)")
+    if not bool(torch.isfinite(points).all()):
+        bad = int((~torch.isfinite(points)).any(dim=1).sum())
+        raise InputError(f"points must be finite; {bad} of {n} have NaN or inf coordinates")
+    return faces.to(torch.int64)
+
+
+def _face_unit_normals(p: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """(F, 3) unit face normals, written op for op as the tool's ``cross`` (NaN if degenerate)."""
+    p0, p1, p2 = p[faces[:, 0]], p[faces[:, 1]], p[faces[:, 2]]
+    u, v = p1 - p0, p2 - p0  # (F, 3)
+    c = np.stack(
+        [
+            u[:, 1] * v[:, 2] - u[:, 2] * v[:, 1],
+            u[:, 2] * v[:, 0] - u[:, 0] * v[:, 2],
+            u[:, 0] * v[:, 1] - u[:, 1] * v[:, 0],
+        ],
+        axis=1,
+    )
+    length = np.sqrt(c[:, 0] * c[:, 0] + c[:, 1] * c[:, 1] + c[:, 2] * c[:, 2])  # (F,)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return c / length[:, None]
+
+
+@numba.njit(cache=True)
+def _running_mean_normals(num_vertices: int, faces: np.ndarray, face_n: np.ndarray) -> np.ndarray:
+    """The tool's ``normals[v] = lerp(normals[v], n_f, 1 / (count[v] + 1))`` over faces in order.
+
+    Sequential on purpose: the running mean rounds differently from a sum / count, and
+    reproducing the tool's float32 weights bit for bit keeps its edge order where weights tie.
+    Degenerate faces (NaN normal) are skipped.
+    """
+    normals = np.zeros((num_vertices, 3), dtype=face_n.dtype)
+    count = np.zeros(num_vertices, dtype=face_n.dtype)
+    one = np.ones(1, dtype=face_n.dtype)[0]
+    for f in range(faces.shape[0]):
+        if np.isnan(face_n[f, 0]):
+            continue
+        for j in range(3):
+            v = faces[f, j]
+            t = one / (count[v] + one)
+            s = one - t
+            for d in range(3):
+                normals[v, d] = t * face_n[f, d] + s * normals[v, d]
+            count[v] += one
+    return normals
+
+
+def _normals_np(points: Tensor, faces: Tensor) -> tuple[np.ndarray, np.ndarray]:
+    p = points.detach().cpu().numpy()
+    f = faces.detach().cpu().numpy()
+    return p, _running_mean_normals(p.shape[0], f, _face_unit_normals(p, f))
+
+
+def segmentator_vertex_normals(points: Tensor, faces: Tensor) -> Tensor:
+    """(N, 3) running mean of the unit normals of each vertex's faces, not renormalised.
+
+    Computed as the tool does, in the points' dtype: ``n_v += (n_f - n_v) / count_v`` over the
+    faces in order (as ``lerp``). Degenerate (zero-area) faces are left out; a vertex without
+    faces keeps 0.
+
+    Args:
+        points: (N, 3) float vertices.
+        faces: (F, 3) int64 triangles.
+
+    Returns:
+        (N, 3) in the points' dtype and device; ``|n_v| < 1`` wherever a vertex's faces disagree.
+
+    Example:
+        >>> pts = torch.tensor([[0.0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1]])
+        >>> n = segmentator_vertex_normals(pts, torch.tensor([[0, 1, 2], [0, 3, 1]]))
+        >>> n[0].tolist(), n[2].tolist()
+        ([0.0, 0.5, 0.5], [0.0, 0.0, 1.0])
+    """
+    _, normals = _normals_np(points, faces)
+    return torch.from_numpy(normals).to(points.device)
+
+
+def _edges_np(p: np.ndarray, faces: np.ndarray, normals: np.ndarray) -> tuple[np.ndarray, ...]:
+    a = faces[:, [0, 0, 2]].reshape(-1)  # (3F,)
+    b = faces[:, [1, 2, 1]].reshape(-1)
+    na, nb = normals[a], normals[b]  # (3F, 3)
+    d = p[b] - p[a]  # (3F, 3)
+    length = np.sqrt(d[:, 0] * d[:, 0] + d[:, 1] * d[:, 1] + d[:, 2] * d[:, 2])  # (3F,)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        d = d / length[:, None]  # zero-length edge → NaN, and NaN > 0 is False: never convex
+    dot = na[:, 0] * nb[:, 0] + na[:, 1] * nb[:, 1] + na[:, 2] * nb[:, 2]
+    dot2 = nb[:, 0] * d[:, 0] + nb[:, 1] * d[:, 1] + nb[:, 2] * d[:, 2]
+    weight = 1 - dot
+    weight = np.where(dot2 > 0, weight * weight, weight)
+    return a, b, weight
+
+
+def segmentator_edges(points: Tensor, faces: Tensor) -> MeshEdges:
+    """The Segmentator's weighted edge list of a mesh (three directed edges per face).
+
+    Args:
+        points: (N, 3) float vertices.
+        faces: (F, 3) int64 triangles.
+
+    Returns:
+        ``MeshEdges`` with (3F,) ``a``, ``b`` and ``weight`` in face order, on points' device.
+
+    Example:
+        >>> pts = torch.tensor([[0.0, 0, 0], [1, 0, 0], [0, 1, 0]])
+        >>> e = segmentator_edges(pts, torch.tensor([[0, 1, 2]]))
+        >>> e.a.tolist(), e.b.tolist(), e.weight.tolist()
+        ([0, 0, 2], [1, 2, 1], [0.0, 0.0, 0.0])
+    """
+    p, normals = _normals_np(points, faces)
+    a, b, w = _edges_np(p, faces.detach().cpu().numpy(), normals)
+    return MeshEdges(*(torch.from_numpy(x).to(points.device) for x in (a, b, w)))
+
+
+@numba.njit(cache=True)
+def _find(parent: np.ndarray, x: int) -> int:
+    # The reference's find: walk to the root, then point x (only x) at it.
+    y = x
+    while y != parent[y]:
+        y = parent[y]
+    parent[x] = y
+    return y
+
+
+@numba.njit(cache=True)
+def _join(parent: np.ndarray, rank: np.ndarray, size: np.ndarray, x: int, y: int) -> None:
+    if rank[x] > rank[y]:
+        parent[y] = x
+        size[x] += size[y]
+    else:
+        parent[x] = y
+        size[y] += size[x]
+        if rank[x] == rank[y]:
+            rank[y] += 1
+
+
+@numba.njit(cache=True)
+def _felzenszwalb_roots(
+    num_vertices: int,
+    a: np.ndarray,
+    b: np.ndarray,
+    weight: np.ndarray,
+    k_thresh: float,
+    seg_min_verts: int,
+) -> np.ndarray:
+    """Union-find over edges sorted by weight, then the small-segment pass; (N,) root per vertex.
+
+    ``k_thresh`` must have ``weight``'s dtype so that thresholds round like the C++ floats.
+    """
+    parent = np.arange(num_vertices)
+    rank = np.zeros(num_vertices, dtype=np.int64)
+    size = np.ones(num_vertices, dtype=np.int64)
+    thresh = np.empty(num_vertices, dtype=weight.dtype)
+    thresh[:] = k_thresh
+    for i in range(a.shape[0]):
+        ra = _find(parent, a[i])
+        rb = _find(parent, b[i])
+        if ra != rb and weight[i] <= thresh[ra] and weight[i] <= thresh[rb]:
+            _join(parent, rank, size, ra, rb)
+            ra = _find(parent, ra)
+            thresh[ra] = size[ra]  # int → float in weight's dtype, as C++'s c / size
+            thresh[ra] = weight[i] + k_thresh / thresh[ra]
+    for i in range(a.shape[0]):
+        ra = _find(parent, a[i])
+        rb = _find(parent, b[i])
+        if ra != rb and (size[ra] < seg_min_verts or size[rb] < seg_min_verts):
+            _join(parent, rank, size, ra, rb)
+    roots = np.empty(num_vertices, dtype=np.int64)
+    for v in range(num_vertices):
+        roots[v] = _find(parent, v)
+    return roots
+
+
+def relabel_segments(seg_ids: Tensor) -> Tensor:
+    """Renumbers segment ids to 0..S-1 in order of first appearance.
+
+    Args:
+        seg_ids: (N,) integer segment id per point (e.g. ScanNet's root vertex indices).
+
+    Returns:
+        (N,) int64 contiguous ids; point 0 is in segment 0.
+
+    Example:
+        >>> relabel_segments(torch.tensor([7, 7, 2, 9, 2])).tolist()
+        [0, 0, 1, 2, 1]
+    """
+    if seg_ids.numel() == 0:
+        return seg_ids.to(torch.int64)
+    values, inverse = torch.unique(seg_ids, return_inverse=True)  # (S,), (N,)
+    position = torch.arange(seg_ids.shape[0], device=seg_ids.device)
+    first, _ = scatter_min(position, inverse, values.shape[0], fill=0)  # (S,) first point
+    rank = torch.empty_like(first)
+    rank[torch.argsort(first)] = torch.arange(first.shape[0], device=first.device)
+    return rank[inverse]
+
+
+def segment_mesh(
+    points: Tensor,
+    faces: Tensor | None,
+    k_thresh: float = 0.05,
+    seg_min_verts: int = 20,
+    relabel: bool = False,
+) -> Tensor:
+    """Felzenszwalb superpoints of a mesh on its vertex normals, as ScanNet's Segmentator.
+
+    See the module docstring for the algorithm and where it may differ from the C++ tool
+    (ties among exactly equal weights are broken by face order here: a stable sort).
+
+    Args:
+        points: (N, 3) float32 (like the tool) or float64 mesh vertices, metres.
+        faces: (F, 3) integer triangles indexing ``points``.
+        k_thresh: Felzenszwalb's k; larger gives bigger segments (ScanNet's files: 0.01;
+            OV-MAP: 0.05).
+        seg_min_verts: segments smaller than this are merged into a neighbour.
+        relabel: False (default, ScanNet-compatible): each vertex gets its segment's root vertex
+            index, like ``segIndices``; True: contiguous ids 0..S-1 in order of first appearance.
+
+    Returns:
+        (N,) int64 segment id per vertex, on ``points``' device. Vertices without faces are
+        segments of their own.
+
+    Raises:
+        InputError: no faces, faces out of range, non-finite points, bad parameters.
+
+    Example:
+        >>> pts = torch.tensor([[0.0, 0, 0], [1, 0, 0], [0, 1, 0], [1, 1, 0], [5, 5, 5]])
+        >>> faces = torch.tensor([[0, 1, 2], [1, 3, 2]])
+        >>> segment_mesh(pts, faces, seg_min_verts=1).tolist()  # one flat square + a stray point
+        [1, 1, 1, 1, 4]
+        >>> segment_mesh(pts, faces, seg_min_verts=1, relabel=True).tolist()
+        [0, 0, 0, 0, 1]
+    """
+    faces = _check_mesh(points, faces)
+    if not (isinstance(k_thresh, int | float) and math.isfinite(k_thresh) and k_thresh >= 0):
+        raise InputError(f"k_thresh must be a finite number >= 0; got {k_thresh!r}")
+    if isinstance(seg_min_verts, bool) or not isinstance(seg_min_verts, int) or seg_min_verts < 0:
+        raise InputError(f"seg_min_verts must be an int >= 0; got {seg_min_verts!r}")
+    p, normals = _normals_np(points, faces)
+    a, b, w = _edges_np(p, faces.detach().cpu().numpy(), normals)  # (3F,) each
+    order = np.argsort(w, kind="stable")  # ties keep face order: our tie rule
+    roots = _felzenszwalb_roots(
+        p.shape[0], a[order], b[order], w[order], w.dtype.type(k_thresh), int(seg_min_verts)
+    )
+    seg = torch.from_numpy(roots).to(points.device)
+    return relabel_segments(seg) if relabel else seg
+
+
+def read_segs_json(path: str | Path, num_points: int | None = None) -> Tensor:
+    """Reads a ScanNet ``*.segs.json`` file's ``segIndices``.
+
+    Args:
+        path: the file.
+        num_points: when given, the number of vertices the file must cover.
+
+    Returns:
+        (N,) int64 segment id per vertex, as stored (ScanNet: root vertex indices).
+
+    Raises:
+        InputError: naming the file, when it is missing, not JSON, or has no valid
+            ``segIndices`` (a non-empty list of integers >= 0, of length ``num_points``).
+    """
+    path = Path(path)
+    try:
+        text = path.read_text()
+    except FileNotFoundError:
+        raise InputError("segs.json file not found", path=path) from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise InputError(f"cannot read the segs.json file ({exc})", path=path) from None
+    try:
+        data = json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise InputError(f"not valid JSON ({exc})", path=path) from None
+    if not isinstance(data, dict) or "segIndices" not in data:
+        raise InputError("not a segs.json file: no 'segIndices' key", path=path)
+    raw = data["segIndices"]
+    if not isinstance(raw, list) or not raw:
+        raise InputError("'segIndices' must be a non-empty list of integers", path=path)
+    if any(isinstance(x, bool) or not isinstance(x, int) for x in raw):
+        raise InputError("'segIndices' must hold only integers", path=path)
+    try:
+        seg = np.asarray(raw, dtype=np.int64)
+    except OverflowError:
+        raise InputError("'segIndices' holds integers beyond int64", path=path) from None
+    if int(seg.min()) < 0:
+        raise InputError(f"'segIndices' must be >= 0; found {int(seg.min())}", path=path)
+    if num_points is not None and seg.shape[0] != num_points:
+        raise InputError(
+            f"'segIndices' has {seg.shape[0]} entries but the mesh has {num_points} vertices",
+            path=path,
+        )
+    return torch.from_numpy(seg)
+
+
+def write_segs_json(
+    path: str | Path,
+    seg_indices: Tensor,
+    scene_id: str,
+    k_thresh: float,
+    seg_min_verts: int,
+) -> None:
+    """Writes ``segIndices`` atomically in ScanNet's ``*.segs.json`` format.
+
+    ``params`` holds every key of ScanNet's files, as strings like theirs; ``kThresh`` (written
+    as C++ streams a float, ``"0.05"``) and ``segMinVerts`` are ours, the rest keep ScanNet's
+    values (``SEGS_JSON_DEFAULT_PARAMS``).
+
+    Args:
+        path: the file to write (parent folders are made).
+        seg_indices: (N,) integer segment id per vertex.
+        scene_id: the ``sceneId`` field (``scene0000_00``).
+        k_thresh: the k the segments were made with.
+        seg_min_verts: the minimum segment size they were made with.
+
+    Example:
+        >>> import tempfile
+        >>> with tempfile.TemporaryDirectory() as tmp:
+        ...     write_segs_json(f"{tmp}/s.segs.json", torch.tensor([3, 3, 0]), "s", 0.05, 20)
+        ...     read_segs_json(f"{tmp}/s.segs.json").tolist()
+        [3, 3, 0]
+    """
+    if not isinstance(seg_indices, Tensor) or seg_indices.ndim != 1:
+        raise InputError("seg_indices must be an (N,) integer tensor")
+    if seg_indices.is_floating_point() or seg_indices.dtype == torch.bool:
+        raise InputError(f"seg_indices must be integers; got {seg_indices.dtype}")
+    params = dict(SEGS_JSON_DEFAULT_PARAMS)
+    params["kThresh"] = f"{float(k_thresh):g}"
+    params["segMinVerts"] = str(int(seg_min_verts))
+    body = {
+        "params": params,
+        "sceneId": str(scene_id),
+        "segIndices": seg_indices.to(torch.int64).cpu().tolist(),
+    }
+    write_text_atomic(path, json.dumps(body, separators=(",", ":")))

@@ -1,0 +1,145 @@
+"""The depth stage: which depth the lift uses per frame batch (raw, synthetic or supplemented)."""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor
+
+from ovmap.data.types import Frame, Scene
+from ovmap.errors import InputError
+from ovmap.ops.depth import estimate_point_spacing, render_synthetic_depth, supplement_depth
+from ovmap.ops.geometry import vertex_normals
+
+MODES = ("raw", "synthetic", "supplemented")
+
+
+class DepthStage:
+    """Gives the lift its depth: the sensor's I_d, the cloud's I_d' or I_sd (paper eq. 1).
+
+    Synthetic depth is splatted from the scene cloud at each frame's depth resolution, with its
+    depth intrinsics ``frame.K`` and pose (``render_synthetic_depth``). It needs the cloud's
+    point spacing and, for tangent-plane depth, normals: ``prepare(scene)`` (called once per
+    scene by the pipeline) estimates the spacing when ``spacing`` is None and takes vertex
+    normals from the mesh faces; both are cached for that scene's points (also when they come
+    back moved to another device). A call with points ``prepare`` has not seen estimates the
+    spacing from the bare cloud then and there (no normals: flat splats).
+
+    Args:
+        mode: ``raw``, ``synthetic`` or ``supplemented``.
+        spacing: the cloud's point spacing in metres; None = estimated per scene.
+        splat_scale: splat radius in units of the spacing (1 covers half the spacing after the
+            power-of-two rounding; 1.5 also grids turned in the image, see
+            ``render_synthetic_depth``).
+        close: trim the splats' overhang over farther surfaces (morphological closing).
+        use_normals: tangent-plane depth from mesh vertex normals when the scene has faces.
+        max_radius_px: largest splat radius in pixels.
+
+    Example:
+        >>> stage = DepthStage("raw")
+        >>> f = Frame(torch.zeros(2, 2, 3, dtype=torch.uint8), torch.ones(2, 2), torch.eye(3), torch.eye(4), 0)
+        >>> stage(torch.zeros(1, 3), [f, f]).shape
+        torch.Size([2, 2, 2])
+    """
+
+    def __init__(
+        self,
+        mode: str = "supplemented",
+        spacing: float | None = None,
+        splat_scale: float = 1.0,
+        close: bool = True,
+        use_normals: bool = True,
+        max_radius_px: int = 64,
+    ):
+        if mode not in MODES:
+            raise InputError(f"unknown depth mode {mode!r}; valid modes: {', '.join(MODES)}")
+        if spacing is not None and not spacing > 0:
+            raise InputError(f"depth.spacing must be > 0 metres or None; got {spacing}")
+        if not splat_scale > 0:
+            raise InputError(f"depth.splat_scale must be > 0; got {splat_scale}")
+        if int(max_radius_px) < 1:
+            raise InputError(f"depth.max_radius_px must be >= 1; got {max_radius_px}")
+        self.mode = mode
+        self.spacing = spacing
+        self.splat_scale = float(splat_scale)
+        self.close = bool(close)
+        self.use_normals = bool(use_normals)
+        self.max_radius_px = int(max_radius_px)
+        self._points: Tensor | None = None  # the cloud the cache below belongs to
+        self._spacing: float | None = None
+        self._normals: Tensor | None = None
+
+    def prepare(self, scene: Scene) -> None:
+        """Estimates and caches the spacing (when not given) and normals of ``scene``'s cloud."""
+        if self.mode == "raw":
+            return
+        self._points = scene.points
+        self._spacing = (
+            float(self.spacing)
+            if self.spacing is not None
+            else estimate_point_spacing(scene.points, scene.faces)
+        )
+        self._normals = None
+        if self.use_normals and scene.faces is not None and scene.faces.numel():
+            self._normals = vertex_normals(scene.points, scene.faces)
+
+    def _cloud(self, points: Tensor) -> tuple[float, Tensor | None]:
+        if not _same_cloud(self._points, points):  # not prepared for this cloud: estimate now
+            self._points = points
+            self._spacing = (
+                float(self.spacing) if self.spacing is not None else estimate_point_spacing(points)
+            )
+            self._normals = None
+        assert self._spacing is not None
+        normals = self._normals
+        if normals is not None and normals.device != points.device:
+            normals = self._normals = normals.to(points.device)
+        return self._spacing, normals
+
+    def __call__(self, points: Tensor, frames: list[Frame]) -> Tensor:
+        """Depth of a batch of frames.
+
+        Args:
+            points: (N, 3) scene cloud P, metres.
+            frames: B frames sharing one depth size (H, W).
+
+        Returns:
+            (B, H, W) float32 metres, 0 = invalid, on ``points``' device. A frame may come back
+            all zero (raw mode, a frame without depth); the pipeline skips such frames.
+        """
+        if not frames:
+            raise InputError("the depth stage needs at least one frame")
+        size = frames[0].image_size
+        if any(f.image_size != size for f in frames):
+            sizes = sorted({f.image_size for f in frames})
+            raise InputError(f"all frames of a depth batch must share the depth size; got {sizes}")
+        device = points.device
+        if self.mode == "raw":
+            return torch.stack([f.depth for f in frames]).to(device=device, dtype=torch.float32)
+        spacing, normals = self._cloud(points)
+        K = torch.stack([f.K for f in frames]).to(device=device, dtype=points.dtype)
+        c2w = torch.stack([f.cam_to_world for f in frames]).to(device=device, dtype=points.dtype)
+        synthetic = render_synthetic_depth(
+            points,
+            K,
+            c2w,
+            size,
+            spacing,
+            normals=normals,
+            splat_scale=self.splat_scale,
+            close=self.close,
+            max_radius_px=self.max_radius_px,
+        )  # (B, H, W)
+        if self.mode == "synthetic":
+            return synthetic
+        raw = torch.stack([f.depth for f in frames]).to(device=device, dtype=torch.float32)
+        return supplement_depth(raw, synthetic)
+
+
+def _same_cloud(a: Tensor | None, b: Tensor) -> bool:
+    """Whether ``b`` is the cloud ``a`` (the same tensor, or a copy on another device)."""
+    if a is None or a.shape != b.shape:
+        return False
+    if a is b:
+        return True
+    step = max(1, a.shape[0] // 64)
+    return torch.equal(a[::step].cpu(), b[::step].cpu())

@@ -1,0 +1,81 @@
+"""The superpoint stage: one segment id per scene point, from the mesh, a segs.json or nothing."""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import Tensor
+
+from ovmap.data.types import Scene
+from ovmap.errors import InputError
+from ovmap.ops.superpoints import relabel_segments, segment_mesh
+
+SUPERPOINT_METHODS = ("felzenszwalb", "precomputed", "none")
+
+
+class SuperpointStage:
+    """Superpoints of a scene as contiguous ids 0..S-1 (S superpoints).
+
+    Args:
+        method: ``felzenszwalb`` segments the scene's mesh like ScanNet's Segmentator
+            (``ovmap.ops.superpoints.segment_mesh``); ``precomputed`` takes the scene's own
+            segments (ScanNet's ``segs.json``, ``scene.superpoints``); ``none`` makes every
+            point its own superpoint (voting then keeps the merged groups as they are).
+        k_thresh: Felzenszwalb's k (``felzenszwalb`` only); OV-MAP uses 0.05.
+        seg_min_verts: minimum segment size in vertices (``felzenszwalb`` only).
+
+    Raises:
+        InputError: unknown method (the message lists the valid ones) or bad parameters.
+
+    Example:
+        >>> from ovmap.data.types import ListFrameSource
+        >>> pts = torch.tensor([[0.0, 0, 0], [1, 0, 0], [0, 1, 0], [1, 1, 0]])
+        >>> scene = Scene("s", pts, torch.zeros(4, 3, dtype=torch.uint8),
+        ...               torch.tensor([[0, 1, 2], [1, 3, 2]]), ListFrameSource([]))
+        >>> SuperpointStage(seg_min_verts=1)(scene).tolist()
+        [0, 0, 0, 0]
+        >>> SuperpointStage("none")(scene).tolist()
+        [0, 1, 2, 3]
+    """
+
+    def __init__(
+        self, method: str = "felzenszwalb", k_thresh: float = 0.05, seg_min_verts: int = 20
+    ):
+        if method not in SUPERPOINT_METHODS:
+            raise InputError(
+                f"superpoints.method must be one of {', '.join(SUPERPOINT_METHODS)}; got {method!r}"
+            )
+        if not (isinstance(k_thresh, int | float) and math.isfinite(k_thresh) and k_thresh >= 0):
+            raise InputError(f"superpoints.k_thresh must be a finite number >= 0; got {k_thresh!r}")
+        if (
+            isinstance(seg_min_verts, bool)
+            or not isinstance(seg_min_verts, int)
+            or seg_min_verts < 0
+        ):
+            raise InputError(
+                f"superpoints.seg_min_verts must be an int >= 0; got {seg_min_verts!r}"
+            )
+        self.method = method
+        self.k_thresh = float(k_thresh)
+        self.seg_min_verts = seg_min_verts
+
+    def __call__(self, scene: Scene) -> Tensor:
+        """(N,) int64 superpoint id per scene point, 0..S-1 in order of first appearance."""
+        if self.method == "felzenszwalb":
+            return segment_mesh(
+                scene.points, scene.faces, self.k_thresh, self.seg_min_verts, relabel=True
+            )
+        if self.method == "precomputed":
+            if scene.superpoints is None:
+                raise InputError(
+                    "superpoints=precomputed needs the scene's segs.json (scene.superpoints is None)"
+                )
+            return relabel_segments(scene.superpoints.to(scene.points.device))
+        return torch.arange(scene.num_points, device=scene.points.device)
+
+    def __repr__(self) -> str:
+        return (
+            f"SuperpointStage(method={self.method!r}, k_thresh={self.k_thresh}, "
+            f"seg_min_verts={self.seg_min_verts})"
+        )

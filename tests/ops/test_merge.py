@@ -1,0 +1,457 @@
+"""Merging: overlaps, ratios, greedy matching, pair merge, tree merge, refinement vs naive loops."""
+
+import itertools
+
+import pytest
+import torch
+
+from ovmap.errors import InputError
+from ovmap.ops.lift import LiftedMasks
+from ovmap.ops.merge import (
+    Groups,
+    TreeMerger,
+    check_groups,
+    concat_groups,
+    empty_groups,
+    greedy_match,
+    groups_from_lift,
+    groups_per_frame,
+    make_groups,
+    merge_frame_pair,
+    merge_tree,
+    overlap_counts,
+    overlap_ratio,
+    refine_voxel,
+)
+from ovmap.stages.lift import LiftResult
+from ovmap.stages.merge import MergeStage
+
+BACKENDS = ["numba", "torch"]
+
+# ----------------------------------------------------------------------------- helpers
+
+
+def _random_groups(g, num_points=40, max_groups=6, frame=0, p_in=0.35):
+    """Random groups: each a random window of points with holes, votes 1..3."""
+    num = int(torch.randint(0, max_groups + 1, (1,), generator=g))
+    pts, grp, vot = [], [], []
+    for k in range(num):
+        lo = int(torch.randint(0, num_points, (1,), generator=g))
+        width = int(torch.randint(2, num_points // 2, (1,), generator=g))
+        cand = torch.arange(lo, min(lo + width, num_points))
+        keep = cand[torch.rand(cand.shape[0], generator=g) < 1 - p_in / 2]
+        if keep.numel() == 0:
+            keep = cand[:1]
+        pts.append(keep)
+        grp.append(torch.full_like(keep, k))
+        vot.append(torch.randint(1, 4, keep.shape, generator=g))
+    if num == 0:
+        return empty_groups()
+    score = torch.randint(1, 6, (num,), generator=g).float()  # ties on purpose
+    return make_groups(
+        torch.cat(pts),
+        torch.cat(grp),
+        score,
+        torch.full((num,), frame),
+        torch.arange(1, num + 1),
+        votes=torch.cat(vot),
+    )
+
+
+def _to_py(groups: Groups):
+    """[(frozenset of (point, votes), score, best_frame, best_label)] per group."""
+    out = []
+    for k in range(groups.num_groups):
+        sel = groups.group_idx == k
+        entries = frozenset(zip(groups.point_idx[sel].tolist(), groups.votes[sel].tolist()))
+        out.append(
+            (
+                entries,
+                float(groups.score[k]),
+                int(groups.best_frame[k]),
+                int(groups.best_label[k]),
+            )
+        )
+    return out
+
+
+def _naive_pair(a, b, threshold, rule):
+    """The reference's merge_2_frames, on python dicts."""
+    if rule == "none":
+        return a + b
+    pa = [dict(e[0]) for e in a]
+    pb = [dict(e[0]) for e in b]
+    cands = []
+    for i, j in itertools.product(range(len(a)), range(len(b))):
+        inter = len(pa[i].keys() & pb[j].keys())
+        if inter == 0:
+            continue
+        denom = max if rule == "ovmap" else min
+        ratio = inter / denom(len(pa[i]), len(pb[j]))
+        ok = ratio > threshold if rule == "ovmap" else ratio >= threshold
+        if ok:
+            cands.append((ratio, i, j))
+    cands.sort(key=lambda c: (-c[0], c[1], c[2]))
+    used_a, used_b, out = set(), set(), []
+    for _, i, j in cands:
+        if i in used_a or j in used_b:
+            continue
+        used_a.add(i)
+        used_b.add(j)
+        pts = dict(pa[i])
+        for p, v in pb[j].items():
+            pts[p] = pts.get(p, 0) + v
+        win = a[i] if a[i][1] >= b[j][1] else b[j]
+        out.append((frozenset(pts.items()), win[1], win[2], win[3]))
+    out += [a[i] for i in range(len(a)) if i not in used_a]
+    out += [b[j] for j in range(len(b)) if j not in used_b]
+    return out
+
+
+def _naive_tree(frames, threshold, rule):
+    nodes = list(frames)
+    while len(nodes) > 1:
+        nxt = [
+            _naive_pair(nodes[i], nodes[i + 1], threshold, rule)
+            for i in range(0, len(nodes) - 1, 2)
+        ]
+        if len(nodes) % 2:
+            nxt.append(nodes[-1])
+        nodes = nxt
+    return nodes[0]
+
+
+def _assert_same(x: Groups, y: Groups):
+    for f in Groups._fields:
+        assert torch.equal(getattr(x, f), getattr(y, f)), f
+
+
+def _frames(seed, t, num_points=40):
+    g = torch.Generator().manual_seed(seed)
+    return [_random_groups(g, num_points, frame=i) for i in range(t)]
+
+
+# ----------------------------------------------------------------------------- construction
+
+
+def test_make_groups_folds_and_sorts():
+    g = make_groups(
+        torch.tensor([5, 1, 5, 3]),
+        torch.tensor([1, 0, 1, 1]),
+        torch.tensor([2.0, 3.0]),
+        torch.tensor([4, 4]),
+        torch.tensor([1, 2]),
+        votes=torch.tensor([1, 2, 3, 1]),
+    )
+    assert g.point_idx.tolist() == [1, 3, 5]
+    assert g.group_idx.tolist() == [0, 1, 1]
+    assert g.votes.tolist() == [2, 1, 4]
+    assert g.sizes().tolist() == [1, 2]
+    check_groups(g)
+
+
+def test_check_groups_rejects_unsorted():
+    bad = Groups(*[torch.tensor(x) for x in ([3, 1], [0, 0], [1, 1])], torch.ones(1),
+                 torch.zeros(1, dtype=torch.long), torch.ones(1, dtype=torch.long))  # fmt: skip
+    with pytest.raises(InputError, match="sorted"):
+        check_groups(bad)
+    with pytest.raises(InputError, match="group_idx"):
+        make_groups(
+            torch.tensor([0]),
+            torch.tensor([2]),
+            torch.ones(1),
+            torch.tensor([0]),
+            torch.tensor([1]),
+        )
+
+
+def test_groups_from_lift_and_per_frame():
+    t = torch.tensor
+    # masks: frame 0 label 1 (points 3, 4), frame 2 labels 1, 3 (point 5; points 1, 2)
+    lifted = LiftedMasks(
+        t([4, 5, 3, 2, 1]),
+        t([0, 1, 0, 2, 2]),
+        t([0, 2, 2]),
+        t([1, 1, 3]),
+        t([10, 20, 30]),
+        t([2, 1, 2]),
+    )
+    res = LiftResult(lifted, t([12.0, 21.0, 32.0]), t([100, 120, 120]))
+    whole = groups_from_lift(res)
+    check_groups(whole)
+    assert whole.point_idx.tolist() == [3, 4, 5, 1, 2]
+    assert whole.best_frame.tolist() == [100, 120, 120]
+    frames = groups_per_frame(res, num_frames=4)
+    assert [f.num_groups for f in frames] == [1, 0, 2, 0]
+    assert frames[2].group_idx.tolist() == [0, 1, 1]
+    assert frames[2].best_label.tolist() == [1, 3]
+    assert frames[2].score.tolist() == [21.0, 32.0]
+    for f in frames:
+        check_groups(f)
+
+
+def test_concat_groups():
+    a, b = _frames(0, 2)
+    c = concat_groups([a, b])
+    check_groups(c)
+    assert _to_py(c) == _to_py(a) + _to_py(b)
+
+
+# ----------------------------------------------------------------------------- overlaps
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+@pytest.mark.parametrize("seed", range(8))
+def test_overlap_counts_and_ratio_match_naive(backend, seed):
+    a, b = _frames(seed, 2)
+    if seed == 0:  # groups that overlap inside one node, too
+        a = concat_groups([a, a])
+    ov = overlap_counts(a, b, backend=backend)
+    sa, sb = a.sizes(), b.sizes()
+    want = {}
+    for i, j in itertools.product(range(a.num_groups), range(b.num_groups)):
+        pi = set(a.point_idx[a.group_idx == i].tolist())
+        pj = set(b.point_idx[b.group_idx == j].tolist())
+        if pi & pj:
+            want[(i, j)] = (
+                len(pi & pj),
+                len(pi & pj) / max(len(pi), len(pj)),
+                len(pi & pj) / min(len(pi), len(pj)),
+            )
+    got_pairs = list(zip(ov.a_idx.tolist(), ov.b_idx.tolist()))
+    assert got_pairs == sorted(want)
+    assert ov.count.tolist() == [want[p][0] for p in got_pairs]
+    r_ov = overlap_ratio(ov.count, sa[ov.a_idx], sb[ov.b_idx], "ovmap")
+    r_sam = overlap_ratio(ov.count, sa[ov.a_idx], sb[ov.b_idx], "sam3d")
+    assert r_ov.tolist() == [want[p][1] for p in got_pairs]
+    assert r_sam.tolist() == [want[p][2] for p in got_pairs]
+
+
+def test_overlap_with_empty_side():
+    a, _ = _frames(1, 2)
+    for backend in BACKENDS:
+        ov = overlap_counts(a, empty_groups(), backend=backend)
+        assert ov.a_idx.numel() == 0
+        ov = overlap_counts(empty_groups(), a, backend=backend)
+        assert ov.count.numel() == 0
+
+
+def test_overlap_ratio_rejects_rule():
+    with pytest.raises(InputError, match="ovmap or sam3d"):
+        overlap_ratio(torch.tensor([1]), torch.tensor([1]), torch.tensor([1]), "iou")
+
+
+# ----------------------------------------------------------------------------- greedy matching
+
+
+def _sequential_greedy(a_idx, b_idx, ratio):
+    cands = sorted(zip((-ratio).tolist(), a_idx.tolist(), b_idx.tolist()))
+    used_a, used_b, out = set(), set(), []
+    for _, i, j in cands:
+        if i not in used_a and j not in used_b:
+            used_a.add(i)
+            used_b.add(j)
+            out.append((i, j))
+    return out
+
+
+@pytest.mark.parametrize("seed", range(30))
+def test_greedy_match_equals_sequential_loop(seed):
+    g = torch.Generator().manual_seed(seed)
+    na, nb = (
+        int(torch.randint(1, 12, (1,), generator=g)),
+        int(torch.randint(1, 12, (1,), generator=g)),
+    )
+    pairs = torch.tensor(list(itertools.product(range(na), range(nb))))
+    pairs = pairs[torch.rand(pairs.shape[0], generator=g) < 0.5]
+    pairs = pairs[torch.randperm(pairs.shape[0], generator=g)]  # any input order
+    ratio = torch.randint(1, 5, (pairs.shape[0],), generator=g).double() / 4  # many ties
+    m = greedy_match(pairs[:, 0], pairs[:, 1], ratio)
+    assert list(zip(m.a_idx.tolist(), m.b_idx.tolist())) == _sequential_greedy(
+        pairs[:, 0], pairs[:, 1], ratio
+    )
+
+
+def test_greedy_match_chain_needs_several_rounds():
+    # a0-b0 0.9, a1-b0 0.95, a1-b1 0.8, a2-b1 0.85, a2-b2 0.7: accept (1,0), then (2,1); a0, b2 left
+    a = torch.tensor([0, 1, 1, 2, 2])
+    b = torch.tensor([0, 0, 1, 1, 2])
+    r = torch.tensor([0.9, 0.95, 0.8, 0.85, 0.7], dtype=torch.float64)
+    m = greedy_match(a, b, r)
+    assert list(zip(m.a_idx.tolist(), m.b_idx.tolist())) == [(1, 0), (2, 1)]
+    assert greedy_match(a[:0], b[:0], r[:0]).a_idx.numel() == 0
+
+
+# ----------------------------------------------------------------------------- pair merge
+
+
+def _box(points, score, frame, label=1):
+    p = torch.tensor(points)
+    return make_groups(
+        p,
+        torch.zeros_like(p),
+        torch.tensor([float(score)]),
+        torch.tensor([frame]),
+        torch.tensor([label]),
+    )
+
+
+def test_same_object_from_two_frames_merges():
+    a = _box(range(10), 5, 0)
+    b = _box(range(4, 14), 9, 1, label=3)  # overlap 6 / max(10, 10) = 0.6
+    m = merge_frame_pair(a, b)
+    assert m.num_groups == 1
+    assert m.point_idx.tolist() == list(range(14))
+    assert m.votes.tolist() == [1] * 4 + [2] * 6 + [1] * 4
+    assert (m.score.item(), m.best_frame.item(), m.best_label.item()) == (9.0, 1, 3)
+    assert merge_frame_pair(a, b, threshold=0.6).num_groups == 2  # OR must exceed the threshold
+
+
+def test_big_mask_keeps_small_one_apart_under_ovmap_rule():
+    big = _box(range(100), 50, 0)
+    small = _box(range(20), 5, 1)  # |small ∩ big| / |big| = 0.2 < 0.3, / |small| = 1
+    ov = merge_frame_pair(big, small, rule="ovmap", threshold=0.3)
+    assert ov.num_groups == 2
+    assert ov.sizes().tolist() == [100, 20]
+    sam = merge_frame_pair(big, small, rule="sam3d")
+    assert sam.num_groups == 1 and sam.sizes().tolist() == [100]
+    assert sam.votes.sum().item() == 120
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+@pytest.mark.parametrize(
+    "rule,threshold", [("ovmap", 0.3), ("ovmap", 0.2), ("sam3d", 0.5), ("none", None)]
+)
+@pytest.mark.parametrize("seed", range(6))
+def test_merge_frame_pair_matches_naive(backend, rule, threshold, seed):
+    a, b = _frames(seed, 2)
+    if seed % 2:
+        a = merge_frame_pair(a, _frames(seed + 100, 1)[0])  # a node with overlapping groups
+    m = merge_frame_pair(a, b, threshold, rule, backend=backend)
+    check_groups(m)
+    thr = 0.3 if threshold is None else threshold
+    assert _to_py(m) == _naive_pair(_to_py(a), _to_py(b), thr, rule)
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_backends_identical(seed):
+    frames = _frames(seed, 9, num_points=60)
+    _assert_same(merge_tree(frames, backend="numba"), merge_tree(frames, backend="torch"))
+
+
+def test_merge_is_deterministic():
+    frames = _frames(3, 13)
+    _assert_same(merge_tree(frames), merge_tree(frames))
+
+
+# ----------------------------------------------------------------------------- tree
+
+
+@pytest.mark.parametrize("rule", ["ovmap", "sam3d", "none"])
+def test_merge_tree_matches_naive_tree(rule):
+    for t in (1, 2, 3, 5, 8, 11):
+        frames = _frames(t, t)
+        got = merge_tree(frames, rule=rule)
+        check_groups(got)
+        thr = 0.5 if rule == "sam3d" else 0.3
+        assert _to_py(got) == _naive_tree([_to_py(f) for f in frames], thr, rule)
+
+
+@pytest.mark.parametrize("rule", ["ovmap", "sam3d", "none"])
+def test_tree_merger_equals_merge_tree_for_every_length(rule):
+    frames = _frames(7, 40)
+    merger = TreeMerger(rule=rule)
+    for t in range(1, 41):
+        merger.push(frames[t - 1])
+        assert merger.num_nodes == bin(t).count("1")  # O(log T) nodes held
+        _assert_same(merger.current(), merge_tree(frames[:t], rule=rule))
+    _assert_same(merger.finish(), merge_tree(frames, rule=rule))
+    assert merger.num_nodes == 0
+
+
+def test_tree_merger_pairing_follows_frames():
+    # Frames 0..4 each one group with a point set that only overlaps its tree sibling, so the
+    # grouping of the final result reveals the pairing: ((0,1),(2,3)),4 ->
+    frames = [_box([10 * (f // 2) + k for k in range(5)], f, f) for f in range(5)]
+    merger = TreeMerger()
+    for f in frames:
+        merger.push(f)
+    got = merger.finish()
+    _assert_same(got, merge_tree(frames))
+    assert got.sizes().tolist() == [5, 5, 5]
+    assert got.votes.tolist() == [2] * 10 + [1] * 5
+
+
+def test_errors():
+    a = _frames(0, 1)[0]
+    with pytest.raises(InputError, match="ovmap\\|sam3d\\|none"):
+        merge_frame_pair(a, a, rule="iou")
+    for bad in (0.0, 1.5, -0.1):
+        with pytest.raises(InputError, match="\\(0, 1\\]"):
+            merge_tree([a], threshold=bad)
+    with pytest.raises(InputError, match="at least one"):
+        merge_tree([])
+    with pytest.raises(InputError, match="no frame was pushed"):
+        TreeMerger().finish()
+    with pytest.raises(InputError, match="ovmap\\|sam3d\\|none"):
+        MergeStage(rule="max")
+    with pytest.raises(InputError, match="\\(0, 1\\]"):
+        MergeStage(threshold=2.0)
+
+
+# ----------------------------------------------------------------------------- refinement
+
+
+def _naive_refine(groups, points, voxel):
+    cell = [tuple(c) for c in torch.floor(points.double() / voxel).long().tolist()]
+    out = []
+    for entries, score, frame, label in _to_py(groups):
+        per_voxel = {}
+        for p, v in entries:
+            per_voxel[cell[p]] = per_voxel.get(cell[p], 0) + v
+        pts = frozenset((p, per_voxel[cell[p]]) for p in range(len(cell)) if cell[p] in per_voxel)
+        out.append((pts, score, frame, label))
+    return out
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_refine_voxel_matches_naive(seed):
+    g = torch.Generator().manual_seed(seed)
+    points = torch.rand(40, 3, generator=g)
+    groups = merge_tree(_frames(seed, 4))
+    got = refine_voxel(groups, points, 0.3)
+    check_groups(got)
+    assert _to_py(got) == _naive_refine(groups, points, 0.3)
+
+
+def test_refine_voxel_is_identity_at_quarter_voxel():
+    # a 2.5 cm grid and a 0.75 cm voxel: one point per voxel, so nothing changes
+    xyz = torch.stack(torch.meshgrid(*[torch.arange(6.0)] * 3, indexing="ij"), -1).reshape(-1, 3)
+    points = xyz * 0.025 + 0.001
+    frames = _frames(2, 5, num_points=points.shape[0])
+    groups = merge_tree(frames)
+    _assert_same(refine_voxel(groups, points, 0.0075), groups)
+    stage = MergeStage(refine_voxel=0.0075)
+    _assert_same(stage(frames, points), groups)
+    with pytest.raises(InputError, match="needs the points"):
+        stage(frames)
+
+
+def test_merge_stage_streaming_equals_batch():
+    frames = _frames(5, 17)
+    stage = MergeStage(rule="ovmap", threshold=0.2)
+    merger = stage.start()
+    for f in frames:
+        merger.push(f)
+    _assert_same(stage.refine(merger.finish(), None), stage(frames))
+    assert MergeStage(rule="sam3d").threshold == 0.5
+
+
+@pytest.mark.gpu
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
+def test_merge_on_cuda_equals_cpu():
+    frames = _frames(4, 9, num_points=60)
+    cuda = [Groups(*[x.cuda() for x in f]) for f in frames]
+    got = merge_tree(cuda)
+    assert got.point_idx.is_cuda
+    _assert_same(Groups(*[x.cpu() for x in got]), merge_tree(frames))

@@ -1,0 +1,158 @@
+"""Post-processing: DBSCAN splitting and kNN smoothing against naive loops; removal; the stage."""
+
+import pytest
+import torch
+
+from ovmap.errors import InputError
+from ovmap.ops.postprocess import (
+    instance_source,
+    knn_smooth,
+    relabel_instances,
+    remove_small,
+    split_disconnected,
+)
+from ovmap.stages.postprocess import PostprocessStage
+
+
+def _dist(points):
+    p = points.double()
+    return ((p[:, None, :] - p[None, :, :]) ** 2).sum(-1).sqrt()
+
+
+def _naive_dbscan(points, inst, eps, min_samples, min_fraction=None):
+    d = _dist(points)
+    inst = inst.tolist()
+    pieces = []  # (instance, first point, members)
+    for v in sorted({x for x in inst if x >= 0}):
+        idx = [i for i, x in enumerate(inst) if x == v]
+        nbrs = {i: [j for j in idx if d[i, j] <= eps] for i in idx}
+        core = {i for i in idx if len(nbrs[i]) >= min_samples}
+        label, clusters = {}, []
+        for i in sorted(core):
+            if i in label:
+                continue
+            label[i] = len(clusters)
+            members, stack = [i], [i]
+            while stack:
+                x = stack.pop()
+                for y in nbrs[x]:
+                    if y in core and y not in label:
+                        label[y] = label[i]
+                        members.append(y)
+                        stack.append(y)
+            clusters.append(members)
+        for i in idx:
+            near = [j for j in nbrs[i] if j in core]
+            if i not in core and near:
+                j = min(near, key=lambda j: (float(d[i, j]), j))
+                clusters[label[j]].append(i)
+        largest = max((len(c) for c in clusters), default=0)
+        for c in clusters:
+            if min_fraction is None or len(c) >= min_fraction * largest:
+                pieces.append((v, min(c), c))
+    out = [-1] * len(inst)
+    for new, (_, _, members) in enumerate(sorted(pieces, key=lambda p: p[:2])):
+        for i in members:
+            out[i] = new
+    return out
+
+
+def _blobs(seed, n=90):
+    g = torch.Generator().manual_seed(seed)
+    centres = torch.rand(6, 3, generator=g) * 2
+    which = torch.randint(0, 6, (n,), generator=g)
+    points = centres[which] + 0.12 * torch.randn(n, 3, generator=g)
+    blob_inst = torch.randint(-1, 3, (6,), generator=g)  # several blobs share an instance
+    inst = blob_inst[which]
+    noise = torch.rand(n, generator=g) < 0.1
+    inst = torch.where(noise, torch.randint(-1, 3, (n,), generator=g), inst)
+    return points, inst
+
+
+@pytest.mark.parametrize("min_fraction", [None, 0.6])
+@pytest.mark.parametrize("seed", range(8))
+def test_split_disconnected_matches_naive_dbscan(seed, min_fraction):
+    points, inst = _blobs(seed)
+    got = split_disconnected(points, inst, eps=0.15, min_samples=4, min_fraction=min_fraction)
+    assert got.tolist() == _naive_dbscan(points, inst, 0.15, 4, min_fraction)
+
+
+def test_split_two_boxes_of_one_instance():
+    # one instance made of two separated 2 cm grids, plus a stray point (noise)
+    grid = torch.stack(torch.meshgrid(*[torch.arange(4.0)] * 2, indexing="ij"), -1).reshape(-1, 2)
+    grid = torch.cat([grid * 0.02, torch.zeros(16, 1)], 1)
+    points = torch.cat([grid, grid + torch.tensor([1.0, 0, 0]), torch.tensor([[3.0, 0, 0]])])
+    inst = torch.full((33,), 7)
+    out = split_disconnected(points, inst, eps=0.05, min_samples=3)
+    assert out.tolist() == [0] * 16 + [1] * 16 + [-1]
+    # other instances are never joined to the pieces, however close
+    inst2 = inst.clone()
+    inst2[:16] = 2
+    out2 = split_disconnected(points, inst2, eps=0.05, min_samples=3)
+    assert out2.tolist() == [0] * 16 + [1] * 16 + [-1]
+    assert instance_source(inst2, out2).tolist() == [2, 7]
+
+
+def _naive_knn(points, labels, k):
+    d = _dist(points)
+    out = []
+    for i in range(points.shape[0]):
+        nbr = torch.argsort(d[i], stable=True)[:k].tolist()
+        tally = {}
+        for j in nbr:
+            tally[int(labels[j])] = tally.get(int(labels[j]), 0) + 1
+        best = max(tally.values())
+        own = int(labels[i])
+        out.append(
+            own if tally.get(own, 0) == best else min(x for x, c in tally.items() if c == best)
+        )
+    return out
+
+
+@pytest.mark.parametrize("k", [1, 4, 7, 200])
+@pytest.mark.parametrize("seed", range(5))
+def test_knn_smooth_matches_naive(seed, k):
+    points, inst = _blobs(seed, n=70)
+    got = knn_smooth(points, inst, k=k)
+    assert got.tolist() == _naive_knn(points, inst, min(k, 70))
+
+
+def test_remove_small_and_relabel():
+    pi = torch.tensor([4, 4, 4, 1, 1, -1, 9, 9, 9])
+    assert remove_small(pi, min_points=3).tolist() == [0, 0, 0, -1, -1, -1, 1, 1, 1]
+    assert remove_small(torch.full((3,), -1), 1).tolist() == [-1, -1, -1]
+    _, kept = relabel_instances(pi, 10, 2)
+    assert kept.tolist() == [1, 4, 9]
+
+
+def test_postprocess_stage_tracks_sources():
+    points, inst = _blobs(2)
+    group = torch.where(inst >= 0, inst + 10, -1)  # group ids 10..12
+    stage = PostprocessStage(dbscan_eps=0.15, dbscan_min_samples=4, min_points=5, knn_smoothing_k=5)
+    res = stage.run(points, group)
+    k = int(res.point_instance.max()) + 1
+    assert res.source.shape == (k,)
+    assert set(res.source.tolist()) <= {10, 11, 12}
+    assert torch.bincount(res.point_instance[res.point_instance >= 0]).min() >= 5
+    split = split_disconnected(points, group, 0.15, 4)
+    smooth = knn_smooth(points, split, 5)
+    want, kept = relabel_instances(smooth, int(smooth.max()) + 1, 5)
+    assert torch.equal(res.point_instance, want)
+    assert torch.equal(res.source, instance_source(group, split)[kept])
+    assert torch.equal(stage(points, group), want)
+    plain = PostprocessStage(dbscan_eps=None, min_points=3)
+    assert torch.equal(plain(points, group), remove_small(group, 3))
+
+
+def test_errors():
+    pts, inst = torch.zeros(3, 3), torch.zeros(3, dtype=torch.long)
+    with pytest.raises(InputError, match=r"\(N, 3\)"):
+        split_disconnected(pts[:2], inst)
+    with pytest.raises(InputError, match="eps"):
+        split_disconnected(pts, inst, eps=0.0)
+    with pytest.raises(InputError, match="k must be"):
+        knn_smooth(pts, inst, k=0)
+    with pytest.raises(InputError, match="dbscan_eps"):
+        PostprocessStage(dbscan_eps=-1.0)
+    with pytest.raises(InputError, match="knn_smoothing_k"):
+        PostprocessStage(knn_smoothing_k=-2)

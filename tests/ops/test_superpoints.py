@@ -1,0 +1,440 @@
+"""Felzenszwalb mesh superpoints against a literal transcription of ScanNet's segmentator.cpp."""
+
+import json
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from ovmap.errors import InputError
+from ovmap.ops.superpoints import (
+    SEGS_JSON_DEFAULT_PARAMS,
+    read_segs_json,
+    relabel_segments,
+    segment_mesh,
+    segmentator_edges,
+    segmentator_vertex_normals,
+    write_segs_json,
+)
+
+# --------------------------------------------------------------------------- naive reference
+
+
+class _Universe:
+    """The reference disjoint-set forest (union by rank, find points x at its root)."""
+
+    def __init__(self, n):
+        self.p, self.rank, self.size = list(range(n)), [0] * n, [1] * n
+
+    def find(self, x):
+        y = x
+        while y != self.p[y]:
+            y = self.p[y]
+        self.p[x] = y
+        return y
+
+    def join(self, x, y):
+        if self.rank[x] > self.rank[y]:
+            self.p[y] = x
+            self.size[x] += self.size[y]
+        else:
+            self.p[x] = y
+            self.size[y] += self.size[x]
+            if self.rank[x] == self.rank[y]:
+                self.rank[y] += 1
+
+
+def _naive_segment(points, faces, k_thresh, seg_min_verts, real=float):
+    """segmentator.cpp line by line, with scalars of type ``real`` (float or np.float32)."""
+    pts = [[real(c) for c in p] for p in points.tolist()]
+    n = len(pts)
+    normals = [[real(0), real(0), real(0)] for _ in range(n)]
+    counts = [0] * n
+    edges = []
+    one = real(1)
+    for f in faces.tolist():
+        i1, i2, i3 = f
+        p1, p2, p3 = pts[i1], pts[i2], pts[i3]
+        edges += [(i1, i2), (i1, i3), (i3, i2)]
+        u = [p2[j] - p1[j] for j in range(3)]
+        v = [p3[j] - p1[j] for j in range(3)]
+        c = [u[1] * v[2] - u[2] * v[1], u[2] * v[0] - u[0] * v[2], u[0] * v[1] - u[1] * v[0]]
+        length = real(math.sqrt(c[0] * c[0] + c[1] * c[1] + c[2] * c[2]))
+        normal = [x / length for x in c]
+        for i in (i1, i2, i3):  # lerp(normals[i], normal, 1 / (counts[i] + 1))
+            t = one / (real(counts[i]) + one)
+            s = one - t
+            normals[i] = [t * normal[j] + s * normals[i][j] for j in range(3)]
+            counts[i] += 1
+    weighted = []
+    for a, b in edges:
+        d = [pts[b][j] - pts[a][j] for j in range(3)]
+        dd = real(math.sqrt(d[0] * d[0] + d[1] * d[1] + d[2] * d[2]))
+        d = [x / dd for x in d]
+        n1, n2 = normals[a], normals[b]
+        dot = n1[0] * n2[0] + n1[1] * n2[1] + n1[2] * n2[2]
+        dot2 = n2[0] * d[0] + n2[1] * d[1] + n2[2] * d[2]
+        w = one - dot
+        if dot2 > 0:
+            w = w * w
+        weighted.append((w, a, b))
+    weighted = sorted(weighted, key=lambda e: e[0])  # stable: ties keep face order
+    u = _Universe(n)
+    k = real(k_thresh)
+    threshold = [k] * n
+    for w, a, b in weighted:
+        a, b = u.find(a), u.find(b)
+        if a != b and w <= threshold[a] and w <= threshold[b]:
+            u.join(a, b)
+            a = u.find(a)
+            threshold[a] = w + k / real(u.size[a])
+    for _, a, b in weighted:
+        a, b = u.find(a), u.find(b)
+        if a != b and (u.size[a] < seg_min_verts or u.size[b] < seg_min_verts):
+            u.join(a, b)
+    return [u.find(q) for q in range(n)]
+
+
+# --------------------------------------------------------------------------- meshes
+
+
+def _grid(nx, ny, height=None):
+    """An (nx × ny)-vertex height field z = height(x, y) over [0, 1]², two triangles per cell."""
+    x, y = torch.meshgrid(torch.linspace(0, 1, nx), torch.linspace(0, 1, ny), indexing="ij")
+    z = torch.zeros_like(x) if height is None else height(x, y)
+    points = torch.stack([x, y, z], -1).reshape(-1, 3).double()
+    i = torch.arange(nx * ny).reshape(nx, ny)
+    a, b, c, d = i[:-1, :-1], i[1:, :-1], i[1:, 1:], i[:-1, 1:]
+    faces = torch.cat([torch.stack([a, b, c], -1), torch.stack([a, c, d], -1)]).reshape(-1, 3)
+    return points, faces
+
+
+def _box(n):
+    """The closed surface of the unit cube, n × n vertices per side, outward normals."""
+    points, faces = [], []
+    for axis in range(3):
+        for side in (0.0, 1.0):
+            p, f = _grid(n, n)
+            q = torch.empty_like(p)
+            q[:, axis] = side
+            q[:, (axis + 1) % 3], q[:, (axis + 2) % 3] = p[:, 0], p[:, 1]
+            if side == 0.0:
+                f = f[:, [0, 2, 1]]
+            faces.append(f + sum(x.shape[0] for x in points))
+            points.append(q)
+    points, faces = torch.cat(points), torch.cat(faces)
+    merged, inverse = torch.unique(torch.round(points * 1e6), dim=0, return_inverse=True)
+    return merged / 1e6, inverse[faces]
+
+
+def _shuffled(points, faces, seed, noise):
+    g = torch.Generator().manual_seed(seed)
+    points = points + noise * torch.randn(points.shape, generator=g, dtype=points.dtype)
+    perm = torch.randperm(points.shape[0], generator=g)
+    new_id = torch.empty_like(perm)
+    new_id[perm] = torch.arange(perm.shape[0])
+    faces = new_id[faces][torch.randperm(faces.shape[0], generator=g)]
+    return points[perm], faces
+
+
+def _meshes():
+    wavy = _grid(14, 16, lambda x, y: 0.15 * torch.sin(6 * x) * torch.cos(5 * y))
+    bumps = _grid(15, 15, lambda x, y: 0.3 * ((x - 0.5) ** 2 + (y - 0.3).abs()))
+    return {
+        "wavy": _shuffled(*wavy, seed=0, noise=0.003),
+        "bumps": _shuffled(*bumps, seed=1, noise=0.01),
+        "box": _shuffled(*_box(8), seed=2, noise=0.004),
+    }
+
+
+MESHES = _meshes()
+
+
+def _same_partition(x, y):
+    pairs = {(int(a), int(b)) for a, b in zip(x, y)}
+    return len(pairs) == len(set(x)) == len(set(y))
+
+
+# --------------------------------------------------------------------------- against the reference
+
+
+@pytest.mark.parametrize("name", sorted(MESHES))
+@pytest.mark.parametrize("k_thresh", [0.002, 0.02, 0.05, 0.5])
+@pytest.mark.parametrize("seg_min_verts", [1, 6, 20])
+def test_segment_mesh_matches_naive_float64(name, k_thresh, seg_min_verts):
+    points, faces = MESHES[name]
+    expected = _naive_segment(points, faces, k_thresh, seg_min_verts)
+    got = segment_mesh(points, faces, k_thresh, seg_min_verts)
+    assert got.dtype == torch.int64 and got.shape == (points.shape[0],)
+    assert got.tolist() == expected  # the root ids, hence also the partition
+
+
+@pytest.mark.parametrize("name", sorted(MESHES))
+@pytest.mark.parametrize("k_thresh", [0.01, 0.05])
+def test_segment_mesh_matches_naive_float32(name, k_thresh):
+    # float32 like the C++ tool: every weight and threshold rounds as the tool's floats do.
+    points, faces = MESHES[name]
+    points = points.float()
+    expected = _naive_segment(points, faces, k_thresh, 20, real=np.float32)
+    assert segment_mesh(points, faces, k_thresh, 20).tolist() == expected
+
+
+def test_segment_mesh_sanity_across_parameters():
+    points, faces = MESHES["wavy"]
+    counts = [len(set(segment_mesh(points, faces, k, 1).tolist())) for k in (0.001, 0.01, 0.1, 10)]
+    assert counts == sorted(counts, reverse=True) and counts[0] > counts[-1] == 1
+    seg = segment_mesh(points, faces, 0.001, 20)
+    assert (torch.unique(seg, return_counts=True)[1] >= 20).all()
+    partition = segment_mesh(points, faces, 0.001, 20, relabel=True)
+    assert _same_partition(partition.tolist(), seg.tolist())
+    assert partition.max() + 1 == len(set(seg.tolist())) and partition[0] == 0
+
+
+# --------------------------------------------------------------------------- hand cases
+
+
+def _roof(flip=False):
+    """Two faces meeting at a 90° ridge along y (z = 1); normals up-and-out, or flipped."""
+    points = torch.tensor([[-1.0, 0, 0], [1, 0, 0], [0, 0, 1], [0, 1, 1]])
+    faces = torch.tensor([[0, 2, 3], [1, 3, 2]])  # edge 0 is (eave 0 → ridge 2)
+    return points, faces[:, [0, 2, 1]] if flip else faces
+
+
+def test_vertex_normals_are_unnormalised_means():
+    points, faces = _roof()
+    n = segmentator_vertex_normals(points, faces)
+    h = 1 / math.sqrt(2)
+    torch.testing.assert_close(n[0], torch.tensor([-h, 0, h]))
+    torch.testing.assert_close(n[2], torch.tensor([0.0, 0, h]))  # mean of two faces: |n| < 1
+    assert float(n[2].norm()) < 0.75
+    lonely = segmentator_vertex_normals(torch.cat([points, torch.ones(1, 3)]), faces)
+    assert lonely[4].tolist() == [0.0, 0.0, 0.0]
+
+
+def test_edges_follow_the_tool_order_and_square_convex_weights():
+    points, faces = _roof()
+    e = segmentator_edges(points, faces)
+    assert e.a.tolist() == [0, 0, 3, 1, 1, 2] and e.b.tolist() == [2, 3, 2, 3, 2, 3]
+    # eave → ridge: 1 - n_a·n_b = 1 - 1/2; n_b points along the edge (convex) → squared.
+    assert float(e.weight[0]) == pytest.approx(0.25)
+    assert float(e.weight[2]) == pytest.approx(0.5)  # along the ridge: n_b ⟂ edge, not squared
+    flipped = segmentator_edges(*_roof(flip=True))  # the same fold seen as a valley: concave
+    assert flipped.a[1] == 0 and flipped.b[1] == 2
+    assert float(flipped.weight[1]) == pytest.approx(0.5)
+
+
+@pytest.mark.parametrize("convex", [True, False])
+def test_fold_between_perpendicular_planes_separates_them(convex):
+    n = 12
+    floor, f_floor = _grid(n, n)  # z = 0, normals +z
+    wall, f_wall = _grid(n, n)  # x = 0 (shares the line x = 0, z = 0 with the floor)
+    wall = torch.stack([torch.zeros(n * n, dtype=wall.dtype), wall[:, 1], wall[:, 0]], 1)
+    f_wall = f_wall[:, [0, 2, 1]]  # normals +x: with the floor a concave (room) corner
+    points = torch.cat([floor, wall])
+    faces = torch.cat([f_floor, f_wall + n * n])
+    points, inverse = torch.unique(points, dim=0, return_inverse=True)
+    faces = inverse[faces]
+    if convex:  # flip both: normals -z and -x, the outside of a box edge
+        faces = faces[:, [0, 2, 1]]
+    seg = segment_mesh(points, faces, k_thresh=0.05, seg_min_verts=20)
+    on_floor = (points[:, 2] == 0) & (points[:, 0] > 0)
+    on_wall = (points[:, 0] == 0) & (points[:, 2] > 0)
+    assert len(set(seg.tolist())) == 2
+    assert len(set(seg[on_floor].tolist())) == 1 and len(set(seg[on_wall].tolist())) == 1
+    assert seg[on_floor][0] != seg[on_wall][0]
+    assert len(set(segment_mesh(points, faces, k_thresh=100.0).tolist())) == 1
+
+
+def test_flat_grid_is_one_segment():
+    points, faces = _grid(20, 17)
+    for seg_min_verts in (1, 20):
+        seg = segment_mesh(points.float(), faces, 0.05, seg_min_verts)
+        assert len(set(seg.tolist())) == 1
+        root = int(seg[0])
+        assert seg[root] == root  # ids are root vertex indices
+
+
+def test_small_patch_is_merged_by_the_min_size_pass():
+    points, faces = _grid(12, 12)
+    spike = 5 * 12 + 6
+    points[spike, 2] = 0.5  # one steep spike: its few vertices differ sharply from the plane
+    alone = segment_mesh(points, faces, 0.05, 1)
+    assert len(set(alone.tolist())) > 1
+    sizes = torch.unique(alone, return_counts=True)[1]
+    assert int(sizes.min()) < 20 and int(sizes.max()) > 100
+    merged = segment_mesh(points, faces, 0.05, 20)
+    assert len(set(merged.tolist())) == 1
+
+
+def test_unused_vertices_stay_alone_and_ids_follow_the_device():
+    points, faces = _grid(6, 6)
+    points = torch.cat([points, torch.tensor([[5.0, 5, 5]], dtype=points.dtype)])
+    seg = segment_mesh(points, faces, 0.05, 20)
+    assert seg[-1] == points.shape[0] - 1 and (seg[:-1] != seg[-1]).all()
+    assert seg.device == points.device
+    assert segment_mesh(points, faces.int(), 0.05, 20).tolist() == seg.tolist()
+
+
+@pytest.mark.gpu
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
+def test_segment_mesh_on_cuda_matches_cpu():
+    points, faces = MESHES["box"]
+    seg = segment_mesh(points.cuda(), faces.cuda(), 0.05, 20)
+    assert seg.device.type == "cuda" and seg.cpu().tolist() == segment_mesh(points, faces).tolist()
+
+
+def test_degenerate_faces_and_repeated_points_are_harmless():
+    points, faces = _grid(8, 8)
+    bad = torch.tensor([[0, 1, 1], [2, 2, 2]])  # zero-area faces: no normal, edges kept
+    seg = segment_mesh(points, torch.cat([faces, bad]), 0.05, 1)
+    assert len(set(seg.tolist())) == 1
+    n = segmentator_vertex_normals(points, torch.cat([faces, bad]))
+    assert torch.isfinite(n).all()
+    torch.testing.assert_close(n, segmentator_vertex_normals(points, faces))
+
+
+def test_relabel_segments_first_appearance():
+    assert relabel_segments(torch.tensor([4, 4, 1, 9, 1, 4])).tolist() == [0, 0, 1, 2, 1, 0]
+    assert relabel_segments(torch.zeros(0, dtype=torch.int64)).tolist() == []
+
+
+# --------------------------------------------------------------------------- errors
+
+
+def test_input_errors():
+    points, faces = _grid(4, 4)
+    with pytest.raises(InputError, match="needs a mesh with faces; this scene has a bare cloud"):
+        segment_mesh(points, None)
+    with pytest.raises(InputError, match="needs a mesh with faces"):
+        segment_mesh(points, torch.zeros(0, 3, dtype=torch.int64))
+    with pytest.raises(InputError, match=r"outside 0\.\.15"):
+        segment_mesh(points, faces + 1)
+    with pytest.raises(InputError, match=r"outside"):
+        segment_mesh(points, faces - 1)
+    nan = points.clone()
+    nan[3, 1] = float("nan")
+    with pytest.raises(InputError, match="finite; 1 of 16"):
+        segment_mesh(nan, faces)
+    with pytest.raises(InputError, match=r"\(N, 3\)"):
+        segment_mesh(points[:, :2], faces)
+    with pytest.raises(InputError, match=r"\(F, 3\)"):
+        segment_mesh(points, faces[:, :2])
+    with pytest.raises(InputError, match="integer"):
+        segment_mesh(points, faces.float())
+    with pytest.raises(InputError, match="float32 or float64"):
+        segment_mesh(points.half(), faces)
+    with pytest.raises(InputError, match="k_thresh"):
+        segment_mesh(points, faces, k_thresh=-0.1)
+    with pytest.raises(InputError, match="seg_min_verts"):
+        segment_mesh(points, faces, seg_min_verts=2.5)
+
+
+# --------------------------------------------------------------------------- segs.json
+
+
+def test_segs_json_round_trip_and_scannet_keys(tmp_path):
+    seg = torch.tensor([5, 5, 0, 7, 0])
+    path = tmp_path / "sub" / "scene0000_00_vh_clean_2.0.050000.segs.json"
+    write_segs_json(path, seg, "scene0000_00", 0.05, 20)
+    data = json.loads(path.read_text())
+    assert list(data) == ["params", "sceneId", "segIndices"]
+    assert list(data["params"]) == list(SEGS_JSON_DEFAULT_PARAMS)
+    assert data["params"]["kThresh"] == "0.05" and data["params"]["segMinVerts"] == "20"
+    assert data["params"]["minPoints"] == "750" and data["params"]["maxLength"] == "1"
+    assert data["sceneId"] == "scene0000_00" and data["segIndices"] == [5, 5, 0, 7, 0]
+    back = read_segs_json(path, num_points=5)
+    assert back.dtype == torch.int64 and back.tolist() == seg.tolist()
+    assert [p.name for p in path.parent.iterdir()] == [path.name]  # no temporary left behind
+
+
+def test_read_segs_json_accepts_scannet_files_with_numeric_params(tmp_path):
+    path = tmp_path / "s.segs.json"
+    path.write_text(
+        '{"params":{"kThresh":0.01,"segMinVerts":20},"sceneId":"/s","segIndices":[1,1]}'
+    )
+    assert read_segs_json(path).tolist() == [1, 1]
+
+
+@pytest.mark.parametrize(
+    ("text", "message"),
+    [
+        ("{not json", "not valid JSON"),
+        ("[1, 2]", "no 'segIndices'"),
+        ('{"sceneId": "s"}', "no 'segIndices'"),
+        ('{"segIndices": []}', "non-empty list"),
+        ('{"segIndices": {"a": 1}}', "non-empty list"),
+        ('{"segIndices": [1, 2.5]}', "only integers"),
+        ('{"segIndices": [1, true]}', "only integers"),
+        ('{"segIndices": [1, -3]}', "must be >= 0; found -3"),
+        ('{"segIndices": [1, 99999999999999999999999]}', "beyond int64"),
+    ],
+)
+def test_read_segs_json_errors_name_the_file(tmp_path, text, message):
+    path = tmp_path / "bad.segs.json"
+    path.write_text(text)
+    with pytest.raises(InputError, match=message) as info:
+        read_segs_json(path)
+    assert str(path) in str(info.value)
+
+
+def test_read_segs_json_missing_and_wrong_length(tmp_path):
+    with pytest.raises(InputError, match="not found") as info:
+        read_segs_json(tmp_path / "nope.segs.json")
+    assert "nope.segs.json" in str(info.value)
+    path = tmp_path / "s.segs.json"
+    write_segs_json(path, torch.tensor([0, 0, 2]), "s", 0.05, 20)
+    with pytest.raises(InputError, match="3 entries but the mesh has 4 vertices"):
+        read_segs_json(path, num_points=4)
+
+
+def test_write_segs_json_rejects_non_integer_ids(tmp_path):
+    with pytest.raises(InputError, match="integers"):
+        write_segs_json(tmp_path / "s.json", torch.tensor([0.5]), "s", 0.05, 20)
+
+
+# --------------------------------------------------------------------------- the stage
+# (kept here with the op: the brief's file list has no tests/stages/ module)
+
+
+def _scene(points, faces, superpoints=None):
+    from ovmap.data.types import ListFrameSource, Scene
+
+    colors = torch.zeros(points.shape[0], 3, dtype=torch.uint8)
+    return Scene("s", points.float(), colors, faces, ListFrameSource([]), superpoints=superpoints)
+
+
+def test_stage_felzenszwalb_gives_contiguous_ids_of_segment_mesh():
+    from ovmap.stages.superpoints import SuperpointStage
+
+    points, faces = MESHES["bumps"]
+    scene = _scene(points, faces)
+    ids = SuperpointStage("felzenszwalb", k_thresh=0.02, seg_min_verts=6)(scene)
+    roots = segment_mesh(scene.points, faces, 0.02, 6)
+    assert ids.dtype == torch.int64 and ids.tolist() == relabel_segments(roots).tolist()
+    assert sorted(set(ids.tolist())) == list(range(int(ids.max()) + 1))
+
+
+def test_stage_precomputed_and_none():
+    from ovmap.stages.superpoints import SuperpointStage
+
+    points, faces = _grid(3, 3)
+    scene = _scene(points, None, superpoints=torch.tensor([8, 8, 3, 3, 8, 0, 0, 0, 3]))
+    assert SuperpointStage("precomputed")(scene).tolist() == [0, 0, 1, 1, 0, 2, 2, 2, 1]
+    assert SuperpointStage("none")(scene).tolist() == list(range(9))
+    with pytest.raises(InputError, match=r"superpoints=precomputed needs the scene's segs\.json"):
+        SuperpointStage("precomputed")(_scene(points, faces))
+    with pytest.raises(InputError, match="superpoints=felzenszwalb needs a mesh with faces"):
+        SuperpointStage()(scene)
+
+
+def test_stage_rejects_bad_settings():
+    from ovmap.stages.superpoints import SuperpointStage
+
+    with pytest.raises(InputError, match="felzenszwalb, precomputed, none; got 'slic'"):
+        SuperpointStage("slic")
+    with pytest.raises(InputError, match="k_thresh"):
+        SuperpointStage(k_thresh=float("nan"))
+    with pytest.raises(InputError, match="seg_min_verts"):
+        SuperpointStage(seg_min_verts=-1)
+    assert "k_thresh=0.05" in repr(SuperpointStage())

@@ -1,0 +1,134 @@
+"""The OV-MAP pipeline end to end on the tiny synthetic scene, and its handling of bad inputs."""
+
+import dataclasses
+import logging
+
+import pytest
+import torch
+from hydra import compose, initialize_config_dir
+from hydra.utils import instantiate
+
+from eval import evaluate, get_benchmark
+from ovmap.config import CONF_DIR, register_configs
+from ovmap.data.synthetic import make_synthetic_scene
+from ovmap.data.types import Frame, ListFrameSource, Masks2D
+from ovmap.errors import InputError
+from ovmap.run import eval_scene_of
+from ovmap.segment2d.base import Segmenter
+
+register_configs()
+
+
+def _cfg(*overrides):
+    with initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):
+        return compose("config", ["experiment=ovmap_paper", "dataset.preset=tiny", *overrides])
+
+
+@pytest.fixture(scope="module")
+def tiny_scene():
+    return make_synthetic_scene("tiny", seed=0)
+
+
+def _score(cfg, scene, segmenter=None):
+    pipeline = instantiate(cfg.pipeline)
+    segmenter = segmenter or instantiate(cfg.segmenter)
+    imap = pipeline.run(scene, segmenter)
+    result = evaluate(
+        [eval_scene_of(imap, scene.gt.instance_ids, True)], get_benchmark("class_agnostic")
+    )
+    return imap, result.summary()
+
+
+@pytest.mark.slow
+def test_perfect_masks_give_high_ap50(tiny_scene):
+    imap, summary = _score(_cfg("segmenter.noise=0"), tiny_scene)
+    assert summary["ap50"] >= 0.9, summary
+    assert set(imap.provenance["stage_seconds"]) >= {
+        "superpoints",
+        "depth",
+        "lift",
+        "merge",
+        "vote",
+    }
+
+
+@pytest.mark.slow
+def test_same_config_and_seed_give_identical_maps(tiny_scene):
+    cfg = _cfg()
+    a, _ = _score(cfg, tiny_scene)
+    b, _ = _score(cfg, tiny_scene)
+    assert torch.equal(a.point_instance, b.point_instance)
+    assert torch.equal(a.scores, b.scores) and torch.equal(a.best_view, b.best_view)
+    assert a.num_instances > 5
+
+
+@pytest.mark.slow
+def test_ovmap_beats_frame_baseline_on_noisy_masks(tiny_scene):
+    _, ovmap = _score(_cfg(), tiny_scene)
+    _, baseline = _score(_cfg("experiment=frame_baseline"), tiny_scene)
+    assert ovmap["ap50"] > baseline["ap50"]
+
+
+class _DropMasks(Segmenter):
+    """Wraps a segmenter and returns no masks for some frames."""
+
+    name = "drop"
+
+    def __init__(self, inner, empty_frames):
+        self.inner, self.empty = inner, set(empty_frames)
+
+    def __call__(self, frame: Frame) -> Masks2D:
+        if frame.index in self.empty:
+            h, w = frame.rgb.shape[:2]
+            return Masks2D(torch.zeros(h, w, dtype=torch.int32), torch.zeros(0))
+        return self.inner(frame)
+
+    def cache_key(self) -> str:
+        return f"drop({self.inner.cache_key()},{sorted(self.empty)})"
+
+
+class _ZeroDepth:
+    """A frame source whose listed frames have no valid depth."""
+
+    def __init__(self, frames, zero):
+        self.frames, self.zero = frames, set(zero)
+
+    def __call__(self, i):
+        f = self.frames[i]
+        return dataclasses.replace(f, depth=torch.zeros_like(f.depth)) if i in self.zero else f
+
+
+@pytest.mark.slow
+def test_frames_without_masks_or_depth_are_skipped(tiny_scene, caplog):
+    cfg = _cfg("segmenter.noise=0")
+    n = len(tiny_scene.frames)
+    frames = ListFrameSource(length=n, make=_ZeroDepth(tiny_scene.frames, {1, 4}))
+    scene = dataclasses.replace(tiny_scene, frames=frames)
+    segmenter = _DropMasks(instantiate(cfg.segmenter), {2})
+    with caplog.at_level(logging.WARNING):
+        imap, summary = _score(cfg, scene, segmenter)
+    assert "skipped 2 frame(s) with no valid depth" in caplog.text
+    assert imap.num_instances > 5 and summary["ap25"] > 0.5
+
+
+def test_all_frames_without_depth_is_an_error(tiny_scene):
+    frames = ListFrameSource(length=3, make=_ZeroDepth(tiny_scene.frames, {0, 1, 2}))
+    scene = dataclasses.replace(tiny_scene, frames=frames)
+    cfg = _cfg()
+    with pytest.raises(InputError, match="none of its 3 frames has valid depth"):
+        instantiate(cfg.pipeline).run(scene, instantiate(cfg.segmenter))
+
+
+def test_empty_cloud_and_bare_cloud_errors(tiny_scene):
+    with pytest.raises(InputError, match="empty"):
+        dataclasses.replace(
+            tiny_scene,
+            points=torch.zeros(0, 3),
+            colors=torch.zeros(0, 3, dtype=torch.uint8),
+            faces=None,
+            gt=None,
+        )
+    bare = dataclasses.replace(tiny_scene, faces=None)
+    cfg = _cfg()
+    with pytest.raises(InputError, match="needs a mesh with faces"):
+        instantiate(cfg.pipeline).run(bare, instantiate(cfg.segmenter))
