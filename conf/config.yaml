@@ -21,6 +21,8 @@ seed: 0
 device: cpu
 save_maps: true
 pictures: true
+export_benchmark: false  # <run>/benchmark/<scene>.txt + pred_mask/ (ScanNet format, for ovmap-eval)
+export_ply: false  # <run>/ply/<scene>.ply, the mesh coloured by instance (+ an instance property)
 
 hydra:
   run:

@@ -57,6 +57,7 @@ def atomic_write_bytes(path: str | Path, data: bytes) -> None:
     fsync per mask file would triple the time to write a scene).
     """
     path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.name}.{os.getpid()}.{uuid.uuid4().hex[:8]}.tmp")
     fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666)
     try:

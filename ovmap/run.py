@@ -19,6 +19,7 @@ from eval import EvalScene, evaluate, get_benchmark
 from ovmap.config import CONF_DIR, register_configs
 from ovmap.data.base import Dataset
 from ovmap.errors import InputError, OvmapError
+from ovmap.export import export_benchmark, export_ply
 from ovmap.map import InstanceMap
 from ovmap.ops.geometry import vertex_normals
 from ovmap.utils.io import write_json_atomic, write_text_atomic
@@ -54,6 +55,10 @@ def _map_scenes(cfg: DictConfig, dataset: Dataset, out: Path, timings: dict) -> 
         timings[name] = round(time.perf_counter() - t0, 3)
         if cfg.save_maps:
             imap.save(out / "maps" / f"{name}.npz")
+        if cfg.export_benchmark:
+            export_benchmark(imap, out / "benchmark", uniform_scores=cfg.eval.uniform_scores)
+        if cfg.export_ply:
+            export_ply(imap, out / "ply" / f"{name}.ply", faces=scene.faces)
         if cfg.pictures:
             gt = scene.gt.instance_ids if scene.gt is not None else None
             normals = vertex_normals(scene.points, scene.faces) if scene.faces is not None else None

@@ -57,3 +57,18 @@ def test_defaults_are_the_demo():
     cfg = _compose()
     assert cfg.dataset.preset == "default" and cfg.segmenter.noise == 1.0
     assert cfg.eval.benchmark == "class_agnostic" and cfg.eval.uniform_scores
+
+
+@pytest.mark.parametrize("sweep", _options("sweep"))
+def test_every_sweep_composes_as_a_multirun(sweep):
+    with initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):
+        cfg = compose(
+            "config", ["experiment=ovmap_paper", f"sweep={sweep}"], return_hydra_config=True
+        )
+    assert str(cfg.hydra.mode) == "RunMode.MULTIRUN"
+    params = dict(cfg.hydra.sweeper.params)
+    assert params, f"sweep {sweep} sweeps nothing"
+    for key, values in params.items():
+        for value in str(values).split(","):  # every swept value composes and instantiates
+            one = _compose(["experiment=ovmap_paper", f"{key}={value}"])
+            instantiate(one.pipeline)

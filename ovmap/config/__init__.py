@@ -115,7 +115,7 @@ def register_configs() -> None:
     """Stores every schema in Hydra's ConfigStore (idempotent)."""
     from ovmap.data.synthetic import SensorArtefacts, SyntheticDataset
     from ovmap.pipeline import FrameBaselinePipeline, OVMapPipeline
-    from ovmap.segment2d import SimulatedSegmenter
+    from ovmap.segment2d import PrecomputedSegmenter, SimulatedSegmenter
     from ovmap.stages import (
         DepthStage,
         LiftStage,
@@ -132,6 +132,7 @@ def register_configs() -> None:
         node=schema_of(SyntheticDataset, field_schemas={"artefacts": SensorArtefacts}),
     )
     cs.store(group="segmenter", name="simulated_schema", node=schema_of(SimulatedSegmenter))
+    cs.store(group="segmenter", name="precomputed_schema", node=schema_of(PrecomputedSegmenter))
     cs.store(group="pipeline", name="frame_baseline_schema", node=schema_of(FrameBaselinePipeline))
     cs.store(group="pipeline", name="ovmap_schema", node=schema_of(OVMapPipeline))
     cs.store(group="depth", name="depth_schema", node=schema_of(DepthStage))

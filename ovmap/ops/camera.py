@@ -5,7 +5,6 @@ from __future__ import annotations
 from typing import NamedTuple
 
 import torch
-from kornia.geometry.camera import project_points
 from kornia.geometry.depth import depth_to_3d_v2
 from kornia.geometry.linalg import inverse_transformation, transform_points
 from torch import Tensor
@@ -85,11 +84,18 @@ def project_to_cameras(points: Tensor, K: Tensor, cam_to_world: Tensor) -> Proje
         raise InputError(f"cam_to_world must be (B, 4, 4); got {tuple(cam_to_world.shape)}")
     b = cam_to_world.shape[0]
     world_to_cam = inverse_transformation(cam_to_world.to(points.dtype))  # (B, 4, 4)
-    cam = transform_points(world_to_cam, points.unsqueeze(0).expand(b, -1, -1))  # (B, N, 3)
-    z = cam[..., 2]
+    # One GEMM of the homogeneous points with every frame's 3×4 matrix K·[R|t] instead of kornia's
+    # transform_points/project_points, whose eps-guarded homogeneous divisions cost ~5 ms per
+    # frame at 150k points; same pinhole model (tested against kornia).
+    Kb = _batched(K, b).to(points.dtype)
+    P = torch.matmul(Kb, world_to_cam[:, :3, :])  # (B, 3, 4)
+    homo = torch.cat([points, torch.ones_like(points[:, :1])], dim=1)  # (N, 4)
+    uvz = (
+        (homo @ P.permute(2, 0, 1).reshape(4, 3 * b)).reshape(-1, b, 3).permute(1, 0, 2)
+    )  # (B, N, 3)
+    z = uvz[..., 2]  # K's last row is (0, 0, 1), so this is the camera z
     z_safe = torch.where(z.abs() < 1e-9, torch.full_like(z, 1e-9), z)  # no division by zero
-    cam = torch.cat([cam[..., :2], z_safe[..., None]], dim=-1)
-    uv = project_points(cam, _batched(K, b).to(points.dtype)[:, None])  # (B, N, 2)
+    uv = uvz[..., :2] / z_safe.unsqueeze(-1)  # (B, N, 2)
     return Projection(uv=uv, z=z)
 
 

@@ -2,13 +2,23 @@
 
 from ovmap.segment2d.base import Segmenter, format_cache_key
 from ovmap.segment2d.filters import border_band, filter_masks
+from ovmap.segment2d.precomputed import (
+    PrecomputedSegmenter,
+    read_masks2d,
+    sort_by_score,
+    write_masks2d,
+)
 from ovmap.segment2d.simulated import SimulatedMasks, SimulatedSegmenter
 
 __all__ = [
+    "PrecomputedSegmenter",
     "Segmenter",
     "SimulatedMasks",
     "SimulatedSegmenter",
     "border_band",
     "filter_masks",
     "format_cache_key",
+    "read_masks2d",
+    "sort_by_score",
+    "write_masks2d",
 ]

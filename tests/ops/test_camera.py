@@ -46,3 +46,24 @@ def test_errors_name_the_shape():
         )
     with pytest.raises(InputError, match=r"points must be \(N, 3\)"):
         project_to_cameras(torch.ones(4, 2), _K(), torch.eye(4)[None])
+
+
+def test_projection_matches_kornia():
+    from kornia.geometry.camera import project_points
+    from kornia.geometry.linalg import inverse_transformation, transform_points
+
+    g = torch.Generator().manual_seed(2)
+    points = torch.rand(500, 3, generator=g) * 4
+    poses = torch.stack(
+        [
+            look_at(torch.tensor([2.0, -3, 1.5]), torch.tensor([2.0, 2, 1.0])),
+            look_at(torch.tensor([-1.0, 1, 2.0]), torch.tensor([2.0, 2, 0.5])),
+        ]
+    )
+    K = torch.stack([_K(), _K(fx=80.0)])
+    ours = project_to_cameras(points, K, poses)
+    cam = transform_points(inverse_transformation(poses), points[None].expand(2, -1, -1))
+    ref = project_points(cam, K[:, None])
+    front = cam[..., 2] > 0.1
+    assert torch.allclose(ours.uv[front], ref[front], atol=1e-3)
+    assert torch.allclose(ours.z, cam[..., 2], atol=1e-5)

@@ -1,0 +1,192 @@
+"""Tests of the precomputed-mask segmenter: PNG/JSON round trip, ordering, filtering, errors."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+from PIL import Image
+
+from ovmap.data.types import Frame, ListFrameSource, Masks2D, Scene
+from ovmap.errors import InputError
+from ovmap.segment2d import PrecomputedSegmenter, Segmenter, read_masks2d, write_masks2d
+
+H, W = 6, 8
+
+
+def make_frame(name: str = "000010", h: int = H, w: int = W) -> Frame:
+    return Frame(
+        rgb=torch.zeros(h, w, 3, dtype=torch.uint8),
+        depth=torch.ones(h, w),
+        K=torch.eye(3),
+        cam_to_world=torch.eye(4),
+        index=1,
+        name=name,
+    )
+
+
+def make_scene(name: str = "scene0", meta: dict | None = None) -> Scene:
+    return Scene(
+        name=name,
+        points=torch.zeros(1, 3),
+        colors=torch.zeros(1, 3, dtype=torch.uint8),
+        faces=None,
+        frames=ListFrameSource([make_frame()]),
+        meta=meta or {},
+    )
+
+
+def make_labels() -> torch.Tensor:
+    """Three masks: id 1 top-left, id 2 top-right, id 3 bottom row; a background gap."""
+    labels = torch.zeros(H, W, dtype=torch.int32)
+    labels[:3, :3] = 1
+    labels[:3, 4:] = 2
+    labels[5, :] = 3
+    return labels
+
+
+def prepared(tmp_path, **kwargs) -> tuple[PrecomputedSegmenter, object]:
+    seg = PrecomputedSegmenter(root=str(tmp_path), **kwargs)
+    folder = tmp_path / "scene0" / "masks2d"
+    folder.mkdir(parents=True, exist_ok=True)
+    return seg, folder
+
+
+def test_round_trip_reorders_by_descending_score_and_keeps_pixels(tmp_path):
+    seg, folder = prepared(tmp_path)
+    labels = make_labels()
+    scores = torch.tensor([0.5, 0.875, 0.75])
+    png = write_masks2d(folder, "000010", Masks2D(labels, scores))
+    assert png == folder / "000010.png"
+    with Image.open(png) as image:
+        assert image.mode.startswith("I;16")
+    # The raw reader keeps the file's numbering exactly.
+    raw = read_masks2d(folder, "000010")
+    assert torch.equal(raw.labels, labels) and torch.equal(raw.scores, scores)
+
+    assert isinstance(seg, Segmenter)
+    seg.prepare(make_scene())
+    out = seg(make_frame())
+    assert out.scores.tolist() == [0.875, 0.75, 0.5]
+    # Naive check: every pixel's mask has the same score before and after.
+    for r in range(H):
+        for c in range(W):
+            old, new = int(labels[r, c]), int(out.labels[r, c])
+            assert (old == 0) == (new == 0)
+            if old:
+                assert float(out.scores[new - 1]) == float(scores[old - 1])
+    assert out.labels.dtype == torch.int32 and out.labels.shape == (H, W)
+
+
+def test_min_score_drops_and_relabels(tmp_path):
+    seg, folder = prepared(tmp_path, min_score=0.6)
+    labels = make_labels()
+    write_masks2d(folder, "000010", Masks2D(labels, torch.tensor([0.5, 0.875, 0.75])))
+    seg.prepare(make_scene())
+    out = seg(make_frame())
+    expected = torch.zeros(H, W, dtype=torch.int32)
+    expected[:3, 4:] = 1
+    expected[5, :] = 2
+    assert torch.equal(out.labels, expected) and out.scores.tolist() == [0.875, 0.75]
+
+
+def test_no_score_file_scores_one_and_8bit_png(tmp_path):
+    seg, folder = prepared(tmp_path)
+    Image.fromarray(make_labels().numpy().astype(np.uint8), mode="L").save(folder / "000010.png")
+    seg.prepare(make_scene())
+    out = seg(make_frame())
+    assert out.scores.tolist() == [1.0, 1.0, 1.0]
+    assert torch.equal(out.labels, make_labels())  # ties keep the file's order
+
+
+def test_root_none_uses_scene_meta_root(tmp_path):
+    write_masks2d(
+        tmp_path / "my_scene" / "cropformer", "000010", Masks2D(make_labels(), torch.ones(3))
+    )
+    seg = PrecomputedSegmenter(folder="cropformer")
+    seg.prepare(make_scene(meta={"root": str(tmp_path / "my_scene")}))
+    assert seg(make_frame()).num_masks == 3
+    with pytest.raises(InputError, match=r"scene.meta\['root'\]"):
+        PrecomputedSegmenter().prepare(make_scene())
+
+
+def test_missing_folder_explains_layout(tmp_path):
+    seg = PrecomputedSegmenter(root=str(tmp_path))
+    with pytest.raises(InputError, match=r"scene0.*masks2d/<frame stem>.png") as info:
+        seg.prepare(make_scene())
+    assert str(tmp_path / "scene0" / "masks2d") in str(info.value)
+
+
+def test_call_before_prepare_is_an_error():
+    with pytest.raises(InputError, match=r"prepare\(scene\)"):
+        PrecomputedSegmenter(root="/nowhere")(make_frame())
+
+
+def test_missing_png_names_the_frame(tmp_path):
+    seg, _ = prepared(tmp_path)
+    seg.prepare(make_scene())
+    with pytest.raises(InputError, match=r"000020\.png.*frame 000020"):
+        seg(make_frame("000020"))
+
+
+def test_size_mismatch_names_both_sizes(tmp_path):
+    seg, folder = prepared(tmp_path)
+    write_masks2d(folder, "000010", Masks2D(make_labels(), torch.ones(3)))
+    seg.prepare(make_scene())
+    with pytest.raises(InputError, match=r"000010\.png.*6×8.*12×16"):
+        seg(make_frame(h=12, w=16))
+
+
+def test_more_ids_than_scores(tmp_path):
+    seg, folder = prepared(tmp_path)
+    write_masks2d(folder, "000010", Masks2D(make_labels(), torch.ones(3)))
+    (folder / "000010.json").write_text(json.dumps({"scores": [0.9, 0.8]}))
+    seg.prepare(make_scene())
+    with pytest.raises(InputError, match=r"000010\.json.*ids up to 3.*only 2 scores"):
+        seg(make_frame())
+
+
+@pytest.mark.parametrize("text", ["{not json", "[1, 2, 3]", '{"scores": [1, "a", 2]}', '{"s": []}'])
+def test_malformed_score_file(tmp_path, text):
+    seg, folder = prepared(tmp_path)
+    write_masks2d(folder, "000010", Masks2D(make_labels(), torch.ones(3)))
+    (folder / "000010.json").write_text(text)
+    seg.prepare(make_scene())
+    with pytest.raises(InputError, match=r"000010\.json.*scores"):
+        seg(make_frame())
+
+
+def test_colour_png_is_an_error(tmp_path):
+    seg, folder = prepared(tmp_path)
+    Image.fromarray(np.zeros((H, W, 3), dtype=np.uint8)).save(folder / "000010.png")
+    seg.prepare(make_scene())
+    with pytest.raises(InputError, match=r"000010\.png.*single-channel.*'RGB'"):
+        seg(make_frame())
+
+
+def test_unreadable_png_is_an_error(tmp_path):
+    seg, folder = prepared(tmp_path)
+    (folder / "000010.png").write_bytes(b"not a png")
+    seg.prepare(make_scene())
+    with pytest.raises(InputError, match=r"000010\.png: not a readable PNG"):
+        seg(make_frame())
+
+
+def test_cache_key_changes_with_every_parameter():
+    keys = {
+        PrecomputedSegmenter().cache_key(),
+        PrecomputedSegmenter(root="/a").cache_key(),
+        PrecomputedSegmenter(folder="other").cache_key(),
+        PrecomputedSegmenter(min_score=0.7).cache_key(),
+    }
+    assert len(keys) == 4
+    assert PrecomputedSegmenter(root="/a").cache_key().startswith("precomputed(")
+
+
+def test_bad_parameters():
+    with pytest.raises(InputError, match="folder"):
+        PrecomputedSegmenter(folder="/abs")
+    with pytest.raises(InputError, match="min_score"):
+        PrecomputedSegmenter(min_score=float("nan"))
