@@ -23,6 +23,11 @@ save_maps: true
 pictures: true
 export_benchmark: false  # <run>/benchmark/<scene>.txt + pred_mask/ (ScanNet format, for ovmap-eval)
 export_ply: false  # <run>/ply/<scene>.ply, the mesh coloured by instance (+ an instance property)
+benchmark_dir: null  # where export_benchmark writes; null = <run>/benchmark (share it across shards)
+force: false  # recompute scenes whose outputs in the run folder are complete
+shard: 0  # this job's share of the split: scenes[shard::num_shards]
+num_shards: 1
+cache_dir: null  # per-scene cache of 2D masks keyed by the segmenter's config (null = off)
 
 hydra:
   run:

@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import hashlib
 import itertools
+import json
 import logging
 import sys
 import time
@@ -16,12 +18,14 @@ from hydra.utils import instantiate
 from omegaconf import DictConfig, OmegaConf
 
 from eval import EvalScene, evaluate, get_benchmark
+from eval.io import write_ids_txt
 from ovmap.config import CONF_DIR, register_configs
 from ovmap.data.base import Dataset
 from ovmap.errors import InputError, OvmapError
 from ovmap.export import export_benchmark, export_ply
 from ovmap.map import InstanceMap
 from ovmap.ops.geometry import vertex_normals
+from ovmap.segment2d.cache import CachingSegmenter
 from ovmap.utils.io import write_json_atomic, write_text_atomic
 from ovmap.viz import save_instance_picture
 
@@ -41,35 +45,101 @@ def eval_scene_of(imap: InstanceMap, gt_ids: torch.Tensor, uniform_scores: bool)
     )
 
 
+_IO_KEYS = (
+    "save_maps",
+    "pictures",
+    "export_benchmark",
+    "export_ply",
+    "force",
+    "shard",
+    "num_shards",
+    "cache_dir",
+    "benchmark_dir",
+    "hydra",
+)
+
+
+def config_key(cfg: DictConfig) -> str:
+    """A hash of everything in the config that changes a scene's instance map (not I/O flags)."""
+    resolved = OmegaConf.to_container(cfg, resolve=True)
+    core = {k: v for k, v in resolved.items() if k not in _IO_KEYS}
+    return hashlib.sha1(json.dumps(core, sort_keys=True, default=str).encode()).hexdigest()[:16]
+
+
+def shard_scenes(names: list[str], shard: int, num_shards: int) -> list[str]:
+    """Scene names of one shard (``names[shard::num_shards]``), for multirun jobs over a split.
+
+    Example:
+        >>> shard_scenes(["a", "b", "c", "d", "e"], 1, 2)
+        ['b', 'd']
+    """
+    if num_shards < 1 or not 0 <= shard < num_shards:
+        raise InputError(
+            f"shard must be in 0..num_shards-1 with num_shards >= 1; got {shard}/{num_shards}"
+        )
+    return names[shard::num_shards]
+
+
+def _complete_map(path: Path, key: str, bench: Path | None) -> InstanceMap | None:
+    """The saved map of a finished scene when it was made by this config, else None."""
+    if not path.is_file() or (bench is not None and not bench.is_file()):
+        return None
+    try:
+        imap = InstanceMap.load(path)
+    except InputError as exc:
+        log.warning("ignoring unreadable saved map (%s); recomputing", exc)
+        return None
+    if imap.provenance.get("config_key") != key:
+        log.info("%s: saved map was made by another config; recomputing", path.name)
+        return None
+    return imap
+
+
 def _map_scenes(cfg: DictConfig, dataset: Dataset, out: Path, timings: dict) -> Iterator[EvalScene]:
     segmenter = instantiate(cfg.segmenter)
+    if cfg.cache_dir:
+        segmenter = CachingSegmenter(segmenter, cfg.cache_dir)
     pipeline = instantiate(cfg.pipeline)
     resolved = OmegaConf.to_container(cfg, resolve=True)
-    names = dataset.scene_names()
+    key = config_key(cfg)
+    bench_dir = Path(cfg.benchmark_dir) if cfg.benchmark_dir else out / "benchmark"
+    names = shard_scenes(dataset.scene_names(), int(cfg.shard), int(cfg.num_shards))
     for i, name in enumerate(names, 1):
         log.info("scene %d/%d: %s", i, len(names), name)
         t0 = time.perf_counter()
         scene = dataset.load_scene(name)
-        imap = pipeline.run(scene, segmenter)
-        imap.config = resolved
+        map_path = out / "maps" / f"{name}.npz"
+        bench_txt = bench_dir / f"{name}.txt" if cfg.export_benchmark else None
+        imap = None if cfg.force or not cfg.save_maps else _complete_map(map_path, key, bench_txt)
+        if imap is not None:
+            log.info("%s: outputs complete, skipped (force=true recomputes)", name)
+        else:
+            imap = pipeline.run(scene, segmenter)
+            imap.config = resolved
+            imap.provenance["config_key"] = key
+            # The map is written last: its presence marks the scene's outputs complete.
+            if cfg.export_benchmark:
+                export_benchmark(imap, bench_dir, uniform_scores=cfg.eval.uniform_scores)
+                if scene.gt is not None:  # so `ovmap-eval --pred-dir B --gt-dir B/gt` scores it
+                    write_ids_txt(bench_dir / "gt" / f"{name}.txt", scene.gt.instance_ids.numpy())
+            if cfg.export_ply:
+                export_ply(imap, out / "ply" / f"{name}.ply", faces=scene.faces)
+            if cfg.pictures:
+                gt = scene.gt.instance_ids if scene.gt is not None else None
+                normals = (
+                    vertex_normals(scene.points, scene.faces) if scene.faces is not None else None
+                )
+                save_instance_picture(
+                    out / "pictures" / f"{name}.png",
+                    imap.points,
+                    imap.point_instance,
+                    gt,
+                    title=name,
+                    normals=normals,
+                )
+            if cfg.save_maps:
+                imap.save(map_path)
         timings[name] = round(time.perf_counter() - t0, 3)
-        if cfg.save_maps:
-            imap.save(out / "maps" / f"{name}.npz")
-        if cfg.export_benchmark:
-            export_benchmark(imap, out / "benchmark", uniform_scores=cfg.eval.uniform_scores)
-        if cfg.export_ply:
-            export_ply(imap, out / "ply" / f"{name}.ply", faces=scene.faces)
-        if cfg.pictures:
-            gt = scene.gt.instance_ids if scene.gt is not None else None
-            normals = vertex_normals(scene.points, scene.faces) if scene.faces is not None else None
-            save_instance_picture(
-                out / "pictures" / f"{name}.png",
-                imap.points,
-                imap.point_instance,
-                gt,
-                title=name,
-                normals=normals,
-            )
         log.info("%s: %d instances in %.1f s", name, imap.num_instances, timings[name])
         if scene.gt is not None:
             yield eval_scene_of(imap, scene.gt.instance_ids, cfg.eval.uniform_scores)

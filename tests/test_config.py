@@ -27,8 +27,15 @@ def _options(group):
 @pytest.mark.parametrize("group", ["dataset", "segmenter", "lift", "pipeline", "eval"])
 def test_every_group_option_composes_and_instantiates(group):
     for option in _options(group):
-        cfg = _compose([f"{group}={option}", "dataset.preset=tiny"])
+        overrides = [f"{group}={option}"]
+        if group != "dataset" or option == "synthetic":
+            overrides.append("dataset.preset=tiny")
+        cfg = _compose(overrides)
         node = cfg[group]
+        if group == "dataset" and option != "synthetic":
+            # Real datasets need files: their loaders are instantiated in tests/data/.
+            assert node._target_.startswith("ovmap.data.")
+            continue
         if "_target_" in node:
             assert instantiate(node) is not None
 

@@ -126,3 +126,102 @@ def test_depth_ablation_sweep_runs_as_hydra_multirun(tmp_path):
     assert len(runs) == 3
     modes = {yaml.safe_load((p.parent / "config.yaml").read_text())["depth"]["mode"] for p in runs}
     assert modes == {"raw", "synthetic", "supplemented"}
+
+
+@pytest.mark.slow
+def test_resume_skips_complete_scenes_unless_config_changes(tmp_path, caplog):
+    import logging
+
+    def cfg(*extra):
+        with initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):
+            return compose("config", ["dataset.preset=tiny", "pictures=false", *extra])
+
+    out = tmp_path / "run"
+    ap = run(cfg(), out)
+    with caplog.at_level(logging.INFO, logger="ovmap"):
+        assert run(cfg(), out) == ap
+    assert "outputs complete, skipped" in caplog.text
+    caplog.clear()
+    with caplog.at_level(logging.INFO):
+        run(cfg("merge.threshold=0.5"), out)
+        run(cfg("force=true"), out)
+    assert "skipped" not in caplog.text and "made by another config" in caplog.text
+
+
+def test_shards_partition_the_split():
+    from ovmap.errors import InputError
+    from ovmap.run import shard_scenes
+
+    names = [f"s{i}" for i in range(7)]
+    parts = [shard_scenes(names, i, 3) for i in range(3)]
+    assert sorted(n for part in parts for n in part) == names
+    with pytest.raises(InputError, match="shard must be in"):
+        shard_scenes(names, 3, 3)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("launcher", ["joblib", "submitit_local"])
+def test_split_as_multirun_shards_scores_like_one_run(tmp_path, launcher):
+    """Two scenes run as two launcher jobs into one benchmark folder; ovmap-eval over it gives
+    the same table as one job mapping both scenes."""
+    exe = Path(sys.executable).with_name("ovmap")
+    common = [
+        "dataset.preset=tiny",
+        "dataset.seeds=[0,1]",
+        "pictures=false",
+        "export_benchmark=true",
+    ]
+    bench = tmp_path / "bench"
+    multi = subprocess.run(
+        [
+            str(exe),
+            "-m",
+            f"hydra/launcher={launcher}",
+            *common,
+            "num_shards=2",
+            "shard=0,1",
+            f"benchmark_dir={bench}",
+            f"hydra.sweep.dir={tmp_path / 'multi'}",
+        ],
+        capture_output=True,
+        text=True,
+        cwd=ROOT,
+        timeout=900,
+    )
+    assert multi.returncode == 0, multi.stderr[-3000:]
+    assert sorted(p.name for p in bench.glob("*.txt")) == [
+        "synthetic_tiny_s0.txt",
+        "synthetic_tiny_s1.txt",
+    ]
+    single = tmp_path / "single"
+    one = subprocess.run(
+        [str(exe), *common, f"hydra.run.dir={single}"],
+        capture_output=True,
+        text=True,
+        cwd=ROOT,
+        timeout=600,
+    )
+    assert one.returncode == 0, one.stderr[-3000:]
+    ev = subprocess.run(
+        [
+            str(exe.with_name("ovmap-eval")),
+            "--pred-dir",
+            str(bench),
+            "--gt-dir",
+            str(bench / "gt"),
+            "--benchmark",
+            "class_agnostic",
+            "--out",
+            str(tmp_path / "split.json"),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert ev.returncode == 0, ev.stderr
+    split = json.loads((tmp_path / "split.json").read_text())
+    whole = json.loads((single / "metrics.json").read_text())
+    assert split["num_scenes"] == whole["num_scenes"] == 2
+    assert split["ap"] == pytest.approx(whole["ap"]) and split["ap50"] == pytest.approx(
+        whole["ap50"]
+    )

@@ -113,6 +113,9 @@ class EvalConf:
 @cache
 def register_configs() -> None:
     """Stores every schema in Hydra's ConfigStore (idempotent)."""
+    from ovmap.data.folder import FolderDataset
+    from ovmap.data.replica import ReplicaDataset
+    from ovmap.data.scannet import ScanNetDataset
     from ovmap.data.synthetic import SensorArtefacts, SyntheticDataset
     from ovmap.pipeline import FrameBaselinePipeline, OVMapPipeline
     from ovmap.segment2d import PrecomputedSegmenter, SimulatedSegmenter
@@ -131,6 +134,9 @@ def register_configs() -> None:
         name="synthetic_schema",
         node=schema_of(SyntheticDataset, field_schemas={"artefacts": SensorArtefacts}),
     )
+    cs.store(group="dataset", name="scannet_schema", node=schema_of(ScanNetDataset))
+    cs.store(group="dataset", name="replica_schema", node=schema_of(ReplicaDataset))
+    cs.store(group="dataset", name="folder_schema", node=schema_of(FolderDataset))
     cs.store(group="segmenter", name="simulated_schema", node=schema_of(SimulatedSegmenter))
     cs.store(group="segmenter", name="precomputed_schema", node=schema_of(PrecomputedSegmenter))
     cs.store(group="pipeline", name="frame_baseline_schema", node=schema_of(FrameBaselinePipeline))

@@ -1,0 +1,12 @@
+# ScanNet v2: <root>/scans/<scene>/ (mesh, segs, aggregation, SensReader export) +
+# <root>/scannetv2-labels.combined.tsv and scannetv2_{train,val,test}.txt.
+defaults:
+  - scannet_schema
+  - _self_
+root: ${oc.env:SCANNET_ROOT,data/scannet}
+scenes: null  # or [scene0011_00, ...]; exclusive with split
+split: val
+frame_stride: 10  # OV-MAP: every 10th frame
+max_frames: null
+load_gt: true
+depth_scale: 1000.0

@@ -1,0 +1,509 @@
+"""`FolderDataset` (``dataset=folder``): your own posed RGB-D frames in a simple folder layout.
+
+See ``docs/own-rgbd.md``. Layout::
+
+    <root>/<scene>/color/<stem>.jpg|png   colour (any size)
+    <root>/<scene>/depth/<stem>.png       16-bit depth, metres = value / depth_scale
+    <root>/<scene>/poses/<stem>.txt       4×4 camera-to-world, OpenCV camera axes
+    <root>/<scene>/intrinsics.txt|json    3×3 K of the depth image (json may add "color")
+    <root>/<scene>/mesh.ply | cloud.ply   optional; otherwise a TSDF mesh is fused and cached
+
+When no mesh is given, one is fused from the frames (open3d ``ScalableTSDFVolume``) and cached as
+``<scene>/mesh_tsdf.ply`` with its parameters in ``mesh_tsdf.json``; it is rebuilt when a frame
+file is newer or the parameters / frames differ.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from ovmap.data.base import Dataset
+from ovmap.data.imageio import (
+    MeshData,
+    image_size,
+    intrinsics_matrix,
+    natural_key,
+    read_color,
+    read_depth,
+    read_mesh,
+    read_pose_txt,
+    scale_intrinsics,
+    write_color,
+    write_depth,
+    write_mesh,
+    write_pose_txt,
+)
+from ovmap.data.types import Frame, FrameSource, Scene
+from ovmap.errors import InputError
+from ovmap.utils.io import write_json_atomic, write_text_atomic
+
+log = logging.getLogger(__name__)
+
+_COLOR_SUFFIXES = (".jpg", ".jpeg", ".png")
+TSDF_MESH = "mesh_tsdf.ply"
+_TSDF_META = "mesh_tsdf.json"
+
+
+def _k_from_json(obj: object, path: Path, where: str) -> Tensor:
+    if isinstance(obj, dict) and "K" in obj:
+        K = np.asarray(obj["K"], dtype=np.float64)
+        if K.shape != (3, 3):
+            raise InputError(f"{where}K must be 3×3; got shape {K.shape}", path=path)
+        return torch.from_numpy(K.astype(np.float32))
+    if isinstance(obj, dict) and all(k in obj for k in ("fx", "fy", "cx", "cy")):
+        return intrinsics_matrix(
+            float(obj["fx"]), float(obj["fy"]), float(obj["cx"]), float(obj["cy"])
+        )
+    raise InputError(
+        f'{where}intrinsics must be {{"fx", "fy", "cx", "cy"}} or {{"K": [[...], [...], [...]]}}',
+        path=path,
+    )
+
+
+def read_intrinsics(folder: str | Path) -> tuple[Tensor, Tensor | None, Path]:
+    """Reads ``intrinsics.txt`` (3×3, or a 4×4 whose top-left is K) or ``intrinsics.json``.
+
+    Returns:
+        (depth K (3, 3) float32, colour K (3, 3) float32 or None, the file read).
+    """
+    folder = Path(folder)
+    txt, js = folder / "intrinsics.txt", folder / "intrinsics.json"
+    if js.is_file():
+        try:
+            obj = json.loads(js.read_text())
+        except json.JSONDecodeError as error:
+            raise InputError(f"not valid JSON: {error}", path=js) from None
+        K = _k_from_json(obj, js, "")
+        color = obj.get("color") if isinstance(obj, dict) else None
+        rgb_K = None if color is None else _k_from_json(color, js, '"color": ')
+        return K, rgb_K, js
+    if txt.is_file():
+        try:
+            values = np.array(txt.read_text().split(), dtype=np.float64)
+        except ValueError:
+            raise InputError("intrinsics file holds a non-number", path=txt) from None
+        if values.size == 9:
+            K = values.reshape(3, 3)
+        elif values.size == 16:
+            K = values.reshape(4, 4)[:3, :3]
+        else:
+            raise InputError(f"intrinsics must be 3×3 (9 numbers); got {values.size}", path=txt)
+        return torch.from_numpy(K.astype(np.float32)), None, txt
+    raise InputError("no intrinsics.txt or intrinsics.json", path=folder)
+
+
+class FolderFrameSource(FrameSource):
+    """Lazy frames of one folder scene.
+
+    Args:
+        stems: frame stems (after stride), used as ``Frame.name``.
+        colors, depths: image paths per stem.
+        poses: (T, 4, 4) float32 camera-to-world.
+        K: (3, 3) float32 depth intrinsics; ``rgb_K`` the colour ones or None (same size).
+        depth_size, color_size: (H, W) every depth / colour image must have.
+        depth_scale: depth PNG value per metre.
+    """
+
+    def __init__(
+        self,
+        stems: list[str],
+        colors: list[Path],
+        depths: list[Path],
+        poses: Tensor,
+        K: Tensor,
+        rgb_K: Tensor | None,
+        depth_size: tuple[int, int],
+        color_size: tuple[int, int],
+        depth_scale: float,
+    ):
+        self.stems, self.colors, self.depths = stems, colors, depths
+        self._poses, self.K, self.rgb_K = poses, K, rgb_K
+        self.depth_size, self.color_size, self.depth_scale = depth_size, color_size, depth_scale
+
+    def __len__(self) -> int:
+        return len(self.stems)
+
+    def load(self, i: int) -> Frame:
+        rgb = read_color(self.colors[i])
+        depth = read_depth(self.depths[i], self.depth_scale)
+        for path, got, want, what in (
+            (self.colors[i], tuple(rgb.shape[:2]), self.color_size, "colour"),
+            (self.depths[i], tuple(depth.shape), self.depth_size, "depth"),
+        ):
+            if got != want:
+                raise InputError(
+                    f"{what} image is {got[1]}×{got[0]} (W×H) but the scene's first {what} "
+                    f"image is {want[1]}×{want[0]}",
+                    path=path,
+                )
+        return Frame(
+            rgb=rgb,
+            depth=depth,
+            K=self.K.clone(),
+            cam_to_world=self._poses[i].clone(),
+            index=i,
+            name=self.stems[i],
+            rgb_K=None if self.rgb_K is None else self.rgb_K.clone(),
+        )
+
+    def poses(self) -> Tensor:
+        return self._poses.clone()
+
+    def intrinsics(self) -> Tensor:
+        return self.K.expand(len(self), 3, 3).clone()
+
+
+def _stems(folder: Path, suffixes: tuple[str, ...], what: str) -> dict[str, Path]:
+    if not folder.is_dir():
+        raise InputError(f"{what} folder does not exist", path=folder)
+    found: dict[str, Path] = {}
+    for p in folder.iterdir():
+        if p.is_file() and p.suffix.lower() in suffixes and not p.name.startswith("."):
+            if p.stem in found:
+                raise InputError(
+                    f"two {what} files share the stem {p.stem!r}: {found[p.stem].name}, {p.name}",
+                    path=p,
+                )
+            found[p.stem] = p
+    return found
+
+
+def fuse_tsdf(frames: FrameSource, voxel: float, trunc: float, max_depth: float) -> MeshData:
+    """Fuses frames into a triangle mesh with open3d's ``ScalableTSDFVolume`` (CPU).
+
+    Colour of a different size is sampled at each depth pixel through ``rgb_K · K⁻¹`` (colour and
+    depth share the optical centre), so any pair of intrinsics works.
+
+    Args:
+        frames: posed RGB-D frames (depth K, OpenCV camera-to-world).
+        voxel: voxel size in metres; trunc: SDF truncation in metres; max_depth: depth beyond
+            this (metres) is ignored.
+
+    Returns:
+        The extracted mesh: points (N, 3) float32, colors (N, 3) uint8, faces (F, 3) int64.
+    """
+    import open3d as o3d
+
+    integration = o3d.pipelines.integration
+    volume = integration.ScalableTSDFVolume(
+        voxel_length=float(voxel),
+        sdf_trunc=float(trunc),
+        color_type=integration.TSDFVolumeColorType.RGB8,
+    )
+    lo, hi = _integrate(volume, frames, max_depth)
+    mesh = volume.extract_triangle_mesh()
+    if len(mesh.vertices) == 0 and np.isfinite(lo).all():
+        # Some open3d 0.20 CPU builds integrate nothing into the hashed (scalable) volume; a dense
+        # cube over the observed points gives the same surface at bounded memory.
+        length = float((hi - lo).max()) + 4.0 * trunc
+        resolution = min(_MAX_UNIFORM_RES, int(np.ceil(length / voxel)))
+        log.info(
+            "scalable TSDF came back empty; fusing again in a %d³ uniform volume (%.3f m voxels)",
+            resolution,
+            length / resolution,
+        )
+        volume = integration.UniformTSDFVolume(
+            length=length,
+            resolution=resolution,
+            sdf_trunc=float(trunc),
+            color_type=integration.TSDFVolumeColorType.RGB8,
+            origin=(lo - 2.0 * trunc).reshape(3, 1),
+        )
+        _integrate(volume, frames, max_depth)
+        mesh = volume.extract_triangle_mesh()
+    points = np.asarray(mesh.vertices)
+    if points.shape[0] == 0:
+        raise InputError(
+            "TSDF fusion produced no surface: check depth_scale, max_depth and the poses"
+        )
+    colors = np.clip(np.rint(np.asarray(mesh.vertex_colors) * 255.0), 0, 255).astype(np.uint8)
+    faces = np.asarray(mesh.triangles).astype(np.int64)
+    return MeshData(
+        torch.from_numpy(points.astype(np.float32)),
+        torch.from_numpy(colors),
+        torch.from_numpy(faces),
+    )
+
+
+_MAX_UNIFORM_RES = 512
+
+
+def _integrate(volume, frames: FrameSource, max_depth: float) -> tuple[np.ndarray, np.ndarray]:
+    """Integrates every frame into an open3d TSDF volume; returns the (3,) world bounds seen."""
+    import open3d as o3d
+
+    lo, hi = np.full(3, np.inf), np.full(3, -np.inf)
+    for i in range(len(frames)):
+        f = frames.load(i)
+        h, w = f.image_size
+        K = f.K.to(torch.float64)
+        rgb = f.rgb.numpy()
+        if f.rgb_K is not None:
+            rgb = _color_at_depth_pixels(rgb, f.rgb_K.to(torch.float64) @ torch.linalg.inv(K), h, w)
+        depth = np.ascontiguousarray(f.depth.numpy(), dtype=np.float32)
+        rgbd = o3d.geometry.RGBDImage.create_from_color_and_depth(
+            o3d.geometry.Image(np.ascontiguousarray(rgb)),
+            o3d.geometry.Image(depth),
+            depth_scale=1.0,
+            depth_trunc=float(max_depth),
+            convert_rgb_to_intensity=False,
+        )
+        intr = o3d.camera.PinholeCameraIntrinsic(
+            w, h, float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2])
+        )
+        cam_to_world = f.cam_to_world.to(torch.float64).numpy()
+        volume.integrate(rgbd, intr, np.linalg.inv(cam_to_world))
+        v, u = np.nonzero((depth > 0) & (depth <= max_depth))
+        if v.size:
+            z = depth[v, u].astype(np.float64)
+            x = (u - float(K[0, 2])) / float(K[0, 0]) * z
+            y = (v - float(K[1, 2])) / float(K[1, 1]) * z
+            world = np.stack([x, y, z], 1) @ cam_to_world[:3, :3].T + cam_to_world[:3, 3]
+            lo, hi = np.minimum(lo, world.min(0)), np.maximum(hi, world.max(0))
+    return lo, hi
+
+
+def _color_at_depth_pixels(rgb: np.ndarray, H: Tensor, h: int, w: int) -> np.ndarray:
+    """(h, w, 3) colour sampled (nearest) at the depth pixels mapped by homography ``H``."""
+    v, u = np.meshgrid(
+        np.arange(h, dtype=np.float64), np.arange(w, dtype=np.float64), indexing="ij"
+    )
+    pix = np.stack([u, v, np.ones_like(u)], -1) @ H.numpy().T  # (h, w, 3)
+    uc = np.rint(pix[..., 0] / pix[..., 2]).astype(np.int64)
+    vc = np.rint(pix[..., 1] / pix[..., 2]).astype(np.int64)
+    hc, wc = rgb.shape[:2]
+    inside = (uc >= 0) & (uc < wc) & (vc >= 0) & (vc < hc)
+    out = np.zeros((h, w, 3), np.uint8)
+    out[inside] = rgb[vc[inside], uc[inside]]
+    return out
+
+
+class FolderDataset(Dataset):
+    """Posed RGB-D frames from your own sensor in the layout of ``docs/own-rgbd.md``.
+
+    Args:
+        root: a folder of scene folders, or one scene folder itself (it has ``color/``).
+        scenes: scene folder names under ``root``; None = every sub-folder with ``color/``
+            (or ``root`` itself, named after the folder).
+        depth_scale: depth PNG value per metre (1000 = millimetres).
+        frame_stride: keep every n-th frame (stems in natural order).
+        max_frames: keep at most this many frames after the stride; None = all.
+        tsdf_voxel, tsdf_trunc, max_depth: TSDF fusion voxel size, truncation and depth cut-off
+            (metres), used only when the scene has no ``mesh.ply`` / ``cloud.ply``.
+
+    When colour and depth differ in size and ``intrinsics.json`` has no ``"color"`` entry, the
+    colour K is the depth K scaled by the size ratio (``scale_intrinsics``).
+    """
+
+    name = "folder"
+
+    def __init__(
+        self,
+        root: str,
+        scenes: list[str] | None = None,
+        depth_scale: float = 1000.0,
+        frame_stride: int = 1,
+        max_frames: int | None = None,
+        tsdf_voxel: float = 0.02,
+        tsdf_trunc: float = 0.08,
+        max_depth: float = 4.0,
+    ):
+        self.root = Path(root)
+        if not self.root.is_dir():
+            raise InputError("folder dataset root does not exist", path=self.root)
+        if int(frame_stride) < 1:
+            raise InputError(f"frame_stride must be >= 1; got {frame_stride}")
+        if max_frames is not None and int(max_frames) < 1:
+            raise InputError(f"max_frames must be >= 1 or None; got {max_frames}")
+        if min(depth_scale, tsdf_voxel, tsdf_trunc, max_depth) <= 0:
+            raise InputError(
+                "depth_scale, tsdf_voxel, tsdf_trunc and max_depth must be > 0; got "
+                f"{depth_scale}, {tsdf_voxel}, {tsdf_trunc}, {max_depth}"
+            )
+        self.depth_scale = float(depth_scale)
+        self.frame_stride = int(frame_stride)
+        self.max_frames = None if max_frames is None else int(max_frames)
+        self.tsdf = {
+            "voxel": float(tsdf_voxel),
+            "trunc": float(tsdf_trunc),
+            "max_depth": float(max_depth),
+        }
+        self._folders: dict[str, Path] = {}
+        if (self.root / "color").is_dir():
+            self._folders[self.root.resolve().name] = self.root
+        else:
+            for p in sorted(self.root.iterdir(), key=lambda p: natural_key(p.name)):
+                if (p / "color").is_dir():
+                    self._folders[p.name] = p
+        if scenes is not None:
+            wanted = [str(s) for s in scenes]
+            for s in wanted:
+                if s not in self._folders:
+                    raise InputError(f"scene {s!r} has no color/ folder", path=self.root / s)
+            self._folders = {s: self._folders[s] for s in wanted}
+        if not self._folders:
+            raise InputError(
+                "no scene found (a scene folder holds color/, depth/, poses/)", path=self.root
+            )
+
+    def scene_names(self) -> list[str]:
+        return list(self._folders)
+
+    def frame_source(self, name: str) -> FolderFrameSource:
+        """The scene's frames (stride and ``max_frames`` applied); reads poses and headers only."""
+        folder = self._folder(name)
+        colors = _stems(folder / "color", _COLOR_SUFFIXES, "colour")
+        depths = _stems(folder / "depth", (".png",), "depth")
+        poses = _stems(folder / "poses", (".txt",), "pose")
+        if not colors:
+            raise InputError("no colour images (.jpg/.png)", path=folder / "color")
+        for stem in sorted(set(colors) | set(depths) | set(poses), key=natural_key):
+            for found, sub, ext in (
+                (colors, "color", ".jpg|.png"),
+                (depths, "depth", ".png"),
+                (poses, "poses", ".txt"),
+            ):
+                if stem not in found:
+                    raise InputError(
+                        f"frame {stem!r} has no {sub} file (every stem needs color/, depth/ "
+                        "and poses/ files)",
+                        path=folder / sub / f"{stem}{ext}",
+                    )
+        stems = sorted(colors, key=natural_key)[:: self.frame_stride][: self.max_frames]
+        K, rgb_K, _ = read_intrinsics(folder)
+        depth_size = image_size(depths[stems[0]], "depth image")
+        color_size = image_size(colors[stems[0]], "colour image")
+        if color_size != depth_size and rgb_K is None:
+            rgb_K = scale_intrinsics(K, depth_size, color_size)
+        elif color_size == depth_size and rgb_K is not None and torch.equal(rgb_K, K):
+            rgb_K = None
+        pose_t = torch.stack([read_pose_txt(poses[s]) for s in stems])
+        return FolderFrameSource(
+            stems,
+            [colors[s] for s in stems],
+            [depths[s] for s in stems],
+            pose_t,
+            K,
+            rgb_K,
+            depth_size,
+            color_size,
+            self.depth_scale,
+        )
+
+    def _folder(self, name: str) -> Path:
+        if name not in self._folders:
+            raise InputError(
+                f"unknown scene {name!r}; this dataset has {', '.join(self._folders)}",
+                path=self.root,
+            )
+        return self._folders[name]
+
+    def _tsdf_mesh(self, folder: Path, frames: FolderFrameSource) -> tuple[MeshData, Path, str]:
+        path, meta_path = folder / TSDF_MESH, folder / _TSDF_META
+        want = {
+            **self.tsdf,
+            "depth_scale": self.depth_scale,
+            "frames": frames.stems,
+        }
+        if path.is_file() and meta_path.is_file():
+            try:
+                have = json.loads(meta_path.read_text())
+            except json.JSONDecodeError:
+                have = None
+            inputs = [*frames.colors, *frames.depths]
+            inputs += [folder / "poses" / f"{s}.txt" for s in frames.stems]
+            inputs += [
+                p for p in (folder / "intrinsics.txt", folder / "intrinsics.json") if p.is_file()
+            ]
+            newest = max(p.stat().st_mtime_ns for p in inputs)
+            if have == want and newest <= path.stat().st_mtime_ns:
+                log.info("folder %s: reusing cached TSDF mesh %s", folder.name, path)
+                return read_mesh(path), path, "tsdf-cached"
+            log.info(
+                "folder %s: cached TSDF mesh is stale (frames or parameters changed)", folder.name
+            )
+        log.info(
+            "folder %s: no mesh.ply / cloud.ply, fusing %d frames by TSDF (voxel %.3f m, trunc "
+            "%.3f m, max depth %.1f m)",
+            folder.name,
+            len(frames),
+            self.tsdf["voxel"],
+            self.tsdf["trunc"],
+            self.tsdf["max_depth"],
+        )
+        mesh = fuse_tsdf(frames, self.tsdf["voxel"], self.tsdf["trunc"], self.tsdf["max_depth"])
+        meta_path.unlink(missing_ok=True)
+        write_mesh(path, mesh.points, mesh.colors, mesh.faces)
+        write_json_atomic(meta_path, want)
+        log.info("folder %s: wrote %s (%d vertices)", folder.name, path, mesh.points.shape[0])
+        # read back so a fresh build and a cached load give identical tensors
+        return read_mesh(path), path, "tsdf"
+
+    def load_scene(self, name: str) -> Scene:
+        folder = self._folder(name)
+        frames = self.frame_source(name)
+        for candidate, kind in ((folder / "mesh.ply", "mesh"), (folder / "cloud.ply", "cloud")):
+            if candidate.is_file():
+                mesh, mesh_path, source = read_mesh(candidate), candidate, kind
+                break
+        else:
+            mesh, mesh_path, source = self._tsdf_mesh(folder, frames)
+        return Scene(
+            name=name,
+            points=mesh.points,
+            colors=mesh.colors,
+            faces=mesh.faces,
+            frames=frames,
+            meta={
+                "root": str(folder),
+                "mesh": str(mesh_path),
+                "mesh_source": source,
+                "frame_stride": self.frame_stride,
+            },
+        )
+
+
+def write_folder_scene(
+    scene: Scene,
+    folder: str | Path,
+    depth_scale: float = 1000.0,
+    color_ext: str = ".png",
+    write_scene_mesh: bool = True,
+    intrinsics_format: str = "json",
+) -> Path:
+    """Writes a scene's frames (and optionally its mesh as ``mesh.ply``) in the folder layout.
+
+    Stems are ``%06d`` frame indices; intrinsics go to ``intrinsics.json`` (``"K"``, plus
+    ``"color"`` when the frames carry ``rgb_K``) or ``intrinsics.txt`` (3×3; needs one size).
+
+    Returns:
+        ``folder``.
+    """
+    folder = Path(folder)
+    for i in range(len(scene.frames)):
+        f = scene.frames[i]
+        stem = f"{i:06d}"
+        write_color(folder / "color" / f"{stem}{color_ext}", f.rgb)
+        write_depth(folder / "depth" / f"{stem}.png", f.depth, depth_scale)
+        write_pose_txt(folder / "poses" / f"{stem}.txt", f.cam_to_world)
+        if i == 0:
+            K = f.K.to(torch.float64).tolist()
+            if intrinsics_format == "json":
+                obj: dict = {"K": K}
+                if f.rgb_K is not None:
+                    obj["color"] = {"K": f.rgb_K.to(torch.float64).tolist()}
+                write_json_atomic(folder / "intrinsics.json", obj)
+            else:
+                write_text_atomic(
+                    folder / "intrinsics.txt",
+                    "".join(" ".join(repr(v) for v in r) + "\n" for r in K),
+                )
+    if write_scene_mesh:
+        write_mesh(folder / "mesh.ply", scene.points, scene.colors, scene.faces)
+    return folder

@@ -1,0 +1,304 @@
+"""`ReplicaDataset` (``dataset=replica``): Replica scans in the NICE-SLAM layout, and a writer for it.
+
+Layout (NICE-SLAM's ``Replica.zip``)::
+
+    <root>/<scene>/results/frame%06d.jpg   colour, width × height
+    <root>/<scene>/results/depth%06d.png   uint16, metres = value / depth_scale
+    <root>/<scene>/traj.txt                one 4×4 camera-to-world per line (16 numbers)
+    <root>/<scene>_mesh.ply                (or <root>/<scene>/<scene>_mesh.ply)
+    <gt_dir or root/ground_truth>/<scene>.txt   optional GT, one label_id*1000+instance per vertex
+"""
+
+from __future__ import annotations
+
+import logging
+import re
+from pathlib import Path
+
+from torch import Tensor
+
+from ovmap.data.base import Dataset
+from ovmap.data.imageio import (
+    image_size,
+    intrinsics_matrix,
+    read_color,
+    read_depth,
+    read_gt_txt,
+    read_mesh,
+    read_traj_txt,
+    write_color,
+    write_depth,
+    write_mesh,
+    write_traj_txt,
+)
+from ovmap.data.types import Frame, FrameSource, GroundTruth, Scene
+from ovmap.errors import InputError
+from ovmap.utils.io import write_text_atomic
+
+log = logging.getLogger(__name__)
+
+_COLOR = re.compile(r"frame(\d+)\.(jpg|jpeg|png)", re.IGNORECASE)
+_DEPTH = re.compile(r"depth(\d+)\.png", re.IGNORECASE)
+
+
+def _check_size(path: Path, hw: tuple[int, int], expected: tuple[int, int], what: str) -> None:
+    if hw != expected:
+        raise InputError(
+            f"{what} is {hw[1]}×{hw[0]} (W×H) but the dataset is configured for "
+            f"{expected[1]}×{expected[0]} (width × height)",
+            path=path,
+        )
+
+
+class ReplicaFrameSource(FrameSource):
+    """Lazy Replica frames: colour and depth share one size and the intrinsics ``K``.
+
+    Args:
+        colors: colour image paths, one per frame (after stride).
+        depths: depth image paths, same order.
+        poses: (T, 4, 4) float32 camera-to-world.
+        K: (3, 3) float32 intrinsics of both images.
+        size: (H, W) every image must have.
+        depth_scale: depth PNG value per metre.
+    """
+
+    def __init__(
+        self,
+        colors: list[Path],
+        depths: list[Path],
+        poses: Tensor,
+        K: Tensor,
+        size: tuple[int, int],
+        depth_scale: float,
+    ):
+        self.colors, self.depths = colors, depths
+        self._poses, self.K, self.size, self.depth_scale = poses, K, size, depth_scale
+
+    def __len__(self) -> int:
+        return len(self.colors)
+
+    def load(self, i: int) -> Frame:
+        rgb = read_color(self.colors[i])
+        _check_size(self.colors[i], tuple(rgb.shape[:2]), self.size, "colour image")
+        depth = read_depth(self.depths[i], self.depth_scale)
+        _check_size(self.depths[i], tuple(depth.shape), self.size, "depth image")
+        return Frame(
+            rgb=rgb,
+            depth=depth,
+            K=self.K.clone(),
+            cam_to_world=self._poses[i].clone(),
+            index=i,
+            name=self.colors[i].stem,
+        )
+
+    def poses(self) -> Tensor:
+        return self._poses.clone()
+
+    def intrinsics(self) -> Tensor:
+        return self.K.expand(len(self), 3, 3).clone()
+
+
+class ReplicaDataset(Dataset):
+    """Replica in the NICE-SLAM layout (``dataset=replica``).
+
+    Args:
+        root: folder holding ``<scene>/`` and ``<scene>_mesh.ply``.
+        scenes: scene names; None = those of the 8 protocol scenes (office0-4, room0-2) found
+            under ``root`` (an error when there are none).
+        frame_stride: keep every n-th frame (OV-MAP: 10).
+        max_frames: keep at most this many frames after the stride; None = all.
+        width, height: image size every frame must have.
+        fx, fy, cx, cy: intrinsics shared by colour and depth (pixel centres at integers).
+        depth_scale: depth PNG value per metre.
+        gt_dir: folder of ``<scene>.txt`` GT files; None = ``<root>/ground_truth`` when present.
+            With an explicit ``gt_dir`` a missing file is an error; otherwise the scene has no GT.
+
+    Frame names are the colour file stems (``frame000120``); ``Frame.index`` counts kept frames.
+    """
+
+    name = "replica"
+
+    def __init__(
+        self,
+        root: str,
+        scenes: list[str] | None = None,
+        frame_stride: int = 10,
+        max_frames: int | None = None,
+        width: int = 1200,
+        height: int = 680,
+        fx: float = 600.0,
+        fy: float = 600.0,
+        cx: float = 599.5,
+        cy: float = 339.5,
+        depth_scale: float = 6553.5,
+        gt_dir: str | None = None,
+    ):
+        self.root = Path(root)
+        if not self.root.is_dir():
+            raise InputError("Replica root folder does not exist", path=self.root)
+        if int(frame_stride) < 1:
+            raise InputError(f"frame_stride must be >= 1; got {frame_stride}")
+        if max_frames is not None and int(max_frames) < 1:
+            raise InputError(f"max_frames must be >= 1 or None; got {max_frames}")
+        if depth_scale <= 0 or width < 1 or height < 1:
+            raise InputError(
+                f"depth_scale, width and height must be > 0; got {depth_scale}, {width}, {height}"
+            )
+        self.frame_stride = int(frame_stride)
+        self.max_frames = None if max_frames is None else int(max_frames)
+        self.size = (int(height), int(width))
+        self.K = intrinsics_matrix(fx, fy, cx, cy)
+        self.depth_scale = float(depth_scale)
+        self.gt_dir = Path(gt_dir) if gt_dir is not None else None
+        if scenes is None:
+            from eval.classes import replica_scenes
+
+            self.scenes = [s for s in replica_scenes() if (self.root / s).is_dir()]
+            if not self.scenes:
+                raise InputError(
+                    f"no Replica protocol scene ({', '.join(replica_scenes())}) found",
+                    path=self.root,
+                )
+        else:
+            self.scenes = [str(s) for s in scenes]
+            for s in self.scenes:
+                if not (self.root / s).is_dir():
+                    raise InputError(
+                        f"Replica scene folder {s!r} does not exist", path=self.root / s
+                    )
+
+    def scene_names(self) -> list[str]:
+        return list(self.scenes)
+
+    def _mesh_path(self, name: str) -> Path:
+        for path in (self.root / f"{name}_mesh.ply", self.root / name / f"{name}_mesh.ply"):
+            if path.is_file():
+                return path
+        raise InputError(
+            f"Replica mesh not found (also looked for {self.root / name / f'{name}_mesh.ply'})",
+            path=self.root / f"{name}_mesh.ply",
+        )
+
+    def _gt_path(self, name: str) -> Path | None:
+        if self.gt_dir is not None:
+            return self.gt_dir / f"{name}.txt"
+        path = self.root / "ground_truth" / f"{name}.txt"
+        return path if path.is_file() else None
+
+    def frame_source(self, name: str) -> ReplicaFrameSource:
+        """The scene's frames (stride and ``max_frames`` applied), checked without decoding."""
+        folder = self.root / name
+        results = folder / "results"
+        if not results.is_dir():
+            raise InputError("Replica results folder does not exist", path=results)
+        colors: dict[int, Path] = {}
+        depths: dict[int, Path] = {}
+        for p in results.iterdir():
+            if m := _COLOR.fullmatch(p.name):
+                colors[int(m.group(1))] = p
+            elif m := _DEPTH.fullmatch(p.name):
+                depths[int(m.group(1))] = p
+        if not colors:
+            raise InputError("no colour images frame*.jpg", path=results)
+        if len(colors) != len(depths):
+            raise InputError(
+                f"{len(colors)} colour images (frame*.jpg) but {len(depths)} depth images "
+                "(depth*.png)",
+                path=results,
+            )
+        missing = sorted(set(colors) - set(depths))
+        if missing:
+            raise InputError(
+                f"no depth image for colour image {colors[missing[0]].name}",
+                path=results / f"depth{missing[0]:06d}.png",
+            )
+        numbers = sorted(colors)
+        traj_path = folder / "traj.txt"
+        poses = read_traj_txt(traj_path)
+        if poses.shape[0] != len(numbers):
+            raise InputError(
+                f"trajectory has {poses.shape[0]} poses but there are {len(numbers)} frames",
+                path=traj_path,
+            )
+        keep = list(range(0, len(numbers), self.frame_stride))[: self.max_frames]
+        color_paths = [colors[numbers[k]] for k in keep]
+        depth_paths = [depths[numbers[k]] for k in keep]
+        # check the first pair from the headers, so a misconfigured size fails before any work
+        _check_size(color_paths[0], image_size(color_paths[0]), self.size, "colour image")
+        _check_size(depth_paths[0], image_size(depth_paths[0]), self.size, "depth image")
+        return ReplicaFrameSource(
+            color_paths, depth_paths, poses[keep], self.K, self.size, self.depth_scale
+        )
+
+    def load_scene(self, name: str) -> Scene:
+        if name not in self.scenes:
+            raise InputError(
+                f"unknown Replica scene {name!r}; this dataset has {', '.join(self.scenes)}",
+                path=self.root,
+            )
+        frames = self.frame_source(name)
+        mesh_path = self._mesh_path(name)
+        mesh = read_mesh(mesh_path)
+        gt_path = self._gt_path(name)
+        gt = None
+        if gt_path is not None:
+            gt = GroundTruth(read_gt_txt(gt_path, mesh.points.shape[0]))
+        log.info(
+            "replica %s: %d frames (stride %d), %d vertices from %s, GT %s",
+            name,
+            len(frames),
+            self.frame_stride,
+            mesh.points.shape[0],
+            mesh_path,
+            gt_path or "none",
+        )
+        return Scene(
+            name=name,
+            points=mesh.points,
+            colors=mesh.colors,
+            faces=mesh.faces,
+            frames=frames,
+            gt=gt,
+            meta={
+                "root": str(self.root / name),
+                "mesh": str(mesh_path),
+                "gt": None if gt_path is None else str(gt_path),
+                "frame_stride": self.frame_stride,
+            },
+        )
+
+
+def write_replica_scene(
+    scene: Scene,
+    root: str | Path,
+    name: str | None = None,
+    depth_scale: float = 6553.5,
+    gt_dir: str | Path | None = None,
+) -> Path:
+    """Writes a scene (e.g. a synthetic one) in the NICE-SLAM Replica layout.
+
+    Colour is written as JPEG ``frame%06d.jpg``, depth as 16-bit ``depth%06d.png``, poses to
+    ``traj.txt``, the mesh to ``<root>/<name>_mesh.ply`` and, when the scene has GT, ids to
+    ``<gt_dir or root/ground_truth>/<name>.txt``. Frames must have colour and depth of one size.
+
+    Returns:
+        The scene folder ``<root>/<name>``.
+    """
+    root = Path(root)
+    name = name or scene.name
+    results = root / name / "results"
+    results.mkdir(parents=True, exist_ok=True)
+    for i in range(len(scene.frames)):
+        f = scene.frames[i]
+        if f.rgb_K is not None:
+            raise InputError(f"frame {i}: the Replica layout needs colour and depth of one size")
+        write_color(results / f"frame{i:06d}.jpg", f.rgb)
+        write_depth(results / f"depth{i:06d}.png", f.depth, depth_scale)
+    write_traj_txt(root / name / "traj.txt", scene.frames.poses())
+    write_mesh(root / f"{name}_mesh.ply", scene.points, scene.colors, scene.faces)
+    if scene.gt is not None:
+        gt_folder = Path(gt_dir) if gt_dir is not None else root / "ground_truth"
+        gt_folder.mkdir(parents=True, exist_ok=True)
+        ids = scene.gt.instance_ids.tolist()
+        write_text_atomic(gt_folder / f"{name}.txt", "".join(f"{v}\n" for v in ids))
+    return root / name

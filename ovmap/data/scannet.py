@@ -1,0 +1,551 @@
+"""ScanNet v2 scenes (``dataset=scannet``): mesh, segs, aggregation GT and SensReader frames.
+
+Layout read (and written by ``write_scannet_scene``), per scene ``<root>/scans/<scene>/``::
+
+    <scene>_vh_clean_2.ply                  mesh: float x y z, uchar rgb(a), triangle faces
+    <scene>_vh_clean_2.0.010000.segs.json   segIndices per vertex (→ scene.superpoints)
+    <scene>.aggregation.json                segGroups: objectId, label (raw category), segments
+    <scene>.txt                             "key = value" meta (colorWidth, fx_depth, ...), optional
+    color/<i>.jpg  depth/<i>.png (uint16, depth_scale units per metre, 0 = invalid)
+    pose/<i>.txt (4×4 camera-to-world)      intrinsic/intrinsic_{color,depth}.txt (4×4 or 3×3)
+
+plus ``<root>/scannetv2-labels.combined.tsv`` (raw category → ScanNet200 id) and the split
+files ``<root>/scannetv2_{train,val,test}.txt``. Test-split scenes may live in
+``<root>/scans_test/``. Colour (1296×968) and depth (640×480) keep their own sizes:
+``Frame.K`` is the depth intrinsics and ``Frame.rgb_K`` the colour intrinsics.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import warnings
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+import torch
+from PIL import Image, UnidentifiedImageError
+from torch import Tensor
+
+from eval.classes import scannet200_classes
+from ovmap.data.base import Dataset
+from ovmap.data.labels import LABEL_MAP_NAME, read_label_map, write_label_map
+from ovmap.data.plyio import read_ply, write_ply
+from ovmap.data.types import Frame, FrameSource, GroundTruth, Scene
+from ovmap.errors import InputError
+from ovmap.ops.superpoints import read_segs_json, segment_mesh, write_segs_json
+from ovmap.utils.io import atomic_path, write_json_atomic, write_text_atomic
+
+logger = logging.getLogger(__name__)
+
+SPLITS = ("train", "val", "test")
+_SCAN_DIRS = ("scans", "scans_test")
+_IMAGE_ERRORS = (OSError, UnidentifiedImageError, SyntaxError, ValueError)
+
+
+def _mesh_path(scene_dir: Path) -> Path:
+    return scene_dir / f"{scene_dir.name}_vh_clean_2.ply"
+
+
+def _segs_path(scene_dir: Path) -> Path:
+    return scene_dir / f"{scene_dir.name}_vh_clean_2.0.010000.segs.json"
+
+
+def _aggregation_path(scene_dir: Path) -> Path:
+    return scene_dir / f"{scene_dir.name}.aggregation.json"
+
+
+def read_matrix(path: Path, what: str, sizes: tuple[int, ...] = (16,)) -> np.ndarray:
+    """Reads a whitespace-separated matrix file (pose or intrinsics) as float64.
+
+    Args:
+        path: the txt file.
+        what: what the file holds, for messages (``"pose"``).
+        sizes: accepted numbers of values: 16 → (4, 4), 9 → (3, 3).
+
+    Raises:
+        InputError: naming the file when it is missing, not numbers, or of the wrong size.
+    """
+    try:
+        words = path.read_text().split()
+    except FileNotFoundError:
+        raise InputError(f"{what} file not found", path=path) from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise InputError(f"cannot read the {what} file ({exc})", path=path) from None
+    try:
+        values = np.array([float(w) for w in words], dtype=np.float64)
+    except ValueError:
+        raise InputError(f"{what} file must hold only numbers", path=path) from None
+    if values.size not in sizes:
+        shapes = " or ".join(f"{math.isqrt(s)}×{math.isqrt(s)}" for s in sizes)
+        raise InputError(f"{what} must be a {shapes} matrix; got {values.size} numbers", path=path)
+    side = math.isqrt(values.size)
+    return values.reshape(side, side)
+
+
+def read_scene_info(path: Path) -> dict[str, str]:
+    """Reads ScanNet's ``<scene>.txt`` (``key = value`` lines); {} when the file is absent."""
+    try:
+        text = path.read_text()
+    except FileNotFoundError:
+        return {}
+    except (OSError, UnicodeDecodeError) as exc:
+        raise InputError(f"cannot read the scene info file ({exc})", path=path) from None
+    info = {}
+    for line in text.splitlines():
+        key, sep, value = line.partition("=")
+        if sep:
+            info[key.strip()] = value.strip()
+    return info
+
+
+def _intrinsics(scene_dir: Path, which: str, info: dict[str, str]) -> Tensor:
+    """(3, 3) float32 intrinsics of ``which`` (``color`` / ``depth``): the intrinsic/ file, else
+    ``fx_<which>`` … in ``<scene>.txt``."""
+    path = scene_dir / "intrinsic" / f"intrinsic_{which}.txt"
+    keys = [f"{k}_{which}" for k in ("fx", "fy", "mx", "my")]
+    if not path.exists() and all(k in info for k in keys):
+        try:
+            fx, fy, cx, cy = (float(info[k]) for k in keys)
+        except ValueError:
+            raise InputError(
+                f"non-numeric {which} intrinsics", path=scene_dir / f"{scene_dir.name}.txt"
+            ) from None
+        k = np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1]], dtype=np.float64)
+    else:
+        k = read_matrix(path, f"{which} intrinsics", (16, 9))[:3, :3]
+    if not np.isfinite(k).all():
+        raise InputError(f"{which} intrinsics must be finite", path=path)
+    return torch.from_numpy(k.astype(np.float32))
+
+
+def _frame_key(stem: str) -> tuple:
+    return (0, int(stem), "") if stem.isdigit() else (1, 0, stem)
+
+
+def _stems(folder: Path, suffix: str) -> set[str]:
+    if not folder.is_dir():
+        raise InputError("frame folder not found (the SensReader export is expected)", path=folder)
+    return {p.stem for p in folder.iterdir() if p.suffix.lower() == suffix}
+
+
+def _frame_ids(scene_dir: Path) -> list[str]:
+    """Sorted frame stems present in color/, depth/ and pose/ alike."""
+    color = _stems(scene_dir / "color", ".jpg")
+    depth = _stems(scene_dir / "depth", ".png")
+    pose = _stems(scene_dir / "pose", ".txt")
+    for name, other, suffix in (("depth", depth, ".png"), ("pose", pose, ".txt")):
+        if other != color:
+            lacking = sorted(color - other, key=_frame_key)[:5]
+            extra = sorted(other - color, key=_frame_key)[:5]
+            detail = f"missing {name}/ for {lacking}" if lacking else f"no colour image for {extra}"
+            raise InputError(
+                f"color/ has {len(color)} .jpg frames but {name}/ has {len(other)} {suffix} "
+                f"files: {detail}",
+                path=scene_dir / name,
+            )
+    if not color:
+        raise InputError("no frames (color/*.jpg) in the SensReader export", path=scene_dir)
+    return sorted(color, key=_frame_key)
+
+
+class ScanNetFrameSource(FrameSource):
+    """Lazy SensReader frames of one scene: ``load(i)`` decodes ``color/<id>.jpg`` and
+    ``depth/<id>.png``; poses are read once (pose txts only) when the source is made.
+
+    Args:
+        scene_dir: the scene folder.
+        frame_ids: file stems of the frames, in order.
+        poses: (T, 4, 4) float32 camera-to-world of those frames.
+        depth_K: (3, 3) float32 intrinsics of the depth images.
+        color_K: (3, 3) float32 intrinsics of the colour images.
+        depth_scale: depth png units per metre (ScanNet: 1000, millimetres).
+    """
+
+    def __init__(
+        self,
+        scene_dir: Path,
+        frame_ids: Sequence[str],
+        poses: Tensor,
+        depth_K: Tensor,
+        color_K: Tensor,
+        depth_scale: float = 1000.0,
+    ):
+        self.scene_dir = Path(scene_dir)
+        self.frame_ids = list(frame_ids)
+        self._poses = poses
+        self.depth_K = depth_K
+        self.color_K = color_K
+        self.depth_scale = float(depth_scale)
+
+    def __len__(self) -> int:
+        return len(self.frame_ids)
+
+    def _read_color(self, path: Path) -> np.ndarray:
+        try:
+            with Image.open(path) as im:
+                return np.array(im.convert("RGB"), dtype=np.uint8)  # (Hc, Wc, 3)
+        except FileNotFoundError:
+            raise InputError("colour image not found", path=path) from None
+        except _IMAGE_ERRORS as exc:
+            raise InputError(f"cannot read the colour image ({exc})", path=path) from None
+
+    def _read_depth(self, path: Path) -> np.ndarray:
+        try:
+            with Image.open(path) as im:
+                if im.mode not in ("I;16", "I;16B", "I;16L", "I"):
+                    raise InputError(
+                        f"depth must be a 16-bit single-channel PNG; got mode {im.mode}", path=path
+                    )
+                raw = np.array(im)  # (H, W)
+        except FileNotFoundError:
+            raise InputError("depth image not found", path=path) from None
+        except _IMAGE_ERRORS as exc:
+            raise InputError(f"cannot read the depth image ({exc})", path=path) from None
+        depth = raw.astype(np.float32) / np.float32(self.depth_scale)
+        depth[raw <= 0] = 0.0
+        return depth
+
+    def load(self, i: int) -> Frame:
+        stem = self.frame_ids[i]
+        rgb = self._read_color(self.scene_dir / "color" / f"{stem}.jpg")
+        depth = self._read_depth(self.scene_dir / "depth" / f"{stem}.png")
+        same = rgb.shape[:2] == depth.shape and torch.equal(self.color_K, self.depth_K)
+        return Frame(
+            rgb=torch.from_numpy(rgb),
+            depth=torch.from_numpy(depth),
+            K=self.depth_K.clone(),
+            cam_to_world=self._poses[i].clone(),
+            index=i,
+            name=stem,
+            rgb_K=None if same else self.color_K.clone(),
+        )
+
+    def poses(self) -> Tensor:
+        return self._poses.clone()
+
+    def intrinsics(self) -> Tensor:
+        return self.depth_K.expand(len(self), 3, 3).clone()
+
+
+def _check_positive_int(name: str, value: object, allow_none: bool = False) -> int | None:
+    if value is None and allow_none:
+        return None
+    if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+        raise InputError(f"{name} must be an int >= 1; got {value!r}")
+    return int(value)
+
+
+class ScanNetDataset(Dataset):
+    """ScanNet v2 scenes from a dataset root (``dataset=scannet``).
+
+    Args:
+        root: the dataset root holding ``scans/`` (and ``scannetv2-labels.combined.tsv``,
+            ``scannetv2_<split>.txt``).
+        scenes: scene ids to load, in run order; exclusive with ``split``.
+        split: ``train``, ``val`` or ``test``: the scenes listed in ``<root>/scannetv2_<split>.txt``.
+            Neither given: every scene folder under ``<root>/scans/``.
+        frame_stride: keep every ``frame_stride``-th of the sorted frame ids (OV-MAP: 10).
+        max_frames: keep at most this many frames (the first ones after stride), None = all.
+        load_gt: build ``scene.gt`` from the aggregation file when the scene has one.
+        depth_scale: depth png units per metre (ScanNet: 1000, millimetres).
+
+    Raises:
+        InputError: both ``scenes`` and ``split``, an unknown split, a missing split file, or a
+            scene id not found under the root (the message lists some that exist).
+    """
+
+    name = "scannet"
+
+    def __init__(
+        self,
+        root: str,
+        scenes: list[str] | None = None,
+        split: str | None = None,
+        frame_stride: int = 10,
+        max_frames: int | None = None,
+        load_gt: bool = True,
+        depth_scale: float = 1000.0,
+    ):
+        self.root = Path(root)
+        self.frame_stride = _check_positive_int("frame_stride", frame_stride)
+        self.max_frames = _check_positive_int("max_frames", max_frames, allow_none=True)
+        if not (
+            isinstance(depth_scale, int | float) and math.isfinite(depth_scale) and depth_scale > 0
+        ):
+            raise InputError(f"depth_scale must be a number > 0; got {depth_scale!r}")
+        self.depth_scale = float(depth_scale)
+        self.load_gt = bool(load_gt)
+        if scenes is not None and split is not None:
+            raise InputError("give either scenes or split, not both")
+        if isinstance(scenes, str):
+            scenes = [scenes]
+        if scenes is not None:
+            self._names = [str(s) for s in scenes]  # Hydra ListConfig → list
+        elif split is not None:
+            self._names = self._read_split(split)
+        else:
+            scans = self.root / "scans"
+            if not scans.is_dir():
+                raise InputError("no scans/ folder under the ScanNet root", path=scans)
+            self._names = sorted(p.name for p in scans.iterdir() if p.is_dir())
+            if not self._names:
+                raise InputError("no scene folders under scans/", path=scans)
+        for name in self._names:
+            self.scene_dir(name)
+        self._label_map: dict[str, int] | None = None
+
+    def _read_split(self, split: str) -> list[str]:
+        if split not in SPLITS:
+            raise InputError(f"split must be one of {list(SPLITS)}; got {split!r}")
+        path = self.root / f"scannetv2_{split}.txt"
+        try:
+            names = path.read_text().split()
+        except FileNotFoundError:
+            raise InputError(f"split file for {split!r} not found", path=path) from None
+        except (OSError, UnicodeDecodeError) as exc:
+            raise InputError(f"cannot read the split file ({exc})", path=path) from None
+        if not names:
+            raise InputError("split file lists no scenes", path=path)
+        return names
+
+    def scene_dir(self, name: str) -> Path:
+        """The folder of scene ``name`` (``scans/`` first, then ``scans_test/``)."""
+        for sub in _SCAN_DIRS:
+            folder = self.root / sub / name
+            if folder.is_dir():
+                return folder
+        scans = self.root / "scans"
+        have = sorted(p.name for p in scans.iterdir() if p.is_dir()) if scans.is_dir() else []
+        shown = ", ".join(have[:5]) + (", ..." if len(have) > 5 else "") if have else "none"
+        raise InputError(
+            f"scene {name!r} not found under {'/ or '.join(_SCAN_DIRS)}/ ({len(have)} scenes "
+            f"there: {shown})",
+            path=self.root,
+        )
+
+    def scene_names(self) -> list[str]:
+        return list(self._names)
+
+    def label_map(self) -> dict[str, int]:
+        """raw category → ScanNet200 id, from ``<root>/scannetv2-labels.combined.tsv`` (cached)."""
+        if self._label_map is None:
+            self._label_map = read_label_map(self.root / LABEL_MAP_NAME)
+        return self._label_map
+
+    def _frames(self, scene_dir: Path, info: dict[str, str]) -> tuple[ScanNetFrameSource, int]:
+        ids = _frame_ids(scene_dir)[:: self.frame_stride]
+        poses = np.stack([read_matrix(scene_dir / "pose" / f"{s}.txt", "pose") for s in ids])
+        finite = np.isfinite(poses).all(axis=(1, 2))  # (T,)
+        skipped = int((~finite).sum())
+        if skipped:
+            warnings.warn(
+                f"{scene_dir / 'pose'}: skipped {skipped} of {len(ids)} frames whose pose "
+                "has inf/NaN (untracked frames)",
+                stacklevel=3,
+            )
+        keep = np.flatnonzero(finite)[: self.max_frames]
+        if keep.size == 0:
+            raise InputError("no frame with a finite pose", path=scene_dir / "pose")
+        source = ScanNetFrameSource(
+            scene_dir,
+            [ids[i] for i in keep],
+            torch.from_numpy(poses[keep].astype(np.float32)),
+            _intrinsics(scene_dir, "depth", info),
+            _intrinsics(scene_dir, "color", info),
+            self.depth_scale,
+        )
+        return source, skipped
+
+    def _ground_truth(self, scene_dir: Path, segs: Tensor) -> GroundTruth:
+        path = _aggregation_path(scene_dir)
+        try:
+            data = json.loads(path.read_text())
+        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+            raise InputError(f"cannot read the aggregation file ({exc})", path=path) from None
+        groups = data.get("segGroups") if isinstance(data, dict) else None
+        if not isinstance(groups, list):
+            raise InputError("aggregation file has no 'segGroups' list", path=path)
+        labels = self.label_map()
+        valid = {c.id for c in scannet200_classes()}
+        seg = segs.numpy()
+        values, inverse = np.unique(seg, return_inverse=True)  # (S,), (N,)
+        seg_gt = np.zeros(values.shape[0], dtype=np.int64)  # (S,)
+        for g in groups:
+            try:
+                instance = int(g["objectId"]) + 1
+                label, segments = str(g["label"]), [int(s) for s in g["segments"]]
+            except (KeyError, TypeError, ValueError):
+                raise InputError(
+                    "each segGroup needs objectId, label and a segments list of ints", path=path
+                ) from None
+            if not 1 <= instance < 1000:
+                raise InputError(f"objectId {instance - 1} outside 0..998", path=path)
+            label_id = labels.get(label, 0)
+            if label_id not in valid:
+                continue  # not a ScanNet200 class: stays unannotated
+            pos = np.searchsorted(values, segments)
+            pos = pos[
+                (pos < values.shape[0]) & (values[np.minimum(pos, values.shape[0] - 1)] == segments)
+            ]
+            seg_gt[pos] = label_id * 1000 + instance
+        return GroundTruth(torch.from_numpy(seg_gt[inverse]))
+
+    def load_scene(self, name: str) -> Scene:
+        """Loads scene ``name``: mesh, superpoints, GT (if ``load_gt``) and lazy frames."""
+        scene_dir = self.scene_dir(name)
+        mesh = read_ply(_mesh_path(scene_dir))
+        if mesh.colors is None:
+            raise InputError(
+                "mesh has no red/green/blue vertex colours", path=_mesh_path(scene_dir)
+            )
+        notes = []
+        if mesh.faces is None:
+            notes.append("mesh has no faces (a bare cloud): mesh superpoints need faces")
+            logger.warning("%s: %s", _mesh_path(scene_dir), notes[-1])
+        n = mesh.points.shape[0]
+        segs_file = _segs_path(scene_dir)
+        superpoints = read_segs_json(segs_file, num_points=n) if segs_file.exists() else None
+        gt = None
+        if self.load_gt and _aggregation_path(scene_dir).exists():
+            if superpoints is None:
+                raise InputError(
+                    "the segs.json file is needed to read the aggregation GT", path=segs_file
+                )
+            gt = self._ground_truth(scene_dir, superpoints)
+        info = read_scene_info(scene_dir / f"{name}.txt")
+        frames, skipped = self._frames(scene_dir, info)
+        meta = {
+            "dataset": "scannet",
+            "root": str(scene_dir),
+            "info": info,
+            "frame_stride": self.frame_stride,
+            "skipped_frames": skipped,
+            "notes": notes,
+        }
+        return Scene(
+            name=name,
+            points=mesh.points,
+            colors=mesh.colors,
+            faces=mesh.faces,
+            frames=frames,
+            gt=gt,
+            superpoints=superpoints,
+            meta=meta,
+        )
+
+
+def _write_matrix(path: Path, m: Tensor | np.ndarray) -> None:
+    m = np.asarray(m, dtype=np.float64)
+    write_text_atomic(path, "\n".join(" ".join(f"{v:.9g}" for v in row) for row in m) + "\n")
+
+
+def _as_4x4(k: Tensor) -> np.ndarray:
+    out = np.eye(4)
+    out[:3, :3] = k.double().cpu().numpy()
+    return out
+
+
+def _aggregation(name: str, segs: Tensor, gt: Tensor) -> dict:
+    """segGroups from per-vertex GT: each segment goes to its majority GT id (0 = none)."""
+    values, inverse = torch.unique(segs, return_inverse=True)  # (S,), (N,)
+    span = int(gt.max()) + 1
+    pair, counts = torch.unique(inverse * span + gt, return_counts=True)  # (P,)
+    seg_of, gt_of = pair // span, pair % span
+    order = torch.argsort(seg_of * (counts.max() + 1) + counts, stable=True)  # last = majority
+    majority = torch.zeros(values.shape[0], dtype=torch.int64)
+    majority[seg_of[order]] = gt_of[order]  # later (larger count) writes win
+    names = {c.id: c.name for c in scannet200_classes()}
+    groups = []
+    for k, gid in enumerate(torch.unique(majority[majority > 0]).tolist()):
+        label, instance = divmod(gid, 1000)
+        if instance < 1:
+            raise InputError(f"scene {name}: GT id {gid} has instance 0; instances start at 1")
+        segments = values[majority == gid].tolist()
+        groups.append(
+            {
+                "id": k,
+                "objectId": instance - 1,
+                "segments": segments,
+                "label": names.get(label, f"class {label}"),
+            }
+        )
+    return {
+        "sceneId": f"scannet.{name}",
+        "appId": "ovmap.write_scannet_scene",
+        "segGroups": groups,
+        "segmentsFile": f"scannet.{name}_vh_clean_2.0.010000.segs.json",
+    }
+
+
+def write_scannet_scene(scene: Scene, root: str | Path, stride_written: int = 1) -> Path:
+    """Writes a ``Scene`` in ScanNet's layout under ``root/scans/<scene.name>/`` (tests, users).
+
+    Writes the PLY mesh, segs.json (``segment_mesh(points, faces, 0.01, 20)``, as ScanNet's),
+    the aggregation (each GT instance takes the segments whose majority GT it is; labels as
+    ScanNet200 class names), ``<scene>.txt``, the SensReader export (``color/<t>.jpg``,
+    ``depth/<t>.png`` in mm, ``pose/<t>.txt``, ``intrinsic/``) for every ``stride_written``-th
+    frame t, and ``root/scannetv2-labels.combined.tsv`` with the ScanNet200 classes. Without
+    faces no segs/aggregation are written; without GT no aggregation.
+
+    Args:
+        scene: the scene; its frames must share one depth and one colour intrinsics.
+        root: the dataset root.
+        stride_written: write every n-th frame (file stems keep the original index).
+
+    Returns:
+        The scene folder.
+    """
+    stride = _check_positive_int("stride_written", stride_written)
+    root = Path(root)
+    folder = root / "scans" / scene.name
+    write_ply(_mesh_path(folder), scene.points, scene.colors, scene.faces)
+    if scene.faces is not None:
+        segs = segment_mesh(scene.points, scene.faces, 0.01, 20)
+        write_segs_json(_segs_path(folder), segs, scene.name, 0.01, 20)
+        if scene.gt is not None:
+            agg = _aggregation(scene.name, segs.cpu(), scene.gt.instance_ids.cpu())
+            write_json_atomic(_aggregation_path(folder), agg)
+    write_label_map(root, scannet200_classes())
+
+    indices = list(range(0, len(scene.frames), stride))
+    first = scene.frames[0]
+    depth_K, color_K = first.K, first.color_K
+    for t in indices:
+        frame = scene.frames[t]
+        if not (torch.equal(frame.K, depth_K) and torch.equal(frame.color_K, color_K)):
+            raise InputError(f"scene {scene.name}: ScanNet's layout needs one intrinsics per scene")
+        with atomic_path(folder / "color" / f"{t}.jpg") as tmp:
+            Image.fromarray(frame.rgb.cpu().numpy()).save(tmp, format="JPEG", quality=95)
+        mm = torch.round(frame.depth.cpu().double() * 1000.0).clamp(0, 65535)
+        with atomic_path(folder / "depth" / f"{t}.png") as tmp:
+            Image.fromarray(mm.numpy().astype(np.uint16)).save(tmp, format="PNG")
+        _write_matrix(folder / "pose" / f"{t}.txt", frame.cam_to_world.double().cpu().numpy())
+    _write_matrix(folder / "intrinsic" / "intrinsic_depth.txt", _as_4x4(depth_K))
+    _write_matrix(folder / "intrinsic" / "intrinsic_color.txt", _as_4x4(color_K))
+    _write_matrix(folder / "intrinsic" / "extrinsic_depth.txt", np.eye(4))
+    _write_matrix(folder / "intrinsic" / "extrinsic_color.txt", np.eye(4))
+    (hc, wc), (hd, wd) = first.rgb.shape[:2], first.depth.shape
+    info = {
+        "colorHeight": hc,
+        "colorWidth": wc,
+        "depthHeight": hd,
+        "depthWidth": wd,
+        "fx_color": float(color_K[0, 0]),
+        "fy_color": float(color_K[1, 1]),
+        "mx_color": float(color_K[0, 2]),
+        "my_color": float(color_K[1, 2]),
+        "fx_depth": float(depth_K[0, 0]),
+        "fy_depth": float(depth_K[1, 1]),
+        "mx_depth": float(depth_K[0, 2]),
+        "my_depth": float(depth_K[1, 2]),
+        "numColorFrames": len(indices),
+        "numDepthFrames": len(indices),
+        "axisAlignment": " ".join(f"{v:g}" for v in np.eye(4).reshape(-1)),
+    }
+    write_text_atomic(
+        folder / f"{scene.name}.txt", "".join(f"{k} = {v}\n" for k, v in info.items())
+    )
+    return folder
