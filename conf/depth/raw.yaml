@@ -3,3 +3,4 @@ defaults:
   - depth_schema
   - _self_
 mode: raw
+cache_dir: null

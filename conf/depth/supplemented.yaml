@@ -3,3 +3,4 @@ defaults:
   - depth_schema
   - _self_
 mode: supplemented
+cache_dir: ${cache_dir}

@@ -3,3 +3,4 @@ defaults:
   - depth_schema
   - _self_
 mode: synthetic
+cache_dir: ${cache_dir}

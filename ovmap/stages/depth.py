@@ -2,6 +2,10 @@
 
 from __future__ import annotations
 
+import hashlib
+from pathlib import Path
+
+import numpy as np
 import torch
 from torch import Tensor
 
@@ -9,6 +13,7 @@ from ovmap.data.types import Frame, Scene
 from ovmap.errors import InputError
 from ovmap.ops.depth import estimate_point_spacing, render_synthetic_depth, supplement_depth
 from ovmap.ops.geometry import vertex_normals
+from ovmap.utils.io import atomic_path
 
 MODES = ("raw", "synthetic", "supplemented")
 
@@ -33,6 +38,9 @@ class DepthStage:
         close: trim the splats' overhang over farther surfaces (morphological closing).
         use_normals: tangent-plane depth from mesh vertex normals when the scene has faces.
         max_radius_px: largest splat radius in pixels.
+        cache_dir: when set, each frame's synthetic depth is kept in
+            ``<cache_dir>/<scene>/depth-<key>/<frame>.npy``, ``key`` hashing the cloud, the pose,
+            intrinsics and every splat setting, so sweeps over later stages render it once.
 
     Example:
         >>> stage = DepthStage("raw")
@@ -49,6 +57,7 @@ class DepthStage:
         close: bool = True,
         use_normals: bool = True,
         max_radius_px: int = 64,
+        cache_dir: str | None = None,
     ):
         if mode not in MODES:
             raise InputError(f"unknown depth mode {mode!r}; valid modes: {', '.join(MODES)}")
@@ -64,6 +73,8 @@ class DepthStage:
         self.close = bool(close)
         self.use_normals = bool(use_normals)
         self.max_radius_px = int(max_radius_px)
+        self.cache_dir = Path(cache_dir) if cache_dir else None
+        self._cache_folder: Path | None = None
         self._points: Tensor | None = None  # the cloud the cache below belongs to
         self._spacing: float | None = None
         self._normals: Tensor | None = None
@@ -81,6 +92,22 @@ class DepthStage:
         self._normals = None
         if self.use_normals and scene.faces is not None and scene.faces.numel():
             self._normals = vertex_normals(scene.points, scene.faces)
+        self._cache_folder = None
+        if self.cache_dir is not None:
+            h = hashlib.sha1(scene.points.detach().cpu().numpy().tobytes())
+            h.update(
+                repr(
+                    (
+                        self._spacing,
+                        self.splat_scale,
+                        self.close,
+                        self._normals is not None,
+                        self.max_radius_px,
+                    )
+                ).encode()
+            )
+            self._cache_folder = self.cache_dir / scene.name / f"depth-{h.hexdigest()[:12]}"
+            self._cache_folder.mkdir(parents=True, exist_ok=True)
 
     def _cloud(self, points: Tensor) -> tuple[float, Tensor | None]:
         if not _same_cloud(self._points, points):  # not prepared for this cloud: estimate now
@@ -94,6 +121,43 @@ class DepthStage:
         if normals is not None and normals.device != points.device:
             normals = self._normals = normals.to(points.device)
         return self._spacing, normals
+
+    def _render(self, points: Tensor, frames: list[Frame], size: tuple[int, int]) -> Tensor:
+        spacing, normals = self._cloud(points)
+        K = torch.stack([f.K for f in frames]).to(device=points.device, dtype=points.dtype)
+        c2w = torch.stack([f.cam_to_world for f in frames]).to(
+            device=points.device, dtype=points.dtype
+        )
+        return render_synthetic_depth(
+            points,
+            K,
+            c2w,
+            size,
+            spacing,
+            normals=normals,
+            splat_scale=self.splat_scale,
+            close=self.close,
+            max_radius_px=self.max_radius_px,
+        )
+
+    def _synthetic(self, points: Tensor, frames: list[Frame], size: tuple[int, int]) -> Tensor:
+        """Synthetic depth of the batch, read from / written to the cache when one is set."""
+        folder = self._cache_folder if _same_cloud(self._points, points) else None
+        if folder is None:
+            return self._render(points, frames, size)
+        paths = [folder / f"{_frame_cache_name(f)}.npy" for f in frames]
+        missing = [i for i, p in enumerate(paths) if not p.is_file()]
+        out = torch.zeros((len(frames), *size), dtype=torch.float32, device=points.device)
+        if missing:
+            rendered = self._render(points, [frames[i] for i in missing], size)
+            for j, i in enumerate(missing):
+                out[i] = rendered[j]
+                with atomic_path(paths[i]) as tmp:
+                    np.save(tmp, rendered[j].cpu().numpy())
+        for i, p in enumerate(paths):
+            if i not in missing:
+                out[i] = torch.from_numpy(np.load(p)).to(points.device)
+        return out
 
     def __call__(self, points: Tensor, frames: list[Frame]) -> Tensor:
         """Depth of a batch of frames.
@@ -115,24 +179,17 @@ class DepthStage:
         device = points.device
         if self.mode == "raw":
             return torch.stack([f.depth for f in frames]).to(device=device, dtype=torch.float32)
-        spacing, normals = self._cloud(points)
-        K = torch.stack([f.K for f in frames]).to(device=device, dtype=points.dtype)
-        c2w = torch.stack([f.cam_to_world for f in frames]).to(device=device, dtype=points.dtype)
-        synthetic = render_synthetic_depth(
-            points,
-            K,
-            c2w,
-            size,
-            spacing,
-            normals=normals,
-            splat_scale=self.splat_scale,
-            close=self.close,
-            max_radius_px=self.max_radius_px,
-        )  # (B, H, W)
+        synthetic = self._synthetic(points, frames, size)  # (B, H, W)
         if self.mode == "synthetic":
             return synthetic
         raw = torch.stack([f.depth for f in frames]).to(device=device, dtype=torch.float32)
         return supplement_depth(raw, synthetic)
+
+
+def _frame_cache_name(frame: Frame) -> str:
+    """Cache file stem of a frame: its name plus a hash of its camera (a moved camera misses)."""
+    cam = torch.cat([frame.K.reshape(-1), frame.cam_to_world.reshape(-1)]).double().cpu().numpy()
+    return f"{frame.name}-{hashlib.sha1(cam.tobytes()).hexdigest()[:8]}-{frame.image_size[0]}x{frame.image_size[1]}"
 
 
 def _same_cloud(a: Tensor | None, b: Tensor) -> bool:
