@@ -14,6 +14,7 @@ import torch
 from PIL import Image, UnidentifiedImageError
 from torch import Tensor
 
+from ovmap.data.plyio import read_ply, write_ply
 from ovmap.errors import InputError
 from ovmap.utils.io import atomic_path, write_text_atomic
 
@@ -182,54 +183,22 @@ def write_pose_txt(path: str | Path, pose: Tensor) -> None:
 
 
 def read_mesh(path: str | Path) -> MeshData:
-    """Reads a PLY mesh (or a cloud: a PLY without faces) with open3d, keeping vertex order."""
-    import open3d as o3d
+    """Reads a PLY mesh (or a cloud: a PLY without faces), keeping vertex order.
 
-    path = Path(path)
-    if not path.is_file():
-        raise InputError("mesh file does not exist", path=path)
-    mesh = o3d.io.read_triangle_mesh(str(path))
-    faces: Tensor | None
-    if len(mesh.triangles):
-        points = np.asarray(mesh.vertices)
-        colors = np.asarray(mesh.vertex_colors)
-        faces = torch.from_numpy(np.asarray(mesh.triangles).astype(np.int64))
-    else:
-        cloud = o3d.io.read_point_cloud(str(path))
-        points = np.asarray(cloud.points)
-        colors = np.asarray(cloud.colors)
-        faces = None
-    if points.shape[0] == 0:
-        raise InputError("mesh/cloud file has no vertices (or is not a readable PLY)", path=path)
-    if colors.shape[0] == points.shape[0]:
-        rgb = np.clip(np.rint(colors * 255.0), 0, 255).astype(np.uint8)
-    else:
-        rgb = np.full((points.shape[0], 3), 128, np.uint8)
-    return MeshData(torch.from_numpy(points.astype(np.float32)), torch.from_numpy(rgb), faces)
+    Uses the project's one PLY reader (``ovmap.data.plyio``), whose errors name the file;
+    a file without colours gets mid-grey vertices.
+    """
+    ply = read_ply(path)
+    n = ply.points.shape[0]
+    rgb = ply.colors if ply.colors is not None else torch.full((n, 3), 128, dtype=torch.uint8)
+    return MeshData(ply.points, rgb, ply.faces)
 
 
 def write_mesh(
     path: str | Path, points: Tensor, colors: Tensor, faces: Tensor | None = None
 ) -> None:
     """Writes a binary PLY mesh (or cloud when ``faces`` is None) with uint8 colours, atomically."""
-    import open3d as o3d
-
-    pts = points.detach().cpu().numpy().astype(np.float64)
-    rgb = colors.detach().cpu().numpy().astype(np.float64) / 255.0
-    with atomic_path(path) as tmp:
-        if faces is None:
-            cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts))
-            cloud.colors = o3d.utility.Vector3dVector(rgb)
-            ok = o3d.io.write_point_cloud(str(tmp), cloud)
-        else:
-            mesh = o3d.geometry.TriangleMesh(
-                o3d.utility.Vector3dVector(pts),
-                o3d.utility.Vector3iVector(faces.detach().cpu().numpy().astype(np.int32)),
-            )
-            mesh.vertex_colors = o3d.utility.Vector3dVector(rgb)
-            ok = o3d.io.write_triangle_mesh(str(tmp), mesh, write_ascii=False)
-        if not ok:
-            raise InputError("open3d could not write the mesh", path=path)
+    write_ply(path, points, colors, faces)
 
 
 def read_gt_txt(path: str | Path, num_vertices: int) -> Tensor:
