@@ -418,6 +418,7 @@ class ScanNetDataset(Dataset):
         info = read_scene_info(scene_dir / f"{name}.txt")
         frames, skipped = self._frames(scene_dir, info)
         meta = {
+            "mesh": str(_mesh_path(scene_dir)),
             "dataset": "scannet",
             "root": str(scene_dir),
             "info": info,

@@ -63,6 +63,12 @@ class SuperpointStage:
     def __call__(self, scene: Scene) -> Tensor:
         """(N,) int64 superpoint id per scene point, 0..S-1 in order of first appearance."""
         if self.method == "felzenszwalb":
+            if scene.faces is None or scene.faces.numel() == 0:
+                raise InputError(
+                    f"scene {scene.name}: superpoints=felzenszwalb needs a mesh with faces; this "
+                    "scene has a bare cloud (no faces); use superpoints=precomputed or none",
+                    path=scene.meta.get("mesh"),
+                )
             return segment_mesh(
                 scene.points, scene.faces, self.k_thresh, self.seg_min_verts, relabel=True
             )

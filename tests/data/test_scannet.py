@@ -282,3 +282,21 @@ def test_no_warning_on_clean_scene(small_root):
         warnings.simplefilter("error")
         scene = ScanNetDataset(str(small_root)).load_scene("scene0000_00")
     assert len(scene.frames) == 1  # stride 10 of 4 frames
+
+
+def test_bare_cloud_with_felzenszwalb_names_the_mesh_file(tmp_path):
+    from ovmap.data.plyio import read_ply, write_ply
+    from ovmap.data.scannet import ScanNetDataset, write_scannet_scene
+    from ovmap.data.synthetic import make_synthetic_scene
+    from ovmap.stages.superpoints import SuperpointStage
+
+    scene = make_synthetic_scene("tiny", seed=0)
+    folder = write_scannet_scene(scene, tmp_path)
+    ply = folder / f"{scene.name}_vh_clean_2.ply"
+    mesh = read_ply(ply)
+    write_ply(ply, mesh.points, mesh.colors, None)  # the same vertices, no faces
+    loaded = ScanNetDataset(str(tmp_path), scenes=[scene.name], load_gt=False).load_scene(
+        scene.name
+    )
+    with pytest.raises(InputError, match=r"_vh_clean_2\.ply: scene .* needs a mesh with faces"):
+        SuperpointStage("felzenszwalb")(loaded)
