@@ -11,6 +11,7 @@ defaults:
   - vote: dominant
   - postprocess: default
   - pipeline: ovmap
+  - embed: none
   - eval: class_agnostic
   - _self_
   - experiment: null

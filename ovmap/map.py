@@ -74,6 +74,25 @@ class InstanceMap:
         ids = torch.arange(self.num_instances, dtype=torch.int64)
         return self.point_instance.unsqueeze(0) == ids.unsqueeze(1)
 
+    def query(self, texts: list[str], top_k: int = 5, encoder=None) -> list:
+        """Instances best matching each text (see ``ovmap.query.query_map``).
+
+        Args:
+            texts: query texts.
+            top_k: hits per text.
+            encoder: a CLIP text encoder; None = the one named by ``self.config["embed"]``
+                (loaded with ``ovmap.embed.clip.load_open_clip``).
+
+        Returns:
+            Per text, a list of ``ovmap.query.QueryHit``, best first.
+        """
+        from ovmap.query import query_map, require_features, text_encoder_for
+
+        require_features(self)  # before loading a CLIP model for nothing
+        if encoder is None:
+            encoder = text_encoder_for(self.config)
+        return query_map(self, texts, encoder, top_k)
+
     def save(self, path: str | Path) -> Path:
         """Writes the map to ``path`` (.npz) atomically and returns the path."""
         path = Path(path)

@@ -25,22 +25,34 @@ from ovmap.errors import InputError, OvmapError
 from ovmap.export import export_benchmark, export_ply
 from ovmap.map import InstanceMap
 from ovmap.ops.geometry import vertex_normals
+from ovmap.query import text_encoder_for
 from ovmap.segment2d.cache import CachingSegmenter
+from ovmap.semantic import semantic_labels
 from ovmap.utils.io import write_json_atomic, write_text_atomic
 from ovmap.viz import save_instance_picture
 
 log = logging.getLogger("ovmap")
 
 
-def eval_scene_of(imap: InstanceMap, gt_ids: torch.Tensor, uniform_scores: bool) -> EvalScene:
-    """The evaluator's view of a map: one prediction per instance (label 0: class-agnostic)."""
+def eval_scene_of(
+    imap: InstanceMap,
+    gt_ids: torch.Tensor,
+    uniform_scores: bool,
+    labels: torch.Tensor | None = None,
+) -> EvalScene:
+    """The evaluator's view of a map: one prediction per instance.
+
+    ``labels`` (K,) are benchmark class ids (semantic evaluation); None = 0 for every instance,
+    which the class-agnostic benchmark relabels anyway.
+    """
     k = imap.num_instances
     scores = torch.ones(k) if uniform_scores else imap.scores
+    labels = torch.zeros(k, dtype=torch.int64) if labels is None else labels
     return EvalScene.from_instance_ids(
         imap.scene_name,
         gt_ids.numpy(),
         imap.point_instance.numpy(),
-        labels=torch.zeros(k, dtype=torch.int64).numpy(),
+        labels=labels.numpy(),
         scores=scores.numpy(),
     )
 
@@ -100,6 +112,9 @@ def _map_scenes(cfg: DictConfig, dataset: Dataset, out: Path, timings: dict) -> 
     if cfg.cache_dir:
         segmenter = CachingSegmenter(segmenter, cfg.cache_dir)
     pipeline = instantiate(cfg.pipeline)
+    embedder = instantiate(cfg.embed) if cfg.embed and "_target_" in cfg.embed else None
+    semantic = cfg.eval.benchmark != "class_agnostic"
+    text_encoder = embedder.encoder if embedder is not None else None
     resolved = OmegaConf.to_container(cfg, resolve=True)
     key = config_key(cfg)
     bench_dir = Path(cfg.benchmark_dir) if cfg.benchmark_dir else out / "benchmark"
@@ -111,15 +126,30 @@ def _map_scenes(cfg: DictConfig, dataset: Dataset, out: Path, timings: dict) -> 
         map_path = out / "maps" / f"{name}.npz"
         bench_txt = bench_dir / f"{name}.txt" if cfg.export_benchmark else None
         imap = None if cfg.force or not cfg.save_maps else _complete_map(map_path, key, bench_txt)
-        if imap is not None:
+        skipped = imap is not None
+        if skipped:
             log.info("%s: outputs complete, skipped (force=true recomputes)", name)
         else:
             imap = pipeline.run(scene, segmenter)
             imap.config = resolved
             imap.provenance["config_key"] = key
+            if embedder is not None:
+                t_embed = time.perf_counter()
+                imap.features = embedder(imap, scene)
+                imap.provenance["stage_seconds"]["embed"] = round(time.perf_counter() - t_embed, 4)
+        label_ids = None
+        if semantic:  # zero-shot classes from the instances' CLIP features
+            if text_encoder is None:
+                text_encoder = text_encoder_for(imap.config)
+            label_ids, _ = semantic_labels(
+                imap, cfg.eval.benchmark, text_encoder, template=cfg.eval.template
+            )
+        if not skipped:
             # The map is written last: its presence marks the scene's outputs complete.
             if cfg.export_benchmark:
-                export_benchmark(imap, bench_dir, uniform_scores=cfg.eval.uniform_scores)
+                export_benchmark(
+                    imap, bench_dir, label_ids=label_ids, uniform_scores=cfg.eval.uniform_scores
+                )
                 if scene.gt is not None:  # so `ovmap-eval --pred-dir B --gt-dir B/gt` scores it
                     write_ids_txt(bench_dir / "gt" / f"{name}.txt", scene.gt.instance_ids.numpy())
             if cfg.export_ply:
@@ -142,7 +172,7 @@ def _map_scenes(cfg: DictConfig, dataset: Dataset, out: Path, timings: dict) -> 
         timings[name] = round(time.perf_counter() - t0, 3)
         log.info("%s: %d instances in %.1f s", name, imap.num_instances, timings[name])
         if scene.gt is not None:
-            yield eval_scene_of(imap, scene.gt.instance_ids, cfg.eval.uniform_scores)
+            yield eval_scene_of(imap, scene.gt.instance_ids, cfg.eval.uniform_scores, label_ids)
 
 
 def run(cfg: DictConfig, out_dir: str | Path | None = None) -> float:

@@ -24,12 +24,29 @@ def _options(group):
     return sorted(p.stem for p in (Path(CONF_DIR) / group).glob("*.yaml"))
 
 
-@pytest.mark.parametrize("group", ["dataset", "segmenter", "lift", "pipeline", "eval"])
+@pytest.mark.parametrize(
+    "group",
+    [
+        "dataset",
+        "segmenter",
+        "depth",
+        "lift",
+        "merge",
+        "superpoints",
+        "vote",
+        "postprocess",
+        "pipeline",
+        "embed",
+        "eval",
+    ],
+)
 def test_every_group_option_composes_and_instantiates(group):
     for option in _options(group):
         overrides = [f"{group}={option}"]
         if group != "dataset" or option == "synthetic":
             overrides.append("dataset.preset=tiny")
+        if group == "embed" and option == "clip":  # random weights: nothing to download
+            overrides += ["embed.encoder.model=ViT-B-32", "embed.encoder.pretrained=null"]
         cfg = _compose(overrides)
         node = cfg[group]
         if group == "dataset" and option != "synthetic":

@@ -103,11 +103,13 @@ class EvalConf:
         benchmark: ``class_agnostic``, ``scannet200`` or ``replica``.
         base: class list whose classes count as objects for ``class_agnostic``.
         uniform_scores: score every prediction 1.0, as OV-MAP and OpenMask3D do.
+        template: CLIP prompt of the semantic benchmarks (each instance takes the best class).
     """
 
     benchmark: str = "class_agnostic"
     base: str = "scannet200"
     uniform_scores: bool = True
+    template: str = "a {} in a scene"
 
 
 @cache
@@ -117,6 +119,7 @@ def register_configs() -> None:
     from ovmap.data.replica import ReplicaDataset
     from ovmap.data.scannet import ScanNetDataset
     from ovmap.data.synthetic import SensorArtefacts, SyntheticDataset
+    from ovmap.embed.stage import EmbedStage
     from ovmap.pipeline import FrameBaselinePipeline, OVMapPipeline
     from ovmap.segment2d import PrecomputedSegmenter, SimulatedSegmenter
     from ovmap.stages import (
@@ -148,3 +151,4 @@ def register_configs() -> None:
     cs.store(group="vote", name="vote_schema", node=schema_of(VoteStage))
     cs.store(group="postprocess", name="postprocess_schema", node=schema_of(PostprocessStage))
     cs.store(group="eval", name="eval_schema", node=EvalConf)
+    cs.store(group="embed", name="clip_schema", node=schema_of(EmbedStage))

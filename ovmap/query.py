@@ -1,0 +1,185 @@
+"""Open-vocabulary queries of an instance map: which instances best match a text?
+
+Each text is encoded by a CLIP text encoder (anything with ``encode_text(list[str]) -> (Q, C)``),
+L2-normalised, and compared by cosine similarity with the map's (K, C) instance features.
+Instances whose feature is zero or not finite (no view saw them) carry no evidence and are never
+returned; neither are instances without points (they have no place in the scene).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from typing import TYPE_CHECKING, NamedTuple, Protocol
+
+import torch
+from torch import Tensor
+
+from ovmap.errors import InputError
+
+if TYPE_CHECKING:
+    from ovmap.map import InstanceMap
+
+EMBED_KEYS = ("model", "pretrained", "checkpoint", "cache_dir")
+"""Keys of ``config["embed"]`` that select the CLIP model (also the CLI's overrides)."""
+
+
+class TextEncoder(Protocol):
+    """What queries need of a CLIP model: (Q,) texts → (Q, C) features (normalised here)."""
+
+    def encode_text(self, texts: list[str]) -> Tensor: ...
+
+
+class QueryHit(NamedTuple):
+    """One instance matching a query.
+
+    Attributes:
+        instance: instance id (0..K-1).
+        similarity: cosine similarity of the instance's feature with the text's.
+        point_idx: (M,) int64 indices of the instance's points in ``imap.points``.
+        centroid: (3,) float32 mean of those points, metres.
+        bbox_min: (3,) float32 axis-aligned box corner (minimum).
+        bbox_max: (3,) float32 axis-aligned box corner (maximum).
+        text: the query text.
+    """
+
+    instance: int
+    similarity: float
+    point_idx: Tensor
+    centroid: Tensor
+    bbox_min: Tensor
+    bbox_max: Tensor
+    text: str
+
+
+def valid_feature_rows(features: Tensor) -> Tensor:
+    """(K,) bool: rows that are finite and nonzero (a usable feature).
+
+    Example:
+        >>> valid_feature_rows(torch.tensor([[1.0, 0.0], [0.0, 0.0]])).tolist()
+        [True, False]
+    """
+    return torch.isfinite(features).all(1) & (features.abs().sum(1) > 0)
+
+
+def encode_texts(text_encoder: TextEncoder, texts: Sequence[str], channels: int) -> Tensor:
+    """Encodes ``texts`` → (Q, channels) float32 L2-normalised features on the CPU.
+
+    Raises:
+        InputError: a text is empty, or the encoder's output is not (Q, channels) / not usable
+            (e.g. a different CLIP model than the one that made the map's features).
+    """
+    texts = list(texts)
+    if not texts:
+        raise InputError("no query text given")
+    if any(not isinstance(t, str) or not t.strip() for t in texts):
+        raise InputError(f"query texts must be non-empty strings; got {texts!r}")
+    out = torch.as_tensor(text_encoder.encode_text(texts)).detach().to("cpu", torch.float32)
+    if out.shape != (len(texts), channels):
+        raise InputError(
+            f"the text encoder gave features of shape {tuple(out.shape)} for {len(texts)} texts; "
+            f"the map's features have {channels} channels (is it the CLIP model that made the map?)"
+        )
+    if not bool(valid_feature_rows(out).all()):
+        raise InputError("the text encoder gave a zero or non-finite feature")
+    return torch.nn.functional.normalize(out, dim=1)
+
+
+def require_features(imap: InstanceMap) -> Tensor:
+    """The map's (K, C) features; an ``InputError`` saying to run ``embed=clip`` when absent."""
+    if imap.features is None:
+        raise InputError(
+            f"instance map {imap.scene_name} has no instance features; "
+            "make it with embed=clip to query it by text"
+        )
+    return imap.features
+
+
+def query_map(
+    imap: InstanceMap, texts: Sequence[str], text_encoder: TextEncoder, top_k: int = 5
+) -> list[list[QueryHit]]:
+    """Ranks the map's instances for each text by cosine similarity, best first.
+
+    Args:
+        imap: the map; it needs features (a run with ``embed=clip``).
+        texts: (Q,) query texts, e.g. ``["a water purifier", "shelf"]``.
+        text_encoder: the CLIP model that made the map's features.
+        top_k: hits per text (fewer when fewer instances have features and points).
+
+    Returns:
+        Per text, up to ``top_k`` hits by decreasing similarity; ties keep the lower instance id
+        first. Instances with a zero / non-finite feature or no points are left out.
+
+    Raises:
+        InputError: the map has no features, ``top_k`` < 1, or the texts / encoder are unusable.
+    """
+    require_features(imap)
+    if int(top_k) < 1:
+        raise InputError(f"top_k must be >= 1; got {top_k}")
+    texts = list(texts)
+    feats = imap.features.to("cpu", torch.float32)
+    text_feats = encode_texts(text_encoder, texts, feats.shape[1])  # (Q, C)
+    usable = valid_feature_rows(feats) & (imap.instance_sizes() > 0)  # (K,)
+    candidates = torch.nonzero(usable).squeeze(1)  # (K',) ascending
+    sims = text_feats @ torch.nn.functional.normalize(feats[candidates], dim=1).T  # (Q, K')
+    results = []
+    for q, text in enumerate(texts):
+        order = torch.sort(sims[q], descending=True, stable=True).indices[: int(top_k)]
+        results.append(
+            [_hit(imap, int(candidates[j]), float(sims[q, j]), text) for j in order.tolist()]
+        )
+    return results
+
+
+def _hit(imap: InstanceMap, instance: int, similarity: float, text: str) -> QueryHit:
+    idx = torch.nonzero(imap.point_instance == instance).squeeze(1)  # (M,)
+    pts = imap.points[idx].to(torch.float32)
+    return QueryHit(
+        instance=instance,
+        similarity=similarity,
+        point_idx=idx.to(torch.int64),
+        centroid=pts.mean(0),
+        bbox_min=pts.min(0).values,
+        bbox_max=pts.max(0).values,
+        text=text,
+    )
+
+
+def text_encoder_for(
+    config: Mapping, overrides: Mapping | None = None, device: str | None = None
+) -> TextEncoder:
+    """Builds the CLIP text encoder a map was made with (``config["embed"]``), with overrides.
+
+    The model keys are read from ``config["embed"]`` or, when it has no ``model``, from
+    ``config["embed"]["encoder"]`` (the encoder's own config node).
+
+    Args:
+        config: the map's resolved run config.
+        overrides: values for ``model`` / ``pretrained`` / ``checkpoint`` / ``cache_dir``
+            that replace the map's (None values are ignored).
+        device: torch device; None = CUDA when available, else CPU.
+
+    Raises:
+        InputError: no model is named by the map or the overrides.
+    """
+    embed = dict(config.get("embed") or {}) if isinstance(config, Mapping) else {}
+    nested = embed.get("encoder")  # e.g. {_target_: ovmap.embed.clip.load_open_clip, model: ...}
+    if isinstance(nested, Mapping) and "model" not in embed:
+        embed = dict(nested)
+    chosen = {k: embed.get(k) for k in EMBED_KEYS}
+    chosen.update({k: v for k, v in (overrides or {}).items() if k in EMBED_KEYS and v is not None})
+    if not chosen["model"]:
+        raise InputError(
+            "the map's config names no CLIP model (config['embed']['model']); "
+            "make the map with embed=clip or name the model (--model/--pretrained)"
+        )
+    from ovmap.embed.clip import load_open_clip  # heavy (open_clip); only queries need it
+
+    if device is None:
+        device = "cuda" if torch.cuda.is_available() else "cpu"
+    return load_open_clip(
+        model=chosen["model"],
+        pretrained=chosen["pretrained"],
+        checkpoint=chosen["checkpoint"],
+        cache_dir=chosen["cache_dir"],
+        device=device,
+    )

@@ -1,0 +1,171 @@
+"""`ovmap-query`: ask an instance map for the objects matching a text.
+
+::
+
+    ovmap-query out/maps/scene0011_00.npz "a water purifier" "shelf" --top-k 5 --out answer.png
+
+Prints, per query, the instances ranked by CLIP similarity (points, centroid, bounding box) and
+writes a PNG of the scene per query (bird's-eye and oblique): the top hit in red, the other hits in
+orange, everything else grey. The CLIP model is the one the map was made with (its
+``config["embed"]``); ``--model`` / ``--pretrained`` / ``--checkpoint`` / ``--cache-dir`` override it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+
+import torch
+from PIL import Image, ImageDraw
+
+from ovmap.errors import OvmapError
+from ovmap.map import InstanceMap
+from ovmap.query import QueryHit, TextEncoder, query_map, require_features, text_encoder_for
+from ovmap.utils.io import atomic_path
+from ovmap.viz import render_views
+
+PROG = "ovmap-query"
+TOP_COLOR = (230, 30, 30)
+HIT_COLOR = (255, 175, 90)
+VIEW_SIZE = (300, 400)
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog=PROG, description="Find the instances of an ovmap instance map that match texts."
+    )
+    p.add_argument("map", type=Path, help="instance map (.npz) made with embed=clip")
+    p.add_argument("texts", nargs="+", help="query texts, e.g. 'a water purifier'")
+    p.add_argument("--top-k", type=int, default=5, help="hits per query (default 5)")
+    p.add_argument(
+        "--out",
+        type=Path,
+        default=None,
+        help="PNG to write (default: <map stem>.query.png beside it)",
+    )
+    p.add_argument("--model", default=None, help="open_clip model (default: the map's)")
+    p.add_argument(
+        "--pretrained", default=None, help="open_clip pretrained tag (default: the map's)"
+    )
+    p.add_argument("--checkpoint", default=None, help="local weights file (default: the map's)")
+    p.add_argument(
+        "--cache-dir", default=None, help="open_clip download cache (default: the map's)"
+    )
+    return p
+
+
+def format_hits(hits: Sequence[QueryHit], text: str) -> str:
+    """The ranked table of one query's hits.
+
+    Example:
+        >>> print(format_hits([], "a lamp"))
+        query: 'a lamp'
+          (no instance with a feature)
+    """
+    lines = [f"query: {text!r}"]
+    if not hits:
+        return "\n".join([*lines, "  (no instance with a feature)"])
+
+    def vec(v: torch.Tensor) -> str:
+        return "(" + ", ".join(f"{float(x):6.2f}" for x in v) + ")"
+
+    lines.append(
+        f"{'rank':>4}  {'instance':>8}  {'similarity':>10}  {'points':>7}  "
+        f"{'centroid (m)':<22}  bbox min → max (m)"
+    )
+    for rank, h in enumerate(hits, 1):
+        lines.append(
+            f"{rank:>4}  {h.instance:>8}  {h.similarity:>10.4f}  {h.point_idx.numel():>7}  "
+            f"{vec(h.centroid):<22}  {vec(h.bbox_min)} → {vec(h.bbox_max)}"
+        )
+    return "\n".join(lines)
+
+
+def highlight_colors(imap: InstanceMap, hits: Sequence[QueryHit]) -> torch.Tensor:
+    """(N, 3) uint8: the scene in grey (its shading kept), hits orange, the top hit red."""
+    lum = imap.colors.to(torch.float32) @ torch.tensor([0.299, 0.587, 0.114])  # (N,)
+    grey = (110 + 0.45 * lum).clamp(0, 255).to(torch.uint8)
+    out = grey[:, None].expand(-1, 3).clone()
+    for rank, h in reversed(list(enumerate(hits))):
+        out[h.point_idx] = torch.tensor(TOP_COLOR if rank == 0 else HIT_COLOR, dtype=torch.uint8)
+    return out
+
+
+def save_answer_picture(
+    path: Path, imap: InstanceMap, answers: Sequence[Sequence[QueryHit]], texts: Sequence[str]
+) -> Path:
+    """Writes one row per query (bird's-eye | oblique) with the query text above it, atomically."""
+    h, w = VIEW_SIZE
+    pad = 26
+    canvas = Image.new("RGB", (2 * w, len(texts) * (h + pad)), "white")
+    draw = ImageDraw.Draw(canvas)
+    for row, (text, hits) in enumerate(zip(texts, answers)):
+        top = row * (h + pad)
+        for col, view in enumerate(
+            render_views(imap.points, highlight_colors(imap, hits), VIEW_SIZE)
+        ):
+            canvas.paste(Image.fromarray(view), (col * w, top + pad))
+        best = f"top: instance {hits[0].instance} ({hits[0].similarity:.3f})" if hits else "no hit"
+        _text(draw, (6, top + 6), f"{text!r}  {best}  [{imap.scene_name}]")
+    with atomic_path(path) as tmp:
+        canvas.save(tmp, format="PNG")
+    return path
+
+
+def _text(draw: ImageDraw.ImageDraw, xy: tuple[int, int], text: str) -> None:
+    try:
+        draw.text(xy, text, fill=(0, 0, 0))
+    except UnicodeEncodeError:  # the bitmap fallback font is latin-1 only
+        draw.text(xy, text.encode("latin-1", "replace").decode("latin-1"), fill=(0, 0, 0))
+
+
+def main(argv: list[str] | None = None, encoder: TextEncoder | None = None) -> int:
+    """Runs the CLI; returns the exit status (0 ok, 2 on a usage or input error).
+
+    Args:
+        argv: arguments (None = ``sys.argv[1:]``).
+        encoder: a text encoder to use instead of loading the map's CLIP model (tests).
+    """
+    try:
+        args = _parser().parse_args(argv)
+    except SystemExit as exc:  # argparse printed usage and the error (or --help)
+        return int(exc.code or 0)
+    if args.top_k < 1:
+        return _fail(f"--top-k must be >= 1; got {args.top_k}")
+    out = args.out if args.out is not None else args.map.with_suffix(".query.png")
+    try:
+        imap = InstanceMap.load(args.map)
+        require_features(imap)
+        if encoder is None:
+            overrides = {
+                "model": args.model,
+                "pretrained": args.pretrained,
+                "checkpoint": args.checkpoint,
+                "cache_dir": args.cache_dir,
+            }
+            try:
+                encoder = text_encoder_for(imap.config, overrides)
+            except (ImportError, OSError, RuntimeError) as exc:  # open_clip's own errors
+                return _fail(f"cannot load the CLIP model: {exc}")
+        answers = query_map(imap, args.texts, encoder, args.top_k)
+        for text, hits in zip(args.texts, answers):
+            print(format_hits(hits, text))
+            print()
+        save_answer_picture(out, imap, answers, args.texts)
+    except OvmapError as exc:
+        return _fail(str(exc))
+    except OSError as exc:
+        return _fail(f"cannot write {out}: {exc.strerror or exc}")
+    print(f"picture: {out}")
+    return 0
+
+
+def _fail(message: str) -> int:
+    print(f"{PROG}: error: {message}", file=sys.stderr)
+    return 2
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

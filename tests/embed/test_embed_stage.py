@@ -1,0 +1,94 @@
+"""EmbedStage end to end: a fake mean-colour encoder and the real open_clip path (ViT-B-32)."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from torch import Tensor
+
+from ovmap.data.types import Scene
+from ovmap.embed.clip import ClipEncoder, load_open_clip
+from ovmap.embed.stage import EmbedStage
+from ovmap.errors import InputError
+
+
+class MeanColour(ClipEncoder):
+    """Feature of a crop = its mean RGB (L2-normalised); records batch sizes."""
+
+    image_size, dim, device = 1, 3, torch.device("cpu")
+
+    def __init__(self):
+        self.batches: list[int] = []
+
+    def preprocess(self, crop: Tensor) -> Tensor:
+        return crop.float().mean(dim=(0, 1)).reshape(3, 1, 1)
+
+    def encode_images(self, images: Tensor) -> Tensor:
+        self.batches.append(images.shape[0])
+        return torch.nn.functional.normalize(images.flatten(1), dim=-1)
+
+    def encode_text(self, texts: list[str]) -> Tensor:
+        raise NotImplementedError
+
+
+def _squares():
+    from test_embed_views import _two_square_scene
+
+    imap, frames = _two_square_scene()
+    scene = Scene("squares", imap.points, imap.colors, None, frames)
+    return imap, scene
+
+
+def test_fake_encoder_gives_each_object_its_colour():
+    imap, scene = _squares()
+    enc = MeanColour()
+    feats = EmbedStage(enc, levels=1, batch_size=1)(imap, scene)
+    assert feats.shape == (3, 3) and feats.dtype == torch.float32
+    torch.testing.assert_close(feats[0], torch.tensor([1.0, 0, 0]))
+    torch.testing.assert_close(feats[1], torch.tensor([0, 1.0, 0]))
+    assert feats[2].abs().sum() == 0  # behind the camera: no crop, zero feature
+    assert enc.batches == [1, 1]
+
+
+def test_topk_views_batched_and_averaged(tiny, tiny_imap):
+    scene, _, _ = tiny
+    enc = MeanColour()
+    stage = EmbedStage(enc, views="topk", top_k=3, levels=3, batch_size=16)
+    feats = stage(tiny_imap, scene)
+    vc = stage.crops(tiny_imap, scene)
+    assert sum(enc.batches) == len(vc.crops) and max(enc.batches) == 16
+    # each feature is the renormalised mean of its crops' mean colours
+    for i in range(tiny_imap.num_instances):
+        own = [
+            torch.nn.functional.normalize(c.float().mean((0, 1)), dim=0)
+            for c, j in zip(vc.crops, vc.instance)
+            if j == i
+        ]
+        expect = torch.nn.functional.normalize(torch.stack(own).sum(0), dim=0)
+        torch.testing.assert_close(feats[i], expect)
+
+
+def test_bad_arguments():
+    with pytest.raises(InputError, match="views"):
+        EmbedStage(MeanColour(), views="all")
+    with pytest.raises(InputError, match="batch_size"):
+        EmbedStage(MeanColour(), batch_size=0)
+
+
+@pytest.fixture(scope="module")
+def b32():
+    return load_open_clip("ViT-B-32", pretrained=None)
+
+
+def test_open_clip_end_to_end_on_tiny_scene(b32, tiny, tiny_imap):
+    scene, _, _ = tiny
+    stage = EmbedStage(b32, views="best", levels=1, batch_size=8)
+    feats = stage(tiny_imap, scene)
+    assert feats.shape == (tiny_imap.num_instances, 512) and feats.dtype == torch.float32
+    torch.testing.assert_close(feats.norm(dim=1), torch.ones(tiny_imap.num_instances))
+    torch.testing.assert_close(stage(tiny_imap, scene), feats, rtol=0, atol=0)
+    # batching does not change the features
+    one = EmbedStage(b32, views="best", levels=1, batch_size=64)(tiny_imap, scene)
+    torch.testing.assert_close(one, feats, rtol=1e-4, atol=1e-5)
+    text = b32.encode_text(["a chair"])
+    assert (feats @ text.T).shape == (tiny_imap.num_instances, 1)

@@ -1,0 +1,104 @@
+"""`ovmap-query`: ranked table, highlighted PNG, clean errors (fake text encoder injected)."""
+
+import numpy as np
+import torch
+from PIL import Image
+
+from ovmap.map import InstanceMap
+from ovmap.query_cli import HIT_COLOR, TOP_COLOR, VIEW_SIZE, main
+
+
+class TableEncoder:
+    def __init__(self, table):
+        self.table = table
+
+    def encode_text(self, texts):
+        return torch.stack([self.table[t] for t in texts])
+
+
+E = torch.eye(3)
+ENC = TableEncoder({"a chair": E[0], "a table": E[1], "a lamp": E[2]})
+
+
+def _blob(centre, n, g):
+    return torch.tensor(centre) + 0.15 * torch.rand(n, 3, generator=g)
+
+
+def _save_map(path, features=True):
+    g = torch.Generator().manual_seed(0)
+    xs, ys = torch.meshgrid(torch.linspace(0, 4, 40), torch.linspace(0, 3, 30), indexing="ij")
+    floor = torch.stack([xs.flatten(), ys.flatten(), torch.zeros(1200)], 1)
+    blobs = [_blob(c, 300, g) for c in ([1.0, 1.0, 0.3], [3.0, 2.0, 0.3], [2.0, 2.5, 0.5])]
+    points = torch.cat([floor, *blobs]).to(torch.float32)
+    ids = torch.cat([torch.full((1200,), -1), *[torch.full((300,), i) for i in range(3)]])
+    feats = torch.nn.functional.normalize(
+        torch.tensor([[1.0, 0.2, 0.0], [0.6, 0.8, 0.0], [0.0, 0.0, 0.0]]), dim=1
+    )
+    InstanceMap(
+        scene_name="tiny",
+        points=points,
+        colors=torch.full((points.shape[0], 3), 128, dtype=torch.uint8),
+        point_instance=ids.to(torch.int64),
+        scores=torch.ones(3),
+        features=feats if features else None,
+    ).save(path)
+    return path
+
+
+def _count(img, color):
+    return int((img == np.array(color, dtype=np.uint8)).all(-1).sum())
+
+
+def test_table_and_picture(tmp_path, capsys):
+    path = _save_map(tmp_path / "tiny.npz")
+    out = tmp_path / "pics" / "answer.png"
+    rc = main([str(path), "a chair", "a table", "--top-k", "2", "--out", str(out)], encoder=ENC)
+    captured = capsys.readouterr()
+    assert rc == 0, captured.err
+    lines = captured.out.splitlines()
+    chair = lines.index("query: 'a chair'")
+    assert lines[chair + 1].split()[:4] == ["rank", "instance", "similarity", "points"]
+    # chair: instance 0 (0.9806) then 1 (0.6); instance 2 has no feature and never shows.
+    assert lines[chair + 2].split()[:4] == ["1", "0", "0.9806", "300"]
+    assert lines[chair + 3].split()[:4] == ["2", "1", "0.6000", "300"]
+    table = lines.index("query: 'a table'")
+    assert [ln.split()[1] for ln in lines[table + 2 : table + 4]] == ["1", "0"]
+    assert f"picture: {out}" in captured.out
+    img = np.asarray(Image.open(out).convert("RGB"))
+    h, w = VIEW_SIZE
+    assert img.shape == (2 * (h + 26), 2 * w, 3)
+    assert [p.name for p in out.parent.iterdir()] == ["answer.png"]  # written atomically
+    for row in (img[26 : 26 + h], img[h + 52 :]):  # one row per query, both views drawn
+        for view in (row[:, :w], row[:, w:]):
+            assert _count(view, TOP_COLOR) > 50 and _count(view, HIT_COLOR) > 50
+    grey = (img[..., 0] == img[..., 1]) & (img[..., 1] == img[..., 2]) & (img[..., 0] < 250)
+    assert grey.sum() > 1000  # the rest of the scene, in grey
+    assert (img[:26, :200] < 128).any()  # the caption
+
+
+def test_default_out_and_lamp(tmp_path, capsys):
+    path = _save_map(tmp_path / "tiny.npz")
+    assert main([str(path), "a lamp", "--top-k", "1"], encoder=ENC) == 0
+    out = capsys.readouterr().out
+    assert out.splitlines()[2].split()[:3] == ["1", "0", "0.0000"]
+    assert (tmp_path / "tiny.query.png").is_file()
+
+
+def test_errors(tmp_path, capsys):
+    missing = tmp_path / "nope.npz"
+    assert main([str(missing), "a chair"], encoder=ENC) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("ovmap-query: error: ") and "no instance map file" in err
+    assert "Traceback" not in err
+    bare = _save_map(tmp_path / "bare.npz", features=False)
+    assert main([str(bare), "a chair"], encoder=ENC) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("ovmap-query: error: ") and "embed=clip" in err
+    path = _save_map(tmp_path / "tiny.npz")
+    assert main([str(path), "a chair", "--top-k", "0"], encoder=ENC) == 2
+    assert "--top-k must be >= 1" in capsys.readouterr().err
+    assert main([str(path), "a chair"]) == 2  # no encoder given, and the map names no model
+    assert "names no CLIP model" in capsys.readouterr().err
+    assert main([str(path)]) == 2  # no query text: argparse's usage error
+    assert "usage:" in capsys.readouterr().err
+    assert not (tmp_path / "tiny.query.png").exists()
