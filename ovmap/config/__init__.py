@@ -122,6 +122,7 @@ def register_configs() -> None:
     from ovmap.embed.stage import EmbedStage
     from ovmap.pipeline import FrameBaselinePipeline, OVMapPipeline
     from ovmap.segment2d import PrecomputedSegmenter, SimulatedSegmenter
+    from ovmap.segment2d.sam import SamSegmenter
     from ovmap.stages import (
         DepthStage,
         LiftStage,
@@ -142,6 +143,7 @@ def register_configs() -> None:
     cs.store(group="dataset", name="folder_schema", node=schema_of(FolderDataset))
     cs.store(group="segmenter", name="simulated_schema", node=schema_of(SimulatedSegmenter))
     cs.store(group="segmenter", name="precomputed_schema", node=schema_of(PrecomputedSegmenter))
+    cs.store(group="segmenter", name="sam_schema", node=schema_of(SamSegmenter))
     cs.store(group="pipeline", name="frame_baseline_schema", node=schema_of(FrameBaselinePipeline))
     cs.store(group="pipeline", name="ovmap_schema", node=schema_of(OVMapPipeline))
     cs.store(group="depth", name="depth_schema", node=schema_of(DepthStage))

@@ -1,0 +1,62 @@
+"""The SAM adapter: the reference filters on hand-made masks, errors, and a random-weight model."""
+
+import numpy as np
+import pytest
+import torch
+
+from ovmap.data.types import Frame
+from ovmap.errors import InputError
+from ovmap.segment2d.sam import SamSegmenter, masks_from_records
+
+
+def _rec(seg, score):
+    return {"segmentation": seg, "predicted_iou": score}
+
+
+def test_filters_on_hand_made_masks():
+    h, w = 100, 100
+    centre = np.zeros((h, w), bool)
+    centre[30:60, 30:60] = True
+    inner = np.zeros((h, w), bool)
+    inner[40:50, 40:50] = True
+    border = np.zeros((h, w), bool)
+    border[0:2, :] = True  # entirely inside the 2 % border band
+    low = np.zeros((h, w), bool)
+    low[70:90, 70:90] = True
+    m = masks_from_records(
+        [_rec(centre, 0.8), _rec(inner, 0.95), _rec(border, 0.99), _rec(low, 0.5)], (h, w)
+    )
+    assert m.num_masks == 2  # border and low-score masks dropped
+    assert m.scores.tolist() == pytest.approx([0.95, 0.8])  # ids by descending score
+    assert int((m.labels == 1).sum()) == 100  # the better-scored inner mask wins its pixels
+    assert int((m.labels == 2).sum()) == 900 - 100
+    empty = masks_from_records([], (h, w))
+    assert empty.num_masks == 0 and empty.labels.shape == (h, w)
+
+
+def test_errors():
+    with pytest.raises(InputError, match="needs a local checkpoint"):
+        SamSegmenter()
+    with pytest.raises(InputError, match="checkpoint not found"):
+        SamSegmenter(checkpoint="/nonexistent/sam_vit_h.pth")
+    with pytest.raises(InputError, match="unknown SAM model_type"):
+        SamSegmenter(model_type="vit_x", random_weights=True)
+
+
+@pytest.mark.slow
+def test_random_weight_model_runs_on_a_small_image():
+    seg = SamSegmenter(
+        model_type="vit_b",
+        random_weights=True,
+        points_per_side=2,
+        points_per_batch=4,
+        pred_iou_thresh=0.0,
+        stability_score_thresh=0.0,
+        min_score=0.0,
+    )
+    g = torch.Generator().manual_seed(0)
+    rgb = (torch.rand(48, 64, 3, generator=g) * 255).to(torch.uint8)
+    frame = Frame(rgb, torch.ones(48, 64), torch.eye(3), torch.eye(4), 0)
+    masks = seg(frame)
+    assert masks.labels.shape == (48, 64) and masks.labels.dtype == torch.int32
+    assert "vit_b" in seg.cache_key()
