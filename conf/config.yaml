@@ -19,7 +19,7 @@ defaults:
   - optional local: default
 
 seed: 0
-device: cpu
+device: cpu  # where the pipeline, CLIP and SAM run: cpu | cuda | cuda:<i> | auto (CUDA if available)
 save_maps: true
 pictures: true
 export_benchmark: false  # <run>/benchmark/<scene>.txt + pred_mask/ (ScanNet format, for ovmap-eval)

@@ -22,15 +22,22 @@ from ovmap.stages.merge import MergeStage
 from ovmap.stages.postprocess import PostprocessStage
 from ovmap.stages.superpoints import SuperpointStage
 from ovmap.stages.vote import VoteStage
+from ovmap.utils.device import resolve_device
 
 log = logging.getLogger(__name__)
 
 
 def iter_frame_batches(
-    scene: Scene, segmenter: Segmenter, batch_size: int, log_every: int = 0
+    scene: Scene,
+    segmenter: Segmenter,
+    batch_size: int,
+    log_every: int = 0,
+    device: torch.device | None = None,
 ) -> Iterator[tuple[list[Frame], list[Masks2D]]]:
     """Yields (frames, masks) in batches of ``batch_size``, reading frames lazily.
 
+    Each frame is segmented where its source loaded it (the CPU; a segmenter with a model puts
+    it on its own device), then frame and masks move to ``device`` (None = left where they are).
     Frames without any valid depth are skipped with one warning that counts them at the end.
     """
     n = len(scene.frames)
@@ -46,8 +53,9 @@ def iter_frame_batches(
         if not bool((frame.depth > 0).any()):
             skipped.append(frame.name)
         else:
-            frames.append(frame)
-            masks.append(segmenter(frame))
+            m = segmenter(frame)
+            frames.append(frame if device is None else frame.to(device))
+            masks.append(m if device is None else m.to(device))
         if len(frames) == batch_size or (i == n - 1 and frames):
             yield frames, masks
             frames, masks = [], []
@@ -76,28 +84,37 @@ class FrameBaselinePipeline:
         batch_size: frames lifted together.
         min_points: instances with fewer points are dropped.
         log_every: progress line every this many frames (0 = none).
+        device: where the lift runs: ``cpu``, ``cuda``, ``cuda:<i>`` or ``auto``.
     """
 
     name = "frame_baseline"
 
     def __init__(
-        self, lift: LiftStage, batch_size: int = 8, min_points: int = 100, log_every: int = 20
+        self,
+        lift: LiftStage,
+        batch_size: int = 8,
+        min_points: int = 100,
+        log_every: int = 20,
+        device: str = "cpu",
     ):
         self.lift = lift
         self.batch_size = batch_size
         self.min_points = min_points
         self.log_every = log_every
+        self.device = device
 
     def run(self, scene: Scene, segmenter: Segmenter) -> InstanceMap:
         """Builds the instance map of ``scene`` with masks from ``segmenter``."""
-        points = scene.points
+        device = resolve_device(self.device)
+        points = scene.points.to(device)
         n = scene.num_points
-        best_score = torch.full((n,), -1.0)
-        best_mask = torch.full((n,), -1, dtype=torch.int64)
+        best_score = torch.full((n,), -1.0, device=device)
+        best_mask = torch.full((n,), -1, dtype=torch.int64, device=device)
         mask_frames: list[Tensor] = []
         mask_scores: list[Tensor] = []
         offset = 0
-        for frames, masks in iter_frame_batches(scene, segmenter, self.batch_size, self.log_every):
+        batches = iter_frame_batches(scene, segmenter, self.batch_size, self.log_every, device)
+        for frames, masks in batches:
             res = self.lift(points, frames, masks)
             g = res.lifted.num_masks
             entry_score = res.scores[res.lifted.mask_idx]  # (E,)
@@ -109,12 +126,14 @@ class FrameBaselinePipeline:
             mask_frames.append(res.frame_index)
             mask_scores.append(res.scores)
             offset += g
-        frame_of = torch.cat(mask_frames) if mask_frames else torch.zeros(0, dtype=torch.int64)
-        score_of = torch.cat(mask_scores) if mask_scores else torch.zeros(0)
-        point_instance, kept = relabel_instances(best_mask, offset, self.min_points)
+        frame_of = (
+            torch.cat(mask_frames).cpu() if mask_frames else torch.zeros(0, dtype=torch.int64)
+        )
+        score_of = torch.cat(mask_scores).cpu() if mask_scores else torch.zeros(0)
+        point_instance, kept = relabel_instances(best_mask.cpu(), offset, self.min_points)
         return InstanceMap(
             scene_name=scene.name,
-            points=points,
+            points=scene.points,
             colors=scene.colors,
             point_instance=point_instance,
             scores=score_of[kept].to(torch.float32),
@@ -123,6 +142,7 @@ class FrameBaselinePipeline:
                 "pipeline": self.name,
                 "num_frames": len(scene.frames),
                 "num_masks_3d": int(offset),
+                "device": str(device),
             },
         )
 
@@ -154,6 +174,8 @@ class OVMapPipeline:
         postprocess: DBSCAN split, small-instance removal, optional kNN smoothing.
         batch_size: frames lifted together.
         log_every: progress line every this many frames (0 = none).
+        device: where every stage runs: ``cpu``, ``cuda``, ``cuda:<i>`` or ``auto`` (CUDA when
+            available). The map comes back on the CPU either way.
     """
 
     name = "ovmap"
@@ -168,6 +190,7 @@ class OVMapPipeline:
         postprocess: PostprocessStage,
         batch_size: int = 8,
         log_every: int = 50,
+        device: str = "cpu",
     ):
         self.depth = depth
         self.lift = lift
@@ -177,18 +200,21 @@ class OVMapPipeline:
         self.postprocess = postprocess
         self.batch_size = batch_size
         self.log_every = log_every
+        self.device = device
 
     def run(self, scene: Scene, segmenter: Segmenter) -> InstanceMap:
         """Builds the instance map of ``scene`` with masks from ``segmenter``."""
         timer = StageTimer()
         t = time.perf_counter()
-        superpoint = self.superpoints(scene)  # (N,) 0..S-1
+        device = resolve_device(self.device)
+        on_device = scene.to(device)  # cloud, mesh, superpoints; frames move batch by batch
+        superpoint = self.superpoints(on_device)  # (N,) 0..S-1
         t = timer.add("superpoints", t)
-        self.depth.prepare(scene)
+        self.depth.prepare(on_device)
         t = timer.add("depth", t)
         merger = self.merge.start()
-        points = scene.points
-        batches = iter_frame_batches(scene, segmenter, self.batch_size, self.log_every)
+        points = on_device.points
+        batches = iter_frame_batches(scene, segmenter, self.batch_size, self.log_every, device)
         while True:
             batch = next(batches, None)
             t = timer.add("load+segment", t)
@@ -214,16 +240,17 @@ class OVMapPipeline:
         group_of = post.source  # (K,)
         return InstanceMap(
             scene_name=scene.name,
-            points=points,
+            points=scene.points,
             colors=scene.colors,
-            point_instance=post.point_instance,
-            scores=groups.score[group_of].to(torch.float32),
-            best_view=groups.best_frame[group_of],
+            point_instance=post.point_instance.cpu(),
+            scores=groups.score[group_of].to(torch.float32).cpu(),
+            best_view=groups.best_frame[group_of].cpu(),
             provenance={
                 "pipeline": self.name,
                 "num_frames": len(scene.frames),
                 "num_groups": int(groups.score.shape[0]),
                 "num_superpoints": int(superpoint.max()) + 1 if superpoint.numel() else 0,
+                "device": str(device),
                 "stage_seconds": {k_: round(v, 4) for k_, v in timer.seconds.items()},
             },
         )

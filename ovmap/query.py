@@ -174,12 +174,10 @@ def text_encoder_for(
         )
     from ovmap.embed.clip import load_open_clip  # heavy (open_clip); only queries need it
 
-    if device is None:
-        device = "cuda" if torch.cuda.is_available() else "cpu"
     return load_open_clip(
         model=chosen["model"],
         pretrained=chosen["pretrained"],
         checkpoint=chosen["checkpoint"],
         cache_dir=chosen["cache_dir"],
-        device=device,
+        device="auto" if device is None else device,
     )

@@ -7,3 +7,4 @@ lift: ${lift}
 batch_size: 8
 min_points: 100
 log_every: 20
+device: ${device}  # cpu | cuda | cuda:<i> | auto

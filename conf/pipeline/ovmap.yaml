@@ -10,3 +10,4 @@ vote: ${vote}
 postprocess: ${postprocess}
 batch_size: 8
 log_every: 50
+device: ${device}  # cpu | cuda | cuda:<i> | auto

@@ -9,6 +9,7 @@ N scene points; F mesh faces; M 2D masks in a frame.
 from __future__ import annotations
 
 import abc
+import dataclasses
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
 
@@ -117,6 +118,21 @@ class Frame:
     def color_K(self) -> Tensor:
         """(3, 3) intrinsics of ``rgb``."""
         return self.K if self.rgb_K is None else self.rgb_K
+
+    def to(self, device: torch.device | str) -> Frame:
+        """This frame with its tensors on ``device`` (itself when they already are)."""
+        device = torch.device(device)
+        if self.depth.device == device:
+            return self
+        return dataclasses.replace(
+            self,
+            rgb=self.rgb.to(device),
+            depth=self.depth.to(device),
+            K=self.K.to(device),
+            cam_to_world=self.cam_to_world.to(device),
+            rgb_K=None if self.rgb_K is None else self.rgb_K.to(device),
+            instance_ids=None if self.instance_ids is None else self.instance_ids.to(device),
+        )
 
 
 class FrameSource(abc.ABC):
@@ -234,6 +250,10 @@ class GroundTruth:
         """(N,) int64 class id per point (0 = unannotated)."""
         return self.instance_ids // 1000
 
+    def to(self, device: torch.device | str) -> GroundTruth:
+        """This ground truth on ``device``."""
+        return GroundTruth(self.instance_ids.to(device))
+
 
 @dataclass
 class Scene:
@@ -287,6 +307,29 @@ class Scene:
     def num_points(self) -> int:
         return int(self.points.shape[0])
 
+    def to(self, device: torch.device | str) -> Scene:
+        """This scene with its cloud, mesh, superpoints and GT on ``device`` (itself when they
+        already are).
+
+        The frames stay with their source, which reads them on the CPU as they are asked for;
+        pipelines move each batch (``Frame.to``) so that no scene's frames are ever all held.
+        """
+        device = torch.device(device)
+        if self.points.device == device:
+            return self
+
+        def move(t: Tensor | None) -> Tensor | None:
+            return None if t is None else t.to(device)
+
+        return dataclasses.replace(
+            self,
+            points=self.points.to(device),
+            colors=self.colors.to(device),
+            faces=move(self.faces),
+            gt=None if self.gt is None else self.gt.to(device),
+            superpoints=move(self.superpoints),
+        )
+
 
 @dataclass
 class Masks2D:
@@ -315,6 +358,13 @@ class Masks2D:
     def num_masks(self) -> int:
         """M, the number of masks (ids 1..M; an id may cover no pixel)."""
         return int(self.scores.shape[0])
+
+    def to(self, device: torch.device | str) -> Masks2D:
+        """These masks on ``device`` (themselves when they already are)."""
+        device = torch.device(device)
+        if self.labels.device == device:
+            return self
+        return Masks2D(self.labels.to(device), self.scores.to(device))
 
     @classmethod
     def from_binary(cls, masks: Tensor, scores: Tensor) -> Masks2D:

@@ -19,6 +19,7 @@ import torch
 from torch import Tensor
 
 from ovmap.errors import InputError
+from ovmap.utils.device import resolve_device
 
 log = logging.getLogger(__name__)
 
@@ -129,7 +130,7 @@ def load_open_clip(
             ``.pt``); takes precedence over the cache.
         cache_dir: Hugging Face hub cache (or open_clip url cache) to look in; None = the
             default (``$HF_HUB_CACHE`` / ``~/.cache/huggingface/hub``).
-        device: torch device of the model.
+        device: torch device of the model (``cpu``, ``cuda``, ``cuda:<i>``, ``auto``).
 
     Raises:
         InputError: unknown model or tag, missing checkpoint file, or weights not in the cache
@@ -182,6 +183,7 @@ def load_open_clip(
             image_interpolation=cfg.get("interpolation"),
             image_resize_mode=cfg.get("resize_mode"),
         )
+    device = resolve_device(device)
     with _offline():
         try:
             net, _, transform = open_clip.create_model_and_transforms(

@@ -19,6 +19,7 @@ from ovmap.errors import InputError
 from ovmap.segment2d.base import Segmenter, format_cache_key
 from ovmap.segment2d.filters import filter_masks
 from ovmap.segment2d.precomputed import sort_by_score
+from ovmap.utils.device import resolve_device
 
 MODEL_TYPES = ("vit_h", "vit_l", "vit_b")
 
@@ -65,7 +66,7 @@ class SamSegmenter(Segmenter):
         points_per_side, points_per_batch, pred_iou_thresh, stability_score_thresh: SAM's own
             generator settings.
         min_score, border_frac, max_border_ratio: the reference code's filters.
-        device: where the model runs (``cpu`` or ``cuda``).
+        device: where the model runs (``cpu``, ``cuda``, ``cuda:<i>`` or ``auto``).
         random_weights: build the model without a checkpoint (for tests).
     """
 
@@ -113,7 +114,7 @@ class SamSegmenter(Segmenter):
             from segment_anything import SamAutomaticMaskGenerator, sam_model_registry
 
             sam = sam_model_registry[self.model_type](checkpoint=self.checkpoint)
-            sam.to(self.device).eval()
+            sam.to(resolve_device(self.device)).eval()
             self._generator = SamAutomaticMaskGenerator(sam, **self.generator_args)
         return self._generator
 

@@ -89,5 +89,5 @@ class LiftStage:
         if self.min_points > 1:
             lifted = keep_masks(lifted, lifted.point_count >= self.min_points)
         scores = mask_scores(lifted.pixel_count, lifted.point_count, self.alpha, self.beta)
-        index = torch.tensor([f.index for f in frames], dtype=torch.int64)
+        index = torch.tensor([f.index for f in frames], dtype=torch.int64, device=points.device)
         return LiftResult(lifted, scores, index[lifted.mask_frame])
