@@ -9,7 +9,7 @@ from torch import Tensor
 
 from ovmap.data.types import Scene
 from ovmap.embed.clip import ClipEncoder
-from ovmap.embed.views import DEPTH_TOL, ViewCrops, best_view_crops, topk_views, view_crops
+from ovmap.embed.views import DEPTH_TOL, ViewCrops, best_view_crops, topk_view_crops
 from ovmap.errors import InputError
 from ovmap.map import InstanceMap
 from ovmap.ops.scatter import scatter_sum
@@ -71,8 +71,7 @@ class EmbedStage:
         )
         if self.views == "best":
             return best_view_crops(imap, scene.frames, **kw)
-        views = topk_views(imap, scene.frames, k=self.top_k, depth_tol=self.depth_tol)
-        return view_crops(imap, scene.frames, views, **kw)
+        return topk_view_crops(imap, scene.frames, k=self.top_k, **kw)
 
     @torch.no_grad()
     def encode_crops(self, crops: list[Tensor]) -> Tensor:

@@ -5,7 +5,8 @@ Two view policies (DESIGN.md, "CLIP"):
 - the paper's: each instance's best-scoring view (``InstanceMap.best_view``, score
   α·pixels + β·points chosen upstream) → ``best_view_crops``;
 - the released code's (OpenMask3D's extractor): the top-k frames by visible projected points →
-  ``topk_views`` then ``view_crops``.
+  ``topk_view_crops`` (one pass over the frames; ``topk_views`` then ``view_crops`` is the same
+  in two passes).
 
 A point is *visible* in a frame when it projects inside the colour image in front of the camera
 and, with a depth test, is not behind the frame's depth by more than ``depth_tol`` metres (pixels
@@ -17,7 +18,7 @@ for level l = 0..levels−1 and clipped to the image. Frame indices are position
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from typing import NamedTuple
 
 import torch
@@ -92,6 +93,52 @@ def _check(imap: InstanceMap, frames: Sequence[Frame]) -> int:
     return t
 
 
+def _frame_visibility(
+    imap: InstanceMap,
+    frames: Sequence[Frame],
+    batch_size: int,
+    depth_tol: float | None,
+    boxes: bool,
+) -> Iterator[tuple[int, Frame, Tensor, Tensor | None]]:
+    """Per frame, in index order and read once: ``(index, frame, counts (K,), boxes (K, 4))``.
+
+    ``counts`` are each instance's visible points; ``boxes`` (when asked for) the
+    ``(x0, y0, x1, y1)`` colour-pixel box of those points, x1/y1 exclusive (0 where none).
+    All instance points are projected into ``batch_size`` frames at a time (frames of a batch
+    that share image sizes in one projection) and counted with one bincount.
+    """
+    kk = imap.num_instances
+    keep = imap.point_instance >= 0
+    pts, ids = imap.points[keep], imap.point_instance[keep]
+    for start in range(0, len(frames), batch_size):
+        loaded = [frames[i] for i in range(start, min(start + batch_size, len(frames)))]
+        groups: dict[tuple, list[int]] = {}
+        for j, f in enumerate(loaded):
+            groups.setdefault((tuple(f.rgb.shape), tuple(f.depth.shape)), []).append(j)
+        stats: dict[int, tuple[Tensor, Tensor | None]] = {}
+        for js in groups.values():
+            vis, px = _visibility(pts, [loaded[j] for j in js], depth_tol)  # (B, M)
+            b = len(js)
+            bins = (torch.arange(b).unsqueeze(1) * kk + ids.unsqueeze(0))[vis]  # (V,)
+            cnt = torch.bincount(bins, minlength=b * kk).reshape(b, kk)
+            box = None
+            if boxes:
+                u, v = px[..., 0][vis], px[..., 1][vis]
+                box = torch.stack(
+                    [
+                        scatter_min(u, bins, b * kk, fill=0)[0],
+                        scatter_min(v, bins, b * kk, fill=0)[0],
+                        scatter_max(u, bins, b * kk, fill=-1)[0] + 1,
+                        scatter_max(v, bins, b * kk, fill=-1)[0] + 1,
+                    ],
+                    dim=1,
+                ).reshape(b, kk, 4)
+            for r, j in enumerate(js):
+                stats[j] = cnt[r], None if box is None else box[r]
+        for j, frame in enumerate(loaded):
+            yield start + j, frame, *stats[j]
+
+
 def topk_views(
     imap: InstanceMap,
     frames: Sequence[Frame],
@@ -101,8 +148,7 @@ def topk_views(
 ) -> Tensor:
     """The k frames seeing most of each instance's points (OpenMask3D's view selection).
 
-    Every frame is read once; all instance points are projected into ``batch_size`` frames at a
-    time and visible points counted per (instance, frame) with one bincount.
+    Every frame is read once (``_frame_visibility``).
 
     Returns:
         (K, k) int64 frame indices, best first (ties → lower frame index); -1 where fewer than k
@@ -111,28 +157,14 @@ def topk_views(
     if k < 1:
         raise InputError(f"k must be >= 1; got {k}")
     t = _check(imap, frames)
-    kk = imap.num_instances
-    keep = imap.point_instance >= 0
-    pts, ids = imap.points[keep], imap.point_instance[keep]
-    counts = torch.zeros((kk, t), dtype=torch.int64)
-    for start in range(0, t, batch_size):
-        idx = list(range(start, min(start + batch_size, t)))
-        loaded = [frames[i] for i in idx]
-        # Frames of one batch are projected together when their image sizes agree.
-        groups: dict[tuple, list[int]] = {}
-        for j, f in enumerate(loaded):
-            groups.setdefault((tuple(f.rgb.shape), tuple(f.depth.shape)), []).append(j)
-        for js in groups.values():
-            vis, _ = _visibility(pts, [loaded[j] for j in js], depth_tol)  # (B, M)
-            b = len(js)
-            bins = torch.arange(b).unsqueeze(1) * kk + ids.unsqueeze(0)  # (B, M)
-            c = torch.bincount(bins[vis], minlength=b * kk).reshape(b, kk)
-            counts[:, [idx[j] for j in js]] = c.T
+    counts = torch.zeros((imap.num_instances, t), dtype=torch.int64)
+    for i, _, cnt, _ in _frame_visibility(imap, frames, batch_size, depth_tol, boxes=False):
+        counts[:, i] = cnt
     order = torch.sort(counts, dim=1, descending=True, stable=True).indices[:, :k]
     seen = torch.gather(counts, 1, order) > 0
     out = torch.where(seen, order, torch.full_like(order, -1))
     if out.shape[1] < k:
-        out = torch.cat([out, out.new_full((kk, k - out.shape[1]), -1)], dim=1)
+        out = torch.cat([out, out.new_full((out.shape[0], k - out.shape[1]), -1)], dim=1)
     return out
 
 
@@ -196,26 +228,98 @@ def view_crops(
         x1, _ = scatter_max(u, lv, n, fill=0)
         y0, _ = scatter_min(v, lv, n, fill=0)
         y1, _ = scatter_max(v, lv, n, fill=0)
-        hc, wc = frame.rgb.shape[:2]
         for j, i in enumerate(insts):
             if int(cnt[j]) < min_points:
                 continue
-            bx0, bx1, by0, by1 = int(x0[j]), int(x1[j]) + 1, int(y0[j]), int(y1[j]) + 1
-            for lev in range(levels):
-                ex = int((bx1 - bx0) * expand) * lev
-                ey = int((by1 - by0) * expand) * lev
-                box = (max(0, bx0 - ex), max(0, by0 - ey), min(wc, bx1 + ex), min(hc, by1 + ey))
-                crops.append(frame.rgb[box[1] : box[3], box[0] : box[2]].clone())
+            box = (int(x0[j]), int(y0[j]), int(x1[j]) + 1, int(y1[j]) + 1)
+            for lev, b, crop in _level_crops(frame.rgb, box, levels, expand):
+                crops.append(crop)
                 inst_out.append(i)
                 frame_out.append(f)
                 level_out.append(lev)
-                boxes.append(box)
+                boxes.append(b)
+    return _view_crops(crops, inst_out, frame_out, level_out, boxes)
+
+
+def _level_crops(rgb: Tensor, box: tuple[int, int, int, int], levels: int, expand: float):
+    """(level, box, crop) of OpenMask3D's multi-level crops around ``box`` (x0, y0, x1, y1)."""
+    hc, wc = rgb.shape[:2]
+    bx0, by0, bx1, by1 = box
+    out = []
+    for lev in range(levels):
+        ex = int((bx1 - bx0) * expand) * lev
+        ey = int((by1 - by0) * expand) * lev
+        b = (max(0, bx0 - ex), max(0, by0 - ey), min(wc, bx1 + ex), min(hc, by1 + ey))
+        out.append((lev, b, rgb[b[1] : b[3], b[0] : b[2]].clone()))
+    return out
+
+
+def _view_crops(crops, instance, frame, level, boxes) -> ViewCrops:
     return ViewCrops(
         crops=crops,
-        instance=torch.tensor(inst_out, dtype=torch.int64),
-        frame=torch.tensor(frame_out, dtype=torch.int64),
-        level=torch.tensor(level_out, dtype=torch.int64),
+        instance=torch.tensor(instance, dtype=torch.int64),
+        frame=torch.tensor(frame, dtype=torch.int64),
+        level=torch.tensor(level, dtype=torch.int64),
         boxes=torch.tensor(boxes, dtype=torch.int64).reshape(-1, 4),
+    )
+
+
+def topk_view_crops(
+    imap: InstanceMap,
+    frames: Sequence[Frame],
+    k: int = 5,
+    levels: int = 1,
+    expand: float = 0.1,
+    min_points: int = 5,
+    depth_tol: float | None = DEPTH_TOL,
+    batch_size: int = 8,
+) -> ViewCrops:
+    """``view_crops(imap, frames, topk_views(imap, frames, k))`` reading every frame once.
+
+    Frames stream in index order; each instance keeps its running top-k views (most visible
+    points first, ties to the earlier frame) with their crops, cut when a view enters and
+    dropped when it is pushed out, so only K·k·levels crops are ever held and no frame is read
+    twice (the two-step form reads each chosen frame again).
+
+    Returns:
+        ``ViewCrops`` equal to the two-step form's, ordered by frame, instance, level.
+    """
+    if k < 1:
+        raise InputError(f"k must be >= 1; got {k}")
+    if levels < 1:
+        raise InputError(f"levels must be >= 1; got {levels}")
+    _check(imap, frames)
+    kk = imap.num_instances
+    # Per instance, its top views so far as (count, frame, crops), best first.
+    best: list[list[tuple[int, int, list]]] = [[] for _ in range(kk)]
+    kth = torch.zeros(kk, dtype=torch.int64)  # count a new view must beat (0 until k are held)
+    for f, frame, cnt, box in _frame_visibility(imap, frames, batch_size, depth_tol, boxes=True):
+        # Frames come in index order, so an equal count never displaces a kept (earlier) view.
+        for i in torch.nonzero(cnt > kth).squeeze(1).tolist():
+            c = int(cnt[i])
+            crops = (
+                []
+                if c < min_points
+                else _level_crops(frame.rgb, tuple(box[i].tolist()), levels, expand)
+            )
+            views = best[i]
+            at = next((p for p, (cv, _, _) in enumerate(views) if cv < c), len(views))
+            views.insert(at, (c, f, crops))
+            del views[k:]
+            if len(views) == k:
+                kth[i] = views[-1][0]
+    entries = sorted(
+        (f, i, lev, b, crop)
+        for i, views in enumerate(best)
+        for _, f, crops in views
+        for lev, b, crop in crops
+    )
+    return _view_crops(
+        [e[4] for e in entries],
+        [e[1] for e in entries],
+        [e[0] for e in entries],
+        [e[2] for e in entries],
+        [e[3] for e in entries],
     )
 
 

@@ -6,7 +6,7 @@ import pytest
 import torch
 
 from ovmap.data.types import Frame, FrameSource, ListFrameSource
-from ovmap.embed.views import best_view_crops, topk_views, view_crops
+from ovmap.embed.views import best_view_crops, topk_view_crops, topk_views, view_crops
 from ovmap.errors import InputError
 from ovmap.map import InstanceMap
 
@@ -162,3 +162,30 @@ def test_view_crops_subset_and_errors(tiny, tiny_imap):
         "x", tiny_imap.points, tiny_imap.colors, tiny_imap.point_instance, tiny_imap.scores
     )  # best_view unknown (-1)
     assert len(best_view_crops(none, scene.frames).crops) == 0
+
+
+@pytest.mark.parametrize(("k", "levels", "batch_size"), [(5, 3, 7), (1, 1, 20), (3, 2, 1)])
+def test_topk_view_crops_equal_two_pass_and_read_each_frame_once(
+    tiny, tiny_imap, k, levels, batch_size
+):
+    scene, _, _ = tiny
+    frames = CountingFrames(scene.frames)
+    got = topk_view_crops(
+        tiny_imap, frames, k=k, levels=levels, min_points=30, batch_size=batch_size
+    )
+    assert sorted(frames.loads) == list(range(len(frames))) and set(frames.loads.values()) == {1}
+    views = topk_views(tiny_imap, scene.frames, k=k)
+    want = view_crops(tiny_imap, scene.frames, views, levels=levels, min_points=30)
+    assert len(got.crops) == len(want.crops) > 0
+    for name in ("instance", "frame", "level", "boxes"):
+        assert torch.equal(getattr(got, name), getattr(want, name)), name
+    assert all(torch.equal(a, b) for a, b in zip(got.crops, want.crops, strict=True))
+
+
+def test_topk_view_crops_ties_go_to_the_earlier_frame():
+    imap, frames = _two_square_scene()
+    same = ListFrameSource([frames[0], frames[0], frames[0]])  # three identical views
+    got = topk_view_crops(imap, same, k=2, depth_tol=None)
+    assert set(got.frame.tolist()) == {0, 1}
+    with pytest.raises(InputError, match="k must be"):
+        topk_view_crops(imap, same, k=0)
