@@ -1,10 +1,15 @@
-"""Times CLIP crop embedding (ViT-B-32, random weights) on CPU. Prints a table, writes JSON.
+"""Times CLIP feature extraction (ViT-B-32, random weights) on CPU. Prints tables, writes JSON.
 
-* crops/s for batch sizes 1 (one crop per forward pass) vs 32 / 64, preprocessing included;
-* the embed stage on the tiny synthetic scene's GT instances (best view, and top-5 × 3 levels).
+* crops/s for batch sizes 1 (one crop per forward pass) vs 32 / 64 on random crops,
+  preprocessing included;
+* feature extraction of a whole scene: the OV-MAP map of the synthetic ``--preset`` scene
+  (``scannet``: 147k vertices, 300 frames at 640×480; masks simulated) embedded with the paper's
+  policy (best view, 1 level) and the released code's (top-5 views × 3 levels), each at batch
+  size 1 and ``--scene-batch``: view selection + crops, encoding, total, crops/s. Frames are held
+  in memory so that the synthetic renderer's time is not counted as extraction time.
 
-    .venv/bin/python benchmarks/bench_embed.py [--crops 128] [--batch 1 32 64] [--threads 0]
-        [--out benchmarks/results/bench_embed.json]
+    .venv/bin/python benchmarks/bench_embed.py [--preset scannet] [--crops 128] [--batch 1 32 64]
+        [--scene-batch 64] [--threads 0] [--out benchmarks/results/bench_embed.json]
 """
 
 from __future__ import annotations
@@ -16,7 +21,10 @@ import time
 from pathlib import Path
 
 import torch
+from hydra import compose, initialize_config_dir
+from hydra.utils import instantiate
 
+from ovmap.config import CONF_DIR, register_configs
 from ovmap.data.synthetic.dataset import make_synthetic_scene
 from ovmap.data.types import ListFrameSource, Scene
 from ovmap.embed.clip import load_open_clip
@@ -24,28 +32,33 @@ from ovmap.embed.stage import EmbedStage
 from ovmap.map import InstanceMap
 
 
-def _gt_map(scene: Scene) -> InstanceMap:
-    ids = torch.unique(scene.gt.instance_ids)
-    counts = torch.tensor(
-        [
-            [int((scene.frames[t].instance_ids == g).sum()) for t in range(len(scene.frames))]
-            for g in ids.tolist()
-        ]
+def _ovmap_map(preset: str) -> tuple[InstanceMap, Scene, float, float]:
+    """(map, scene with frames in memory, seconds to read the frames, seconds of the pipeline)."""
+    scene = make_synthetic_scene(preset, seed=0)
+    t0 = time.perf_counter()
+    frames = [scene.frames[i] for i in range(len(scene.frames))]
+    t_read = time.perf_counter() - t0
+    held = Scene(
+        scene.name, scene.points, scene.colors, scene.faces, ListFrameSource(frames), scene.gt
     )
-    return InstanceMap(
-        scene.name,
-        scene.points,
-        scene.colors,
-        torch.searchsorted(ids, scene.gt.instance_ids),
-        torch.ones(len(ids)),
-        best_view=counts.argmax(1),
-    )
+    register_configs()
+    with initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):
+        cfg = compose("config", ["experiment=ovmap_paper", f"dataset.preset={preset}"])
+    t0 = time.perf_counter()
+    imap = instantiate(cfg.pipeline).run(held, instantiate(cfg.segmenter))
+    t_map = time.perf_counter() - t0
+    # What an embedder sees of a real scan: colour, depth, camera (no GT instance images).
+    for i, f in enumerate(frames):
+        frames[i] = type(f)(f.rgb, f.depth, f.K, f.cam_to_world, f.index, f.name, f.rgb_K)
+    return imap, held, t_read, t_map
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--crops", type=int, default=128)
     ap.add_argument("--batch", type=int, nargs="+", default=[1, 32, 64])
+    ap.add_argument("--preset", default="scannet", help="synthetic preset of the scene rows")
+    ap.add_argument("--scene-batch", type=int, default=64, help="embed batch of the scene rows")
     ap.add_argument("--threads", type=int, default=0, help="torch threads (0 = default)")
     ap.add_argument("--out", default="benchmarks/results/bench_embed.json")
     args = ap.parse_args()
@@ -65,43 +78,55 @@ def main() -> None:
         stage.encode_crops(crops)
         dt = time.perf_counter() - t0
         rows.append({"batch_size": b, "crops": len(crops), "s": dt, "crops_per_s": len(crops) / dt})
-    scene = make_synthetic_scene("tiny", seed=0)
-    scene = Scene(
-        scene.name,
-        scene.points,
-        scene.colors,
-        scene.faces,
-        ListFrameSource([scene.frames[i] for i in range(len(scene.frames))]),
-        scene.gt,
-    )
-    imap = _gt_map(scene)
+    imap, scene, t_read, t_map = _ovmap_map(args.preset)
     stages = []
-    for name, stage in [
-        ("best, 1 level", EmbedStage(enc, views="best", levels=1)),
-        ("topk 5, 3 levels", EmbedStage(enc, views="topk", top_k=5, levels=3)),
+    for policy, kw in [
+        ("best, 1 level", dict(views="best", levels=1)),
+        ("topk 5, 3 levels", dict(views="topk", top_k=5, levels=3)),
     ]:
-        t0 = time.perf_counter()
-        n = len(stage.crops(imap, scene).crops)
-        t_crops = time.perf_counter() - t0
-        t0 = time.perf_counter()
-        stage(imap, scene)
-        stages.append(
-            {
-                "policy": name,
-                "instances": imap.num_instances,
-                "crops": n,
-                "crop_s": t_crops,
-                "total_s": time.perf_counter() - t0,
-            }
-        )
+        for b in sorted({1, args.scene_batch}):
+            stage = EmbedStage(enc, batch_size=b, **kw)
+            t0 = time.perf_counter()
+            crops = stage.crops(imap, scene).crops
+            t_crops = time.perf_counter() - t0
+            t0 = time.perf_counter()
+            stage.encode_crops(crops)
+            t_enc = time.perf_counter() - t0
+            t0 = time.perf_counter()
+            feats = stage(imap, scene)  # the stage as the job runs it: views, crops, encode
+            t_total = time.perf_counter() - t0
+            stages.append(
+                {
+                    "policy": policy,
+                    "batch_size": b,
+                    "instances": imap.num_instances,
+                    "with_feature": int((feats.norm(dim=1) > 0).sum()),
+                    "crops": len(crops),
+                    "views_crops_s": t_crops,
+                    "encode_s": t_enc,
+                    "crops_per_s": len(crops) / t_enc if t_enc > 0 else float("nan"),
+                    "total_s": t_total,
+                }
+            )
     print(f"ViT-B-32 random weights, CPU, {torch.get_num_threads()} threads")
     print(f"{'batch':>6} {'crops':>6} {'s':>8} {'crops/s':>9}")
     for r in rows:
         print(f"{r['batch_size']:>6} {r['crops']:>6} {r['s']:>8.2f} {r['crops_per_s']:>9.1f}")
-    print(f"\ntiny scene ({imap.num_instances} GT instances, frames in memory)")
-    print(f"{'policy':>18} {'crops':>6} {'views+crops s':>14} {'total s':>8}")
+    n_frames = len(scene.frames)
+    print(
+        f"\nfeature extraction, {scene.name}: {scene.num_points} points, {n_frames} frames "
+        f"(read in {t_read:.1f} s, held in memory), OV-MAP map with {imap.num_instances} "
+        f"instances in {t_map:.1f} s"
+    )
+    print(
+        f"{'policy':>18} {'batch':>6} {'crops':>6} {'views+crops s':>14} {'encode s':>9} "
+        f"{'crops/s':>8} {'total s':>8}"
+    )
     for s in stages:
-        print(f"{s['policy']:>18} {s['crops']:>6} {s['crop_s']:>14.2f} {s['total_s']:>8.2f}")
+        print(
+            f"{s['policy']:>18} {s['batch_size']:>6} {s['crops']:>6} {s['views_crops_s']:>14.2f} "
+            f"{s['encode_s']:>9.2f} {s['crops_per_s']:>8.1f} {s['total_s']:>8.2f}"
+        )
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(
@@ -114,7 +139,16 @@ def main() -> None:
                 "torch": torch.__version__,
                 "machine": platform.processor() or platform.machine(),
                 "batch": rows,
-                "tiny_scene": stages,
+                "scene": {
+                    "preset": args.preset,
+                    "name": scene.name,
+                    "points": scene.num_points,
+                    "frames": n_frames,
+                    "frames_read_s": t_read,
+                    "map_s": t_map,
+                    "instances": imap.num_instances,
+                    "rows": stages,
+                },
             },
             indent=2,
         )
