@@ -38,6 +38,7 @@ def test_scannet_layout_precomputed_masks_and_ovmap_eval(tmp_path):
             "segmenter=precomputed",
             "export_benchmark=true",
             "pictures=false",
+            f"cache_dir={tmp_path / 'cache'}",
             f"hydra.run.dir={out}",
         ],
         capture_output=True,
@@ -48,6 +49,9 @@ def test_scannet_layout_precomputed_masks_and_ovmap_eval(tmp_path):
     assert proc.returncode == 0, proc.stderr[-3000:]
     metrics = json.loads((out / "metrics.json").read_text())
     assert metrics["ap50"] >= 0.8  # perfect masks
+    cached = tmp_path / "cache" / scene.name
+    assert list(cached.rglob("*.npy"))  # synthetic depth is cached ...
+    assert not list(cached.rglob("*.png"))  # ... precomputed masks are not copied
     ev = subprocess.run(
         [
             str(exe.with_name("ovmap-eval")),
