@@ -9,7 +9,7 @@
   in memory so that the synthetic renderer's time is not counted as extraction time.
 
     .venv/bin/python benchmarks/bench_embed.py [--preset scannet] [--crops 128] [--batch 1 32 64]
-        [--scene-batch 64] [--threads 0] [--out benchmarks/results/bench_embed.json]
+        [--scene-batch 64] [--threads 0] [--device cpu] [--out benchmarks/results/bench_embed.json]
 """
 
 from __future__ import annotations
@@ -32,7 +32,7 @@ from ovmap.embed.stage import EmbedStage
 from ovmap.map import InstanceMap
 
 
-def _ovmap_map(preset: str) -> tuple[InstanceMap, Scene, float, float]:
+def _ovmap_map(preset: str, device: str) -> tuple[InstanceMap, Scene, float, float]:
     """(map, scene with frames in memory, seconds to read the frames, seconds of the pipeline)."""
     scene = make_synthetic_scene(preset, seed=0)
     t0 = time.perf_counter()
@@ -43,7 +43,9 @@ def _ovmap_map(preset: str) -> tuple[InstanceMap, Scene, float, float]:
     )
     register_configs()
     with initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):
-        cfg = compose("config", ["experiment=ovmap_paper", f"dataset.preset={preset}"])
+        cfg = compose(
+            "config", ["experiment=ovmap_paper", f"dataset.preset={preset}", f"device={device}"]
+        )
     t0 = time.perf_counter()
     imap = instantiate(cfg.pipeline).run(held, instantiate(cfg.segmenter))
     t_map = time.perf_counter() - t0
@@ -60,11 +62,12 @@ def main() -> None:
     ap.add_argument("--preset", default="scannet", help="synthetic preset of the scene rows")
     ap.add_argument("--scene-batch", type=int, default=64, help="embed batch of the scene rows")
     ap.add_argument("--threads", type=int, default=0, help="torch threads (0 = default)")
+    ap.add_argument("--device", default="cpu", help="where CLIP runs: cpu, cuda, cuda:<i>")
     ap.add_argument("--out", default="benchmarks/results/bench_embed.json")
     args = ap.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
-    enc = load_open_clip("ViT-B-32", pretrained=None)
+    enc = load_open_clip("ViT-B-32", pretrained=None, device=args.device)
     g = torch.Generator().manual_seed(0)
     crops = [
         torch.randint(0, 256, (int(h), int(w), 3), generator=g, dtype=torch.uint8)
@@ -78,7 +81,7 @@ def main() -> None:
         stage.encode_crops(crops)
         dt = time.perf_counter() - t0
         rows.append({"batch_size": b, "crops": len(crops), "s": dt, "crops_per_s": len(crops) / dt})
-    imap, scene, t_read, t_map = _ovmap_map(args.preset)
+    imap, scene, t_read, t_map = _ovmap_map(args.preset, args.device)
     stages = []
     for policy, kw in [
         ("best, 1 level", dict(views="best", levels=1)),
@@ -108,7 +111,10 @@ def main() -> None:
                     "total_s": t_total,
                 }
             )
-    print(f"ViT-B-32 random weights, CPU, {torch.get_num_threads()} threads")
+    where = (
+        str(enc.device) if enc.device.type != "cpu" else f"CPU, {torch.get_num_threads()} threads"
+    )
+    print(f"ViT-B-32 random weights, {where}")
     print(f"{'batch':>6} {'crops':>6} {'s':>8} {'crops/s':>9}")
     for r in rows:
         print(f"{r['batch_size']:>6} {r['crops']:>6} {r['s']:>8.2f} {r['crops_per_s']:>9.1f}")
@@ -134,7 +140,7 @@ def main() -> None:
             {
                 "model": "ViT-B-32",
                 "weights": "random",
-                "device": "cpu",
+                "device": str(enc.device),
                 "threads": torch.get_num_threads(),
                 "torch": torch.__version__,
                 "machine": platform.processor() or platform.machine(),

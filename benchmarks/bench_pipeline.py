@@ -6,6 +6,10 @@ is timed in a fresh worker process (so its peak RSS is the pipeline's own), for 
 counts to show that time grows linearly with frames.
 
     .venv/bin/python benchmarks/bench_pipeline.py [--frames 75 150 300] [--experiment ovmap_paper]
+        [--device cpu|cuda] [--out benchmarks/results/bench_pipeline.json]
+
+With ``--device cuda`` every stage runs on the GPU (``device=cuda``) and the peak GPU memory is
+reported beside the process's peak RSS.
 """
 
 from __future__ import annotations
@@ -54,7 +58,9 @@ def build_cache(cache: Path, seed: int) -> dict:
     }
 
 
-def worker(cache: Path, seed: int, frames: int, experiment: str, out_json: Path) -> None:
+def worker(
+    cache: Path, seed: int, frames: int, experiment: str, out_json: Path, device: str = "cpu"
+) -> None:
     """Runs the pipeline once on the cached scene and writes stage times and peak RSS."""
     import dataclasses
 
@@ -65,7 +71,7 @@ def worker(cache: Path, seed: int, frames: int, experiment: str, out_json: Path)
     from ovmap.data.synthetic import make_synthetic_scene
 
     torch.set_num_threads(torch.get_num_threads())
-    cfg = _compose(experiment, ["pictures=false"])
+    cfg = _compose(experiment, ["pictures=false", f"device={device}"])
     scene = make_synthetic_scene("scannet", seed=seed)
     source = CachedFrameSource(cache)
     view = source.subset(range(min(frames, len(source))))
@@ -88,7 +94,11 @@ def worker(cache: Path, seed: int, frames: int, experiment: str, out_json: Path)
         "total_seconds": round(t2 - t0, 3),
         "peak_rss_gb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20, 3),
         "rss_before_run_gb": round(rss_before / 2**20, 3),
+        "device": device,
     }
+    if device.startswith("cuda"):
+        result["peak_gpu_gb"] = round(torch.cuda.max_memory_allocated() / 2**30, 3)
+        result["gpu"] = torch.cuda.get_device_name()
     out_json.write_text(json.dumps(result))
 
 
@@ -97,6 +107,7 @@ def main() -> None:
     parser.add_argument("--frames", type=int, nargs="+", default=[75, 150, 300])
     parser.add_argument("--experiment", default="ovmap_paper")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--device", default="cpu", help="cpu, cuda, cuda:<i> or auto")
     parser.add_argument(
         "--cache", type=Path, default=Path(tempfile.gettempdir()) / "ovmap_bench_scannet_s0"
     )
@@ -107,7 +118,7 @@ def main() -> None:
     parser.add_argument("--worker-out", type=Path, help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.worker is not None:
-        worker(args.cache, args.seed, args.worker, args.experiment, args.worker_out)
+        worker(args.cache, args.seed, args.worker, args.experiment, args.worker_out, args.device)
         return
 
     info = build_cache(args.cache, args.seed)
@@ -133,6 +144,8 @@ def main() -> None:
                 str(args.seed),
                 "--experiment",
                 args.experiment,
+                "--device",
+                args.device,
             ],
             check=True,
             cwd=ROOT,
@@ -143,17 +156,19 @@ def main() -> None:
     header = (
         f"{'frames':>6} "
         + " ".join(f"{s:>13}" for s in stages)
-        + f" {'total s':>8} {'peak GB':>8} {'K':>4}"
+        + f" {'total s':>8} {'peak GB':>8} {'GPU GB':>7} {'K':>4}"
     )
     print(header)
     for r in runs:
         cells = " ".join(f"{r['stage_seconds'].get(s, 0.0):>13.3f}" for s in stages)
         print(
-            f"{r['frames']:>6} {cells} {r['total_seconds']:>8.2f} {r['peak_rss_gb']:>8.2f} {r['instances']:>4}"
+            f"{r['frames']:>6} {cells} {r['total_seconds']:>8.2f} {r['peak_rss_gb']:>8.2f} "
+            f"{r.get('peak_gpu_gb', float('nan')):>7.2f} {r['instances']:>4}"
         )
     report = {
         "benchmark": "pipeline",
         "experiment": args.experiment,
+        "device": args.device,
         "scene": info,
         "machine": {"cpu_count": __import__("os").cpu_count(), "python": platform.python_version()},
         "note": "load+segment = reading cached frames and masks (masks precomputed)",

@@ -92,3 +92,16 @@ def test_open_clip_end_to_end_on_tiny_scene(b32, tiny, tiny_imap):
     torch.testing.assert_close(one, feats, rtol=1e-4, atol=1e-5)
     text = b32.encode_text(["a chair"])
     assert (feats @ text.T).shape == (tiny_imap.num_instances, 1)
+
+
+@pytest.mark.gpu
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA GPU")
+def test_open_clip_on_cuda_matches_cpu(b32, tiny, tiny_imap):
+    scene, _, _ = tiny
+    gpu = load_open_clip("ViT-B-32", pretrained=None, device="cuda")
+    gpu.model.load_state_dict(b32.model.state_dict())  # the same random weights
+    cpu_feats = EmbedStage(b32, views="best", batch_size=8)(tiny_imap, scene)
+    gpu_feats = EmbedStage(gpu, views="best", batch_size=8)(tiny_imap, scene)
+    assert gpu_feats.device.type == "cpu"
+    torch.testing.assert_close(gpu_feats, cpu_feats, rtol=1e-3, atol=1e-3)
+    assert gpu.encode_text(["a chair"]).device.type == "cuda"

@@ -60,3 +60,21 @@ def test_random_weight_model_runs_on_a_small_image():
     masks = seg(frame)
     assert masks.labels.shape == (48, 64) and masks.labels.dtype == torch.int32
     assert "vit_b" in seg.cache_key()
+
+
+@pytest.mark.gpu
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA GPU")
+def test_random_weight_model_runs_on_cuda():
+    seg = SamSegmenter(
+        model_type="vit_b",
+        random_weights=True,
+        points_per_side=2,
+        points_per_batch=4,
+        pred_iou_thresh=0.0,
+        stability_score_thresh=0.0,
+        min_score=0.0,
+        device="cuda",
+    )
+    rgb = (torch.rand(48, 64, 3, generator=torch.Generator().manual_seed(0)) * 255).to(torch.uint8)
+    masks = seg(Frame(rgb, torch.ones(48, 64), torch.eye(3), torch.eye(4), 0))
+    assert masks.labels.shape == (48, 64) and masks.labels.device.type == "cpu"
