@@ -2,16 +2,18 @@
 
 from __future__ import annotations
 
-from typing import NamedTuple
+from typing import TYPE_CHECKING, NamedTuple
 
 import numpy as np
-import open3d as o3d
 import torch
 from torch import Tensor
 
 from ovmap.data.synthetic.artefacts import SensorArtefacts, apply_sensor_artefacts, frame_generator
 from ovmap.data.synthetic.mesh import SyntheticMesh
 from ovmap.data.types import Frame, FrameSource, check_tensor
+
+if TYPE_CHECKING:
+    import open3d as o3d
 
 LIGHT = np.array([0.35, 0.25, 1.0]) / np.linalg.norm([0.35, 0.25, 1.0])
 """Direction towards the fixed light (world frame)."""
@@ -125,6 +127,8 @@ class SyntheticFrameSource(FrameSource):
     def raycaster(self) -> o3d.t.geometry.RaycastingScene:
         """The cached Embree scene of the mesh (built on first use)."""
         if self._raycaster is None:
+            import open3d as o3d  # heavy: only rendering needs it (maps of saved scenes don't)
+
             scene = o3d.t.geometry.RaycastingScene()
             scene.add_triangles(
                 o3d.core.Tensor(self.mesh.vertices.numpy()),
@@ -145,6 +149,8 @@ class SyntheticFrameSource(FrameSource):
         pose = self._poses[i]
         dirs = dirs_cam @ pose[:3, :3].T  # (H, W, 3) world
         rays = torch.cat([pose[:3, 3].expand(h, w, 3), dirs], -1).contiguous()
+        import open3d as o3d
+
         hit = self.raycaster.cast_rays(o3d.core.Tensor(rays.numpy()))
         t_hit = torch.from_numpy(hit["t_hit"].numpy())  # (H, W) in units of |dir|
         prim = torch.from_numpy(hit["primitive_ids"].numpy().astype(np.int64))
