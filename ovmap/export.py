@@ -10,10 +10,10 @@ from torch import Tensor
 
 from eval.errors import EvalInputError
 from eval.io import write_predictions
+from ovmap.data.plyio import write_ply
 from ovmap.data.types import check_tensor
 from ovmap.errors import InputError
 from ovmap.map import InstanceMap
-from ovmap.utils.io import atomic_path
 from ovmap.viz import instance_palette
 
 _PLY_COLOURS = ("instance", "rgb")
@@ -95,36 +95,12 @@ def export_ply(
     ids = imap.point_instance.cpu()
     rgb = instance_palette(ids) if colors == "instance" else imap.colors.cpu()  # (N, 3)
 
-    vertex = np.empty(
-        n,
-        dtype=[("xyz", "<f4", (3,)), ("rgb", "u1", (3,)), ("instance", "<i4")],
+    return write_ply(
+        path,
+        imap.points,
+        rgb,
+        faces,
+        alpha=False,
+        extra={"instance": ids.to(torch.int32)},
+        comment=f"ovmap instance map {imap.scene_name}: instance -1 = none",
     )
-    vertex["xyz"] = imap.points.detach().cpu().numpy()
-    vertex["rgb"] = rgb.numpy()
-    vertex["instance"] = ids.numpy()
-    header = [
-        "ply",
-        "format binary_little_endian 1.0",
-        f"comment ovmap instance map {imap.scene_name}: instance -1 = none",
-        f"element vertex {n}",
-        "property float x",
-        "property float y",
-        "property float z",
-        "property uchar red",
-        "property uchar green",
-        "property uchar blue",
-        "property int instance",
-    ]
-    body = [vertex.tobytes()]
-    if faces is not None:
-        face = np.empty(faces.shape[0], dtype=[("count", "u1"), ("vertex", "<i4", (3,))])
-        face["count"] = 3
-        face["vertex"] = faces.cpu().numpy()
-        header += [f"element face {faces.shape[0]}", "property list uchar int vertex_indices"]
-        body.append(face.tobytes())
-    header.append("end_header")
-    with atomic_path(path) as tmp, open(tmp, "wb") as f:
-        f.write(("\n".join(header) + "\n").encode("ascii", errors="replace"))
-        for chunk in body:
-            f.write(chunk)
-    return path

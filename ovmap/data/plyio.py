@@ -220,18 +220,29 @@ def read_ply(path: str | Path) -> PlyMesh:
 
 
 def write_ply(
-    path: str | Path, points: Tensor, colors: Tensor, faces: Tensor | None = None
+    path: str | Path,
+    points: Tensor,
+    colors: Tensor,
+    faces: Tensor | None = None,
+    *,
+    alpha: bool = True,
+    extra: dict[str, Tensor] | None = None,
+    comment: str = "written by ovmap",
 ) -> Path:
     """Writes a mesh atomically as binary little-endian PLY, in ScanNet's ``vh_clean_2`` layout.
 
-    Vertices are ``x y z`` float, ``red green blue alpha`` uchar (alpha 255); faces are
-    ``vertex_indices`` lists (uchar count, int indices).
+    Vertices are ``x y z`` float, ``red green blue`` (and ``alpha`` = 255) uchar, then one
+    ``int`` property per ``extra`` entry; faces are ``vertex_indices`` lists (uchar count, int
+    indices).
 
     Args:
         path: the file to write (parent folders are made).
         points: (N, 3) float vertex positions (written as float32).
         colors: (N, 3) uint8 vertex colours.
         faces: (F, 3) integer triangles, or None for a bare cloud (no face element).
+        alpha: write ScanNet's ``alpha`` channel.
+        extra: per-vertex int32 properties by name (e.g. ``{"instance": ids}``), each (N,).
+        comment: the header's comment line (non-ASCII characters become ``?``).
 
     Returns:
         ``path``.
@@ -247,17 +258,25 @@ def write_ply(
     """
     path = Path(path)
     n = points.shape[0]
-    vertex = np.empty(n, dtype=[("xyz", "<f4", (3,)), ("rgba", "u1", (4,))])
+    extra = extra or {}
+    channels = ("red", "green", "blue", "alpha") if alpha else ("red", "green", "blue")
+    fields = [("xyz", "<f4", (3,)), ("rgba", "u1", (len(channels),))]
+    fields += [(f"extra_{name}", "<i4") for name in extra]
+    vertex = np.empty(n, dtype=fields)
     vertex["xyz"] = points.detach().cpu().numpy()
     vertex["rgba"][:, :3] = colors.detach().cpu().numpy()
-    vertex["rgba"][:, 3] = 255
+    if alpha:
+        vertex["rgba"][:, 3] = 255
+    for name, values in extra.items():
+        vertex[f"extra_{name}"] = values.detach().cpu().numpy()
     header = [
         "ply",
         "format binary_little_endian 1.0",
-        "comment written by ovmap",
+        f"comment {comment}",
         f"element vertex {n}",
         *(f"property float {c}" for c in "xyz"),
-        *(f"property uchar {c}" for c in ("red", "green", "blue", "alpha")),
+        *(f"property uchar {c}" for c in channels),
+        *(f"property int {name}" for name in extra),
     ]
     body = [vertex.tobytes()]
     if faces is not None:
@@ -269,5 +288,7 @@ def write_ply(
         body.append(face.tobytes())
     header.append("end_header")
     with atomic_path(path) as tmp:
-        tmp.write_bytes(("\n".join(header) + "\n").encode("ascii") + b"".join(body))
+        tmp.write_bytes(
+            ("\n".join(header) + "\n").encode("ascii", errors="replace") + b"".join(body)
+        )
     return path
