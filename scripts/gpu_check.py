@@ -38,18 +38,8 @@ from ovmap.config import CONF_DIR, register_configs  # noqa: E402
 from ovmap.data.scannet import ScanNetDataset  # noqa: E402
 from ovmap.data.types import ListFrameSource, Scene  # noqa: E402
 from ovmap.run import eval_scene_of  # noqa: E402
-from ovmap.testing import fake_cuda  # noqa: E402
+from ovmap.testing import PIPELINE_VARIANTS, fake_cuda  # noqa: E402
 
-VARIANTS = [
-    [],
-    ["depth=raw"],
-    ["depth=synthetic"],
-    ["merge=sam3d"],
-    ["superpoints=none"],
-    ["superpoints=precomputed"],
-    ["postprocess.knn_smoothing_k=5"],
-    ["experiment=frame_baseline"],
-]
 AP_TOLERANCE = 0.02  # GPU float reductions may round differently: same quality, not same bits
 
 
@@ -95,7 +85,7 @@ def _ap(imap, scene: Scene) -> dict[str, float]:
 def check_pipeline(root: Path, scene: Scene, cuda) -> list:
     """One row per variant; ``cuda()`` makes the context the CUDA runs happen in."""
     rows = []
-    for overrides in VARIANTS:
+    for overrides in PIPELINE_VARIANTS:
         name = " ".join(overrides) or "ovmap_paper"
         row: dict = {"variant": name}
         try:

@@ -23,21 +23,10 @@ from ovmap.errors import InputError
 from ovmap.map import InstanceMap
 from ovmap.ops.superpoints import segment_mesh
 from ovmap.run import eval_scene_of, run
-from ovmap.testing import DeviceMismatch, FakeCudaTensor, fake_cuda
+from ovmap.testing import PIPELINE_VARIANTS, DeviceMismatch, FakeCudaTensor, fake_cuda
 from ovmap.utils.device import resolve_device
 
 register_configs()
-
-VARIANTS = [
-    [],
-    ["depth=raw"],
-    ["depth=synthetic"],
-    ["merge=sam3d"],
-    ["superpoints=none"],
-    ["superpoints=precomputed"],
-    ["postprocess.knn_smoothing_k=5"],
-    ["experiment=frame_baseline"],
-]
 
 
 def _cfg(*overrides):
@@ -140,7 +129,7 @@ def test_fake_cuda_catches_a_forgotten_device():
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("overrides", VARIANTS, ids=lambda o: " ".join(o) or "ovmap_paper")
+@pytest.mark.parametrize("overrides", PIPELINE_VARIANTS, ids=lambda o: " ".join(o) or "ovmap_paper")
 def test_pipeline_on_fake_cuda_equals_cpu(scene, overrides):
     cpu = _map(scene, *overrides)
     with fake_cuda() as mode:
@@ -230,7 +219,7 @@ def test_frames_and_masks_move_with_to():
 
 @pytest.mark.gpu
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA GPU")
-@pytest.mark.parametrize("overrides", VARIANTS, ids=lambda o: " ".join(o) or "ovmap_paper")
+@pytest.mark.parametrize("overrides", PIPELINE_VARIANTS, ids=lambda o: " ".join(o) or "ovmap_paper")
 def test_pipeline_on_cuda_matches_cpu(scene, overrides):
     cpu = _map(scene, *overrides)
     gpu = _map(scene, "device=cuda", *overrides)

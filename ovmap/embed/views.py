@@ -51,6 +51,12 @@ class ViewCrops(NamedTuple):
     boxes: Tensor
 
 
+def _in_image(px: Tensor, z: Tensor, height: int, width: int) -> Tensor:
+    """Whether rounded pixels (..., 2) of points at depth ``z`` (...) lie in front, in the image."""
+    u, v = px[..., 0], px[..., 1]
+    return (z > 0) & (u >= 0) & (u < width) & (v >= 0) & (v < height)
+
+
 def _visibility(points: Tensor, frames: Sequence[Frame], depth_tol: float | None):
     """(B, M) visibility and (B, M, 2) rounded colour pixels of ``points`` in B frames.
 
@@ -61,24 +67,12 @@ def _visibility(points: Tensor, frames: Sequence[Frame], depth_tol: float | None
     poses = torch.stack([f.cam_to_world for f in frames]).to(torch.float64)
     color = project_to_cameras(pts, torch.stack([f.color_K for f in frames]), poses)
     px = torch.round(color.uv).to(torch.int64)  # (B, M, 2)
-    vis = (
-        (color.z > 0)
-        & (px[..., 0] >= 0)
-        & (px[..., 0] < wc)
-        & (px[..., 1] >= 0)
-        & (px[..., 1] < hc)
-    )
+    vis = _in_image(px, color.z, hc, wc)
     if depth_tol is not None:
         h, w = frames[0].depth.shape
         dproj = project_to_cameras(pts, torch.stack([f.K for f in frames]), poses)
         dpx = torch.round(dproj.uv).to(torch.int64)
-        inside = (
-            (dproj.z > 0)
-            & (dpx[..., 0] >= 0)
-            & (dpx[..., 0] < w)
-            & (dpx[..., 1] >= 0)
-            & (dpx[..., 1] < h)
-        )
+        inside = _in_image(dpx, dproj.z, h, w)
         flat = dpx[..., 1].clamp(0, h - 1) * w + dpx[..., 0].clamp(0, w - 1)
         depth = torch.stack([f.depth for f in frames]).reshape(len(frames), -1)
         d = torch.gather(depth, 1, flat).to(torch.float64)

@@ -1,5 +1,20 @@
-"""Helpers for testing ovmap code (and your own stages): a simulated CUDA device."""
+"""Helpers for testing ovmap code (and your own stages): a simulated CUDA device, and the
+pipeline variants every device check runs."""
 
 from ovmap.testing.fake_cuda import DeviceMismatch, FakeCuda, FakeCudaTensor, fake_cuda
 
-__all__ = ["DeviceMismatch", "FakeCuda", "FakeCudaTensor", "fake_cuda"]
+PIPELINE_VARIANTS: list[list[str]] = [
+    [],
+    ["depth=raw"],
+    ["depth=synthetic"],
+    ["merge=sam3d"],
+    ["superpoints=none"],
+    ["superpoints=precomputed"],
+    ["postprocess.knn_smoothing_k=5"],
+    ["experiment=frame_baseline"],
+]
+"""Hydra overrides (on top of ``experiment=ovmap_paper``) covering every stage option that runs
+different code on a device: each depth mode, both merge rules, each superpoint source, kNN
+smoothing and the frame baseline."""
+
+__all__ = ["PIPELINE_VARIANTS", "DeviceMismatch", "FakeCuda", "FakeCudaTensor", "fake_cuda"]

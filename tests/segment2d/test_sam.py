@@ -43,9 +43,9 @@ def test_errors():
         SamSegmenter(model_type="vit_x", random_weights=True)
 
 
-@pytest.mark.slow
-def test_random_weight_model_runs_on_a_small_image():
-    seg = SamSegmenter(
+def _tiny_sam(device: str = "cpu") -> SamSegmenter:
+    """A random-weight ViT-B SAM sampling 2×2 points, every mask kept."""
+    return SamSegmenter(
         model_type="vit_b",
         random_weights=True,
         points_per_side=2,
@@ -53,11 +53,19 @@ def test_random_weight_model_runs_on_a_small_image():
         pred_iou_thresh=0.0,
         stability_score_thresh=0.0,
         min_score=0.0,
+        device=device,
     )
-    g = torch.Generator().manual_seed(0)
-    rgb = (torch.rand(48, 64, 3, generator=g) * 255).to(torch.uint8)
-    frame = Frame(rgb, torch.ones(48, 64), torch.eye(3), torch.eye(4), 0)
-    masks = seg(frame)
+
+
+def _random_frame() -> Frame:
+    rgb = (torch.rand(48, 64, 3, generator=torch.Generator().manual_seed(0)) * 255).to(torch.uint8)
+    return Frame(rgb, torch.ones(48, 64), torch.eye(3), torch.eye(4), 0)
+
+
+@pytest.mark.slow
+def test_random_weight_model_runs_on_a_small_image():
+    seg = _tiny_sam()
+    masks = seg(_random_frame())
     assert masks.labels.shape == (48, 64) and masks.labels.dtype == torch.int32
     assert "vit_b" in seg.cache_key()
 
@@ -65,16 +73,5 @@ def test_random_weight_model_runs_on_a_small_image():
 @pytest.mark.gpu
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA GPU")
 def test_random_weight_model_runs_on_cuda():
-    seg = SamSegmenter(
-        model_type="vit_b",
-        random_weights=True,
-        points_per_side=2,
-        points_per_batch=4,
-        pred_iou_thresh=0.0,
-        stability_score_thresh=0.0,
-        min_score=0.0,
-        device="cuda",
-    )
-    rgb = (torch.rand(48, 64, 3, generator=torch.Generator().manual_seed(0)) * 255).to(torch.uint8)
-    masks = seg(Frame(rgb, torch.ones(48, 64), torch.eye(3), torch.eye(4), 0))
+    masks = _tiny_sam("cuda")(_random_frame())
     assert masks.labels.shape == (48, 64) and masks.labels.device.type == "cpu"
