@@ -5,11 +5,13 @@
 * feature extraction of a whole scene: the OV-MAP map of the synthetic ``--preset`` scene
   (``scannet``: 147k vertices, 300 frames at 640×480; masks simulated) embedded with the paper's
   policy (best view, 1 level) and the released code's (top-5 views × 3 levels), each at batch
-  size 1 and ``--scene-batch``: view selection + crops, encoding, total, crops/s. Frames are held
+  size 1 and ``--scene-batch`` (and that batch with ``--workers`` preprocessing threads): view
+  selection + crops, encoding, total, crops/s. Frames are held
   in memory so that the synthetic renderer's time is not counted as extraction time.
 
     .venv/bin/python benchmarks/bench_embed.py [--preset scannet] [--crops 128] [--batch 1 32 64]
-        [--scene-batch 64] [--threads 0] [--device cpu] [--out benchmarks/results/bench_embed.json]
+        [--scene-batch 64] [--workers 2] [--threads 0] [--device cpu]
+        [--out benchmarks/results/bench_embed.json]
 """
 
 from __future__ import annotations
@@ -63,6 +65,9 @@ def main() -> None:
     ap.add_argument("--scene-batch", type=int, default=64, help="embed batch of the scene rows")
     ap.add_argument("--threads", type=int, default=0, help="torch threads (0 = default)")
     ap.add_argument("--device", default="cpu", help="where CLIP runs: cpu, cuda, cuda:<i>")
+    ap.add_argument(
+        "--workers", type=int, nargs="*", default=[2], help="preprocess_workers of extra rows"
+    )
     ap.add_argument("--out", default="benchmarks/results/bench_embed.json")
     args = ap.parse_args()
     if args.threads:
@@ -87,8 +92,9 @@ def main() -> None:
         ("best, 1 level", dict(views="best", levels=1)),
         ("topk 5, 3 levels", dict(views="topk", top_k=5, levels=3)),
     ]:
-        for b in sorted({1, args.scene_batch}):
-            stage = EmbedStage(enc, batch_size=b, **kw)
+        runs = [(1, 0), (args.scene_batch, 0)] + [(args.scene_batch, w) for w in args.workers]
+        for b, workers in runs:
+            stage = EmbedStage(enc, batch_size=b, preprocess_workers=workers, **kw)
             t0 = time.perf_counter()
             crops = stage.crops(imap, scene).crops
             t_crops = time.perf_counter() - t0
@@ -102,6 +108,7 @@ def main() -> None:
                 {
                     "policy": policy,
                     "batch_size": b,
+                    "preprocess_workers": workers,
                     "instances": imap.num_instances,
                     "with_feature": int((feats.norm(dim=1) > 0).sum()),
                     "crops": len(crops),
@@ -125,12 +132,13 @@ def main() -> None:
         f"instances in {t_map:.1f} s"
     )
     print(
-        f"{'policy':>18} {'batch':>6} {'crops':>6} {'views+crops s':>14} {'encode s':>9} "
+        f"{'policy':>18} {'batch':>6} {'workers':>7} {'crops':>6} {'views+crops s':>14} {'encode s':>9} "
         f"{'crops/s':>8} {'total s':>8}"
     )
     for s in stages:
         print(
-            f"{s['policy']:>18} {s['batch_size']:>6} {s['crops']:>6} {s['views_crops_s']:>14.2f} "
+            f"{s['policy']:>18} {s['batch_size']:>6} {s['preprocess_workers']:>7} {s['crops']:>6} "
+            f"{s['views_crops_s']:>14.2f} "
             f"{s['encode_s']:>9.2f} {s['crops_per_s']:>8.1f} {s['total_s']:>8.2f}"
         )
     out = Path(args.out)

@@ -18,3 +18,4 @@ expand: 0.1
 batch_size: 64
 min_points: 5
 depth_tol: 0.25
+preprocess_workers: 0  # threads preprocessing crops while the model encodes (4-8 with a GPU)

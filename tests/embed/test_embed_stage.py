@@ -68,11 +68,27 @@ def test_topk_views_batched_and_averaged(tiny, tiny_imap):
         torch.testing.assert_close(feats[i], expect)
 
 
+@pytest.mark.parametrize("batch_size", [1, 5, 64])
+def test_preprocess_workers_give_the_same_features_in_order(tiny, tiny_imap, batch_size):
+    scene, _, _ = tiny
+    kw = dict(views="topk", top_k=3, levels=2, batch_size=batch_size)
+    inline, threaded = MeanColour(), MeanColour()
+    want = EmbedStage(inline, **kw)(tiny_imap, scene)
+    stage = EmbedStage(threaded, preprocess_workers=3, **kw)
+    assert torch.equal(stage(tiny_imap, scene), want)
+    assert threaded.batches == inline.batches  # same batches, in the same order
+    crops = stage.crops(tiny_imap, scene).crops
+    assert torch.equal(stage.encode_crops(crops), EmbedStage(inline, **kw).encode_crops(crops))
+    assert stage.encode_crops([]).shape == (0, 3)
+
+
 def test_bad_arguments():
     with pytest.raises(InputError, match="views"):
         EmbedStage(MeanColour(), views="all")
     with pytest.raises(InputError, match="batch_size"):
         EmbedStage(MeanColour(), batch_size=0)
+    with pytest.raises(InputError, match="preprocess_workers"):
+        EmbedStage(MeanColour(), preprocess_workers=-1)
 
 
 @pytest.fixture(scope="module")
