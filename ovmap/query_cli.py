@@ -53,6 +53,9 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--cache-dir", default=None, help="open_clip download cache (default: the map's)"
     )
+    p.add_argument(
+        "--device", default="auto", help="where the text model runs: cpu, cuda, auto (default)"
+    )
     return p
 
 
@@ -146,7 +149,7 @@ def main(argv: list[str] | None = None, encoder: TextEncoder | None = None) -> i
                 "cache_dir": args.cache_dir,
             }
             try:
-                encoder = text_encoder_for(imap.config, overrides)
+                encoder = text_encoder_for(imap.config, overrides, device=args.device)
             except (ImportError, OSError, RuntimeError) as exc:  # open_clip's own errors
                 return _fail(f"cannot load the CLIP model: {exc}")
         answers = query_map(imap, args.texts, encoder, args.top_k)

@@ -99,6 +99,8 @@ def test_errors(tmp_path, capsys):
     assert "--top-k must be >= 1" in capsys.readouterr().err
     assert main([str(path), "a chair"]) == 2  # no encoder given, and the map names no model
     assert "names no CLIP model" in capsys.readouterr().err
+    assert main([str(path), "a chair", "--model", "ViT-B-32", "--device", "tpu"]) == 2
+    assert "device must be cpu, cuda" in capsys.readouterr().err
     assert main([str(path)]) == 2  # no query text: argparse's usage error
     assert "usage:" in capsys.readouterr().err
     assert not (tmp_path / "tiny.query.png").exists()

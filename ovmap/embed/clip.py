@@ -134,10 +134,12 @@ def load_open_clip(
 
     Raises:
         InputError: unknown model or tag, missing checkpoint file, or weights not in the cache
-            (the message names the model, tag and places looked in, and how to provide them).
+            (the message names the model, tag and places looked in, and how to provide them);
+            a device that is not cpu / cuda / cuda:<i> / auto, or CUDA without a GPU.
     """
     import open_clip
 
+    device = resolve_device(device)  # before any lookup: a wrong device fails at once
     if model not in open_clip.list_models():
         raise InputError(
             f"unknown open_clip model {model!r}; e.g. ViT-H-14, ViT-L-14-336, ViT-B-32 "
@@ -183,7 +185,6 @@ def load_open_clip(
             image_interpolation=cfg.get("interpolation"),
             image_resize_mode=cfg.get("resize_mode"),
         )
-    device = resolve_device(device)
     with _offline():
         try:
             net, _, transform = open_clip.create_model_and_transforms(
