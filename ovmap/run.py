@@ -27,7 +27,6 @@ from ovmap.map import InstanceMap
 from ovmap.ops.geometry import vertex_normals
 from ovmap.query import text_encoder_for
 from ovmap.segment2d.cache import CachingSegmenter
-from ovmap.segment2d.precomputed import PrecomputedSegmenter
 from ovmap.semantic import semantic_labels
 from ovmap.utils.io import write_json_atomic, write_text_atomic
 from ovmap.viz import save_instance_picture
@@ -110,7 +109,7 @@ def _complete_map(path: Path, key: str, bench: Path | None) -> InstanceMap | Non
 
 def _map_scenes(cfg: DictConfig, dataset: Dataset, out: Path, timings: dict) -> Iterator[EvalScene]:
     segmenter = instantiate(cfg.segmenter)
-    if cfg.cache_dir and not isinstance(segmenter, PrecomputedSegmenter):  # those are files already
+    if cfg.cache_dir and segmenter.cacheable:
         segmenter = CachingSegmenter(segmenter, cfg.cache_dir)
     pipeline = instantiate(cfg.pipeline)
     embedder = instantiate(cfg.embed) if cfg.embed and "_target_" in cfg.embed else None

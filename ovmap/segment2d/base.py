@@ -17,9 +17,12 @@ class Segmenter(abc.ABC):
 
     Attributes:
         name: short name of the mask source (``"simulated"``, ``"precomputed"``, ``"sam"``).
+        cacheable: whether ``cache_dir=`` should keep this segmenter's masks; False for sources
+            that read masks already on disk.
     """
 
     name: str = "segmenter"
+    cacheable: bool = True
 
     @abc.abstractmethod
     def __call__(self, frame: Frame) -> Masks2D:

@@ -42,6 +42,7 @@ class PrecomputedSegmenter(Segmenter):
     """
 
     name = "precomputed"
+    cacheable = False  # the masks are files already
 
     def __init__(self, root: str | None = None, folder: str = "masks2d", min_score: float = 0.0):
         if not folder or Path(folder).is_absolute():
