@@ -6,11 +6,13 @@
   (``scannet``: 147k vertices, 300 frames at 640×480; masks simulated) embedded with the paper's
   policy (best view, 1 level) and the released code's (top-5 views × 3 levels), each at batch
   size 1 and ``--scene-batch`` (and that batch with ``--workers`` preprocessing threads): view
-  selection + crops, encoding, total, crops/s. Frames are held
-  in memory so that the synthetic renderer's time is not counted as extraction time.
+  selection + crops, encoding, total, crops/s, and the memory of the crops held before
+  encoding (as held, shrunk to the model input as they are cut, and as whole boxes would be).
+  Frames are held in memory so that the synthetic renderer's time is not counted as extraction
+  time. ``--colour-scale 2`` makes the colour images 1280×960 (ScanNet's are 1296×968).
 
     .venv/bin/python benchmarks/bench_embed.py [--preset scannet] [--crops 128] [--batch 1 32 64]
-        [--scene-batch 64] [--workers 2] [--threads 0] [--device cpu]
+        [--scene-batch 64] [--workers 2] [--threads 0] [--device cpu] [--colour-scale 1]
         [--out benchmarks/results/bench_embed.json]
 """
 
@@ -32,9 +34,14 @@ from ovmap.data.types import ListFrameSource, Scene
 from ovmap.embed.clip import load_open_clip
 from ovmap.embed.stage import EmbedStage
 from ovmap.map import InstanceMap
+from ovmap.testing.scenes import upscale_colour
+
+MB = 2**20
 
 
-def _ovmap_map(preset: str, device: str) -> tuple[InstanceMap, Scene, float, float]:
+def _ovmap_map(
+    preset: str, device: str, colour_scale: int
+) -> tuple[InstanceMap, Scene, float, float]:
     """(map, scene with frames in memory, seconds to read the frames, seconds of the pipeline)."""
     scene = make_synthetic_scene(preset, seed=0)
     t0 = time.perf_counter()
@@ -54,6 +61,8 @@ def _ovmap_map(preset: str, device: str) -> tuple[InstanceMap, Scene, float, flo
     # What an embedder sees of a real scan: colour, depth, camera (no GT instance images).
     for i, f in enumerate(frames):
         frames[i] = type(f)(f.rgb, f.depth, f.K, f.cam_to_world, f.index, f.name, f.rgb_K)
+    if colour_scale > 1:
+        held = upscale_colour(held, colour_scale)
     return imap, held, t_read, t_map
 
 
@@ -67,6 +76,9 @@ def main() -> None:
     ap.add_argument("--device", default="cpu", help="where CLIP runs: cpu, cuda, cuda:<i>")
     ap.add_argument(
         "--workers", type=int, nargs="*", default=[2], help="preprocess_workers of extra rows"
+    )
+    ap.add_argument(
+        "--colour-scale", type=int, default=1, help="colour images this many times larger"
     )
     ap.add_argument("--out", default="benchmarks/results/bench_embed.json")
     args = ap.parse_args()
@@ -86,7 +98,7 @@ def main() -> None:
         stage.encode_crops(crops)
         dt = time.perf_counter() - t0
         rows.append({"batch_size": b, "crops": len(crops), "s": dt, "crops_per_s": len(crops) / dt})
-    imap, scene, t_read, t_map = _ovmap_map(args.preset, args.device)
+    imap, scene, t_read, t_map = _ovmap_map(args.preset, args.device, args.colour_scale)
     stages = []
     for policy, kw in [
         ("best, 1 level", dict(views="best", levels=1)),
@@ -96,8 +108,12 @@ def main() -> None:
         for b, workers in runs:
             stage = EmbedStage(enc, batch_size=b, preprocess_workers=workers, **kw)
             t0 = time.perf_counter()
-            crops = stage.crops(imap, scene).crops
+            vc = stage.crops(imap, scene)
             t_crops = time.perf_counter() - t0
+            crops = vc.crops
+            held_mb = sum(c.numel() for c in crops) / MB
+            box = vc.boxes
+            whole_mb = float(((box[:, 2] - box[:, 0]) * (box[:, 3] - box[:, 1]) * 3).sum()) / MB
             t0 = time.perf_counter()
             stage.encode_crops(crops)
             t_enc = time.perf_counter() - t0
@@ -112,6 +128,8 @@ def main() -> None:
                     "instances": imap.num_instances,
                     "with_feature": int((feats.norm(dim=1) > 0).sum()),
                     "crops": len(crops),
+                    "held_crops_mb": held_mb,
+                    "whole_crops_mb": whole_mb,
                     "views_crops_s": t_crops,
                     "encode_s": t_enc,
                     "crops_per_s": len(crops) / t_enc if t_enc > 0 else float("nan"),
@@ -126,19 +144,21 @@ def main() -> None:
     for r in rows:
         print(f"{r['batch_size']:>6} {r['crops']:>6} {r['s']:>8.2f} {r['crops_per_s']:>9.1f}")
     n_frames = len(scene.frames)
+    hc, wc = scene.frames[0].rgb.shape[:2]
     print(
         f"\nfeature extraction, {scene.name}: {scene.num_points} points, {n_frames} frames "
+        f"({wc}×{hc} colour) "
         f"(read in {t_read:.1f} s, held in memory), OV-MAP map with {imap.num_instances} "
         f"instances in {t_map:.1f} s"
     )
     print(
-        f"{'policy':>18} {'batch':>6} {'workers':>7} {'crops':>6} {'views+crops s':>14} {'encode s':>9} "
-        f"{'crops/s':>8} {'total s':>8}"
+        f"{'policy':>18} {'batch':>6} {'workers':>7} {'crops':>6} {'held MB':>8} {'whole MB':>9} "
+        f"{'views+crops s':>14} {'encode s':>9} {'crops/s':>8} {'total s':>8}"
     )
     for s in stages:
         print(
             f"{s['policy']:>18} {s['batch_size']:>6} {s['preprocess_workers']:>7} {s['crops']:>6} "
-            f"{s['views_crops_s']:>14.2f} "
+            f"{s['held_crops_mb']:>8.1f} {s['whole_crops_mb']:>9.1f} {s['views_crops_s']:>14.2f} "
             f"{s['encode_s']:>9.2f} {s['crops_per_s']:>8.1f} {s['total_s']:>8.2f}"
         )
     out = Path(args.out)
@@ -158,6 +178,7 @@ def main() -> None:
                     "name": scene.name,
                     "points": scene.num_points,
                     "frames": n_frames,
+                    "colour": [int(hc), int(wc)],
                     "frames_read_s": t_read,
                     "map_s": t_map,
                     "instances": imap.num_instances,

@@ -1,7 +1,9 @@
 """CLIP behind a small interface, loaded from a local cache or checkpoint only (never downloaded).
 
 ``ClipEncoder`` is what the embed stage needs: ``preprocess`` (uint8 HWC crop → model input),
-``encode_images`` and ``encode_text`` (both L2-normalised), ``image_size`` and ``dim``.
+``encode_images`` and ``encode_text`` (both L2-normalised), ``image_size`` and ``dim``, and
+optionally ``shrink`` (a large crop → a small one with the same ``preprocess`` output, so that the
+crops held before encoding stay small).
 ``load_open_clip`` builds one from open_clip by name + pretrained tag (looked up in the local
 Hugging Face / open_clip cache only), from a local checkpoint file, or with random weights.
 """
@@ -43,6 +45,15 @@ class ClipEncoder(abc.ABC):
     def preprocess(self, crop: Tensor) -> Tensor:
         """(h, w, 3) uint8 crop → (3, image_size, image_size) float32 model input (CPU)."""
 
+    def shrink(self, crop: Tensor) -> Tensor:
+        """A (h', w', 3) uint8 crop no bigger than needed, with ``preprocess`` output equal to
+        ``crop``'s. Called as crops are cut, so that held crops cost at most about
+        ``image_size``² · 3 bytes each rather than a piece of a full-resolution frame.
+
+        The default keeps the crop as it is.
+        """
+        return crop
+
     @abc.abstractmethod
     def encode_images(self, images: Tensor) -> Tensor:
         """(B, 3, S, S) preprocessed float images → (B, C) L2-normalised float32 features."""
@@ -52,8 +63,16 @@ class ClipEncoder(abc.ABC):
         """Q prompts → (Q, C) L2-normalised float32 features."""
 
 
+# Steps of an open_clip / torchvision transform from which on it stops being geometric.
+_PIXEL_STEPS = ("MaybeConvertMode", "MaybeToTensor", "ToTensor", "_convert_to_rgb", "Normalize")
+
+
 class OpenClipEncoder(ClipEncoder):
-    """An open_clip model with its validation transform and tokenizer."""
+    """An open_clip model with its validation transform and tokenizer.
+
+    ``shrink`` runs the transform's geometric steps (resize, centre crop or pad) on crops bigger
+    than the model input, leaving an ``image_size``² crop on which they are the identity.
+    """
 
     def __init__(self, model: torch.nn.Module, transform, tokenizer, device: str | torch.device):
         self.model = model.eval()
@@ -63,6 +82,7 @@ class OpenClipEncoder(ClipEncoder):
         size = model.visual.image_size
         self.image_size = int(size[0] if isinstance(size, tuple | list) else size)
         self.dim = int(model.text_projection.shape[1])
+        self._geometric = _geometric_steps(transform)
 
     def preprocess(self, crop: Tensor) -> Tensor:
         from PIL import Image
@@ -70,6 +90,19 @@ class OpenClipEncoder(ClipEncoder):
         if crop.ndim != 3 or crop.shape[2] != 3 or crop.dtype != torch.uint8:
             raise InputError(f"crop must be (h, w, 3) uint8; got {tuple(crop.shape)} {crop.dtype}")
         return self.transform(Image.fromarray(np.ascontiguousarray(crop.cpu().numpy())))
+
+    def shrink(self, crop: Tensor) -> Tensor:
+        from PIL import Image
+
+        s = self.image_size
+        if self._geometric is None or crop.shape[0] * crop.shape[1] <= s * s:
+            return crop
+        img = Image.fromarray(np.ascontiguousarray(crop.cpu().numpy()))
+        for step in self._geometric:
+            img = step(img)
+        if img.size != (s, s):  # an unknown step: keep the crop as it was
+            return crop
+        return torch.from_numpy(np.asarray(img, dtype=np.uint8).copy())
 
     @torch.no_grad()
     def encode_images(self, images: Tensor) -> Tensor:
@@ -81,6 +114,17 @@ class OpenClipEncoder(ClipEncoder):
         tokens = self.tokenizer(list(texts)).to(self.device)
         f = self.model.encode_text(tokens)
         return torch.nn.functional.normalize(f.float(), dim=-1)
+
+
+def _geometric_steps(transform) -> list | None:
+    """The leading geometric steps of a ``Compose`` transform; None when there are none or
+    the transform is not a ``Compose`` whose remaining steps are all known pixel steps."""
+    steps = list(getattr(transform, "transforms", []))
+    names = [getattr(t, "__name__", type(t).__name__) for t in steps]
+    cut = next((i for i, n in enumerate(names) if n in _PIXEL_STEPS), None)
+    if cut is None or cut == 0 or not all(n in _PIXEL_STEPS for n in names[cut:]):
+        return None
+    return steps[:cut]
 
 
 def _cached_weights(cfg: dict, cache_dir: str | None) -> tuple[str | None, list[str]]:

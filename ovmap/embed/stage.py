@@ -75,12 +75,13 @@ class EmbedStage:
         self.preprocess_workers = preprocess_workers
 
     def crops(self, imap: InstanceMap, scene: Scene) -> ViewCrops:
-        """The crops the stage embeds."""
+        """The crops the stage embeds, each shrunk by the encoder as it is cut."""
         kw = dict(
             levels=self.levels,
             expand=self.expand,
             min_points=self.min_points,
             depth_tol=self.depth_tol,
+            shrink=self.encoder.shrink,
         )
         if self.views == "best":
             return best_view_crops(imap, scene.frames, **kw)

@@ -14,11 +14,15 @@ with depth 0 = invalid never occlude). The depth test projects with the depth in
 so it works whatever the colour resolution. Crops are OpenMask3D's multi-level boxes: the
 bounding box of the visible projected points, expanded on each side by ``int(side · expand) · l``
 for level l = 0..levels−1 and clipped to the image. Frame indices are positions in ``frames``.
+
+Crops are copied out of their frame as they are cut and, given ``shrink`` (the encoder's
+``ClipEncoder.shrink``), reduced at once to what the model needs, so the crops held before
+encoding cost at most about the model input's size each, not a piece of a 1296×968 frame.
 """
 
 from __future__ import annotations
 
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from typing import NamedTuple
 
 import torch
@@ -37,7 +41,7 @@ class ViewCrops(NamedTuple):
     """M crops of instances in frames.
 
     Attributes:
-        crops: M (h, w, 3) uint8 colour crops.
+        crops: M (h, w, 3) uint8 colour crops (as cut, or as ``shrink`` left them).
         instance: (M,) int64 instance of each crop.
         frame: (M,) int64 frame index (position in ``frames``) of each crop.
         level: (M,) int64 expansion level of each crop.
@@ -171,6 +175,7 @@ def view_crops(
     expand: float = 0.1,
     min_points: int = 5,
     depth_tol: float | None = DEPTH_TOL,
+    shrink: Callable[[Tensor], Tensor] | None = None,
 ) -> ViewCrops:
     """Multi-level crops of instances in given views; each needed frame is read once.
 
@@ -183,6 +188,7 @@ def view_crops(
         expand: expansion ratio per level (OpenMask3D: 0.1).
         min_points: views where fewer instance points are visible give no crop.
         depth_tol: occlusion tolerance in metres; None = no depth test.
+        shrink: applied to each crop as it is cut (``ClipEncoder.shrink``); None = keep it.
 
     Returns:
         ``ViewCrops`` ordered by frame, then instance, then level.
@@ -226,7 +232,7 @@ def view_crops(
             if int(cnt[j]) < min_points:
                 continue
             box = (int(x0[j]), int(y0[j]), int(x1[j]) + 1, int(y1[j]) + 1)
-            for lev, b, crop in _level_crops(frame.rgb, box, levels, expand):
+            for lev, b, crop in _level_crops(frame.rgb, box, levels, expand, shrink):
                 crops.append(crop)
                 inst_out.append(i)
                 frame_out.append(f)
@@ -235,8 +241,15 @@ def view_crops(
     return _view_crops(crops, inst_out, frame_out, level_out, boxes)
 
 
-def _level_crops(rgb: Tensor, box: tuple[int, int, int, int], levels: int, expand: float):
-    """(level, box, crop) of OpenMask3D's multi-level crops around ``box`` (x0, y0, x1, y1)."""
+def _level_crops(
+    rgb: Tensor,
+    box: tuple[int, int, int, int],
+    levels: int,
+    expand: float,
+    shrink: Callable[[Tensor], Tensor] | None = None,
+):
+    """(level, box, crop) of OpenMask3D's multi-level crops around ``box`` (x0, y0, x1, y1);
+    each crop is a copy (not a view holding the frame), passed through ``shrink`` if given."""
     hc, wc = rgb.shape[:2]
     bx0, by0, bx1, by1 = box
     out = []
@@ -244,8 +257,16 @@ def _level_crops(rgb: Tensor, box: tuple[int, int, int, int], levels: int, expan
         ex = int((bx1 - bx0) * expand) * lev
         ey = int((by1 - by0) * expand) * lev
         b = (max(0, bx0 - ex), max(0, by0 - ey), min(wc, bx1 + ex), min(hc, by1 + ey))
-        out.append((lev, b, rgb[b[1] : b[3], b[0] : b[2]].clone()))
+        crop = rgb[b[1] : b[3], b[0] : b[2]]
+        out.append((lev, b, crop.clone() if shrink is None else _own(shrink(crop), rgb)))
     return out
+
+
+def _own(crop: Tensor, rgb: Tensor) -> Tensor:
+    """``crop`` itself, or a copy when it still shares ``rgb``'s storage (keeping it alive)."""
+    if crop.untyped_storage().data_ptr() == rgb.untyped_storage().data_ptr():
+        return crop.clone()
+    return crop
 
 
 def _view_crops(crops, instance, frame, level, boxes) -> ViewCrops:
@@ -267,13 +288,17 @@ def topk_view_crops(
     min_points: int = 5,
     depth_tol: float | None = DEPTH_TOL,
     batch_size: int = 8,
+    shrink: Callable[[Tensor], Tensor] | None = None,
 ) -> ViewCrops:
     """``view_crops(imap, frames, topk_views(imap, frames, k))`` reading every frame once.
 
     Frames stream in index order; each instance keeps its running top-k views (most visible
-    points first, ties to the earlier frame) with their crops, cut when a view enters and
-    dropped when it is pushed out, so only K·k·levels crops are ever held and no frame is read
-    twice (the two-step form reads each chosen frame again).
+    points first, ties to the earlier frame). A view's crops are cut once its frame is
+    ``batch_size`` frames old, if the view is still among the top k then: a view pushed out by a
+    better one within that window (common, as an object comes into sight over consecutive
+    frames) costs no crop or ``shrink``. So at most K·k·levels crops and ``2·batch_size``
+    frames are ever held, and no frame is read twice (the two-step form reads each chosen frame
+    again). ``shrink`` as in ``view_crops``.
 
     Returns:
         ``ViewCrops`` equal to the two-step form's, ordered by frame, instance, level.
@@ -284,24 +309,36 @@ def topk_view_crops(
         raise InputError(f"levels must be >= 1; got {levels}")
     _check(imap, frames)
     kk = imap.num_instances
-    # Per instance, its top views so far as (count, frame, crops), best first.
-    best: list[list[tuple[int, int, list]]] = [[] for _ in range(kk)]
+    # Per instance, its top views so far as [count, frame, crops], best first; crops None = not
+    # cut yet (its frame is in the window), [] = too few points for a crop.
+    best: list[list[list]] = [[] for _ in range(kk)]
     kth = torch.zeros(kk, dtype=torch.int64)  # count a new view must beat (0 until k are held)
+    window: dict[int, tuple[Frame, list[tuple[int, tuple]]]] = {}  # frame → (frame, its views)
+
+    def cut(f: int) -> None:
+        frame, views = window.pop(f)
+        for i, box in views:
+            for view in best[i]:
+                if view[1] == f:  # still kept
+                    view[2] = _level_crops(frame.rgb, box, levels, expand, shrink)
+
     for f, frame, cnt, box in _frame_visibility(imap, frames, batch_size, depth_tol, boxes=True):
+        window[f] = frame, []
         # Frames come in index order, so an equal count never displaces a kept (earlier) view.
         for i in torch.nonzero(cnt > kth).squeeze(1).tolist():
             c = int(cnt[i])
-            crops = (
-                []
-                if c < min_points
-                else _level_crops(frame.rgb, tuple(box[i].tolist()), levels, expand)
-            )
+            if c >= min_points:
+                window[f][1].append((i, tuple(box[i].tolist())))
             views = best[i]
             at = next((p for p, (cv, _, _) in enumerate(views) if cv < c), len(views))
-            views.insert(at, (c, f, crops))
+            views.insert(at, [c, f, None if c >= min_points else []])
             del views[k:]
             if len(views) == k:
                 kth[i] = views[-1][0]
+        if len(window) > batch_size:
+            cut(min(window))
+    for f in sorted(window):
+        cut(f)
     entries = sorted(
         (f, i, lev, b, crop)
         for i, views in enumerate(best)
@@ -325,6 +362,7 @@ def best_view_crops(
     expand: float = 0.1,
     min_points: int = 5,
     depth_tol: float | None = DEPTH_TOL,
+    shrink: Callable[[Tensor], Tensor] | None = None,
 ) -> ViewCrops:
     """Crops of each instance in its best view (``imap.best_view``; -1 = no crop), the paper's
     policy. Arguments as ``view_crops``; instances with fewer than ``min_points`` visible points
@@ -333,4 +371,6 @@ def best_view_crops(
         instance_ids = torch.arange(imap.num_instances, dtype=torch.int64)
     instance_ids = torch.as_tensor(instance_ids, dtype=torch.int64).reshape(-1)
     views = imap.best_view[instance_ids].unsqueeze(1)
-    return view_crops(imap, frames, views, instance_ids, levels, expand, min_points, depth_tol)
+    return view_crops(
+        imap, frames, views, instance_ids, levels, expand, min_points, depth_tol, shrink
+    )

@@ -1,7 +1,8 @@
-"""Helpers for testing ovmap code (and your own stages): a simulated CUDA device, and the
-pipeline variants every device check runs."""
+"""Helpers for testing ovmap code (and your own stages): a simulated CUDA device, the
+pipeline variants every device check runs, and scene transforms."""
 
 from ovmap.testing.fake_cuda import DeviceMismatch, FakeCuda, FakeCudaTensor, fake_cuda
+from ovmap.testing.scenes import upscale_colour
 
 PIPELINE_VARIANTS: list[list[str]] = [
     [],
@@ -17,4 +18,11 @@ PIPELINE_VARIANTS: list[list[str]] = [
 different code on a device: each depth mode, both merge rules, each superpoint source, kNN
 smoothing and the frame baseline."""
 
-__all__ = ["PIPELINE_VARIANTS", "DeviceMismatch", "FakeCuda", "FakeCudaTensor", "fake_cuda"]
+__all__ = [
+    "PIPELINE_VARIANTS",
+    "DeviceMismatch",
+    "FakeCuda",
+    "FakeCudaTensor",
+    "fake_cuda",
+    "upscale_colour",
+]

@@ -8,7 +8,7 @@ import time
 import pytest
 import torch
 
-from ovmap.embed.clip import load_open_clip
+from ovmap.embed.clip import OpenClipEncoder, load_open_clip
 from ovmap.errors import InputError
 
 
@@ -77,3 +77,24 @@ def test_checkpoint_and_populated_cache_load_the_same_weights(b32, tmp_path, no_
         "ViT-B-32", pretrained="laion2b_s34b_b79k", cache_dir=str(tmp_path / "hub")
     )
     torch.testing.assert_close(cached.encode_text(["a lamp"]), text)
+
+
+@pytest.mark.parametrize("mode", ["shortest", "longest", "squash"])
+def test_shrink_keeps_the_model_input_and_bounds_the_crop(mode):
+    import open_clip
+
+    net, _, transform = open_clip.create_model_and_transforms(
+        "ViT-B-32", pretrained=None, image_resize_mode=mode
+    )
+    enc = OpenClipEncoder(net, transform, open_clip.get_tokenizer("ViT-B-32"), "cpu")
+    s = enc.image_size
+    g = torch.Generator().manual_seed(0)
+    for h, w in [(968, 1296), (300, 500), (240, 230), (100, 800), (800, 90), (50, 60)]:
+        crop = torch.randint(0, 256, (h, w, 3), dtype=torch.uint8, generator=g)
+        small = enc.shrink(crop)
+        assert small.dtype == torch.uint8 and small.shape[2] == 3
+        if h * w > s * s:
+            assert small.shape[:2] == (s, s), (mode, h, w)
+        else:
+            assert small is crop  # small crops are kept as they are
+        assert torch.equal(enc.preprocess(small), enc.preprocess(crop)), (mode, h, w)

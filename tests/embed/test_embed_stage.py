@@ -10,6 +10,7 @@ from ovmap.data.types import Scene
 from ovmap.embed.clip import ClipEncoder, load_open_clip
 from ovmap.embed.stage import EmbedStage
 from ovmap.errors import InputError
+from ovmap.testing.scenes import upscale_colour
 
 
 class MeanColour(ClipEncoder):
@@ -121,3 +122,19 @@ def test_open_clip_on_cuda_matches_cpu(b32, tiny, tiny_imap):
     assert gpu_feats.device.type == "cpu"
     torch.testing.assert_close(gpu_feats, cpu_feats, rtol=1e-3, atol=1e-3)
     assert gpu.encode_text(["a chair"]).device.type == "cuda"
+
+
+def test_large_crops_are_shrunk_as_cut_without_changing_features(b32, tiny, tiny_imap, monkeypatch):
+    scene, _, _ = tiny
+    big = upscale_colour(scene, 4)  # 960×1280 colour, like ScanNet's
+    stage = EmbedStage(b32, views="topk", top_k=2, levels=3, batch_size=32)
+    vc = stage.crops(tiny_imap, big)
+    s = b32.image_size
+    assert all(c.shape[0] * c.shape[1] <= s * s for c in vc.crops)
+    assert any(c.shape[:2] == (s, s) for c in vc.crops)  # some were shrunk
+    feats = stage(tiny_imap, big)
+    monkeypatch.setattr(b32, "shrink", lambda crop: crop)  # keep whole crops
+    raw = stage.crops(tiny_imap, big)
+    assert max(c.shape[0] * c.shape[1] for c in raw.crops) > 4 * s * s
+    assert torch.equal(raw.boxes, vc.boxes) and torch.equal(raw.instance, vc.instance)
+    assert torch.equal(stage(tiny_imap, big), feats)

@@ -189,3 +189,22 @@ def test_topk_view_crops_ties_go_to_the_earlier_frame():
     assert set(got.frame.tolist()) == {0, 1}
     with pytest.raises(InputError, match="k must be"):
         topk_view_crops(imap, same, k=0)
+
+
+def test_upscaled_colour_gives_scaled_boxes(tiny, tiny_imap):
+    from ovmap.testing import upscale_colour
+
+    scene, _, _ = tiny
+    big = upscale_colour(scene, 3)
+    f0, b0 = scene.frames[0], big.frames[0]
+    assert b0.rgb.shape[:2] == (3 * f0.rgb.shape[0], 3 * f0.rgb.shape[1])
+    assert torch.equal(b0.rgb[1::3, 1::3], f0.rgb) and torch.equal(b0.depth, f0.depth)
+    small = best_view_crops(tiny_imap, scene.frames, depth_tol=None)
+    large = best_view_crops(tiny_imap, big.frames, depth_tol=None)
+    assert torch.equal(small.instance, large.instance)
+    # each point lands in the 3×3 block of its small pixel (x1 / y1 are exclusive)
+    assert torch.equal(large.boxes[:, :2] // 3, small.boxes[:, :2])
+    assert torch.equal((large.boxes[:, 2:] - 1) // 3, small.boxes[:, 2:] - 1)
+    assert (
+        large.boxes[:, 2:] - large.boxes[:, :2] > 2 * (small.boxes[:, 2:] - small.boxes[:, :2])
+    ).all()
