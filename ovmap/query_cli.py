@@ -13,7 +13,6 @@ orange, everything else grey. The CLIP model is the one the map was made with (i
 from __future__ import annotations
 
 import argparse
-import sys
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -23,6 +22,7 @@ from PIL import Image, ImageDraw
 from ovmap.errors import OvmapError
 from ovmap.map import InstanceMap
 from ovmap.query import QueryHit, TextEncoder, query_map, require_features, text_encoder_for
+from ovmap.utils.cli import fail
 from ovmap.utils.io import atomic_path
 from ovmap.viz import render_views
 
@@ -136,7 +136,7 @@ def main(argv: list[str] | None = None, encoder: TextEncoder | None = None) -> i
     except SystemExit as exc:  # argparse printed usage and the error (or --help)
         return int(exc.code or 0)
     if args.top_k < 1:
-        return _fail(f"--top-k must be >= 1; got {args.top_k}")
+        return fail(PROG, f"--top-k must be >= 1; got {args.top_k}")
     out = args.out if args.out is not None else args.map.with_suffix(".query.png")
     try:
         imap = InstanceMap.load(args.map)
@@ -151,23 +151,18 @@ def main(argv: list[str] | None = None, encoder: TextEncoder | None = None) -> i
             try:
                 encoder = text_encoder_for(imap.config, overrides, device=args.device)
             except (ImportError, OSError, RuntimeError) as exc:  # open_clip's own errors
-                return _fail(f"cannot load the CLIP model: {exc}")
+                return fail(PROG, f"cannot load the CLIP model: {exc}")
         answers = query_map(imap, args.texts, encoder, args.top_k)
         for text, hits in zip(args.texts, answers):
             print(format_hits(hits, text))
             print()
         save_answer_picture(out, imap, answers, args.texts)
     except OvmapError as exc:
-        return _fail(str(exc))
+        return fail(PROG, str(exc))
     except OSError as exc:
-        return _fail(f"cannot write {out}: {exc.strerror or exc}")
+        return fail(PROG, f"cannot write {out}: {exc.strerror or exc}")
     print(f"picture: {out}")
     return 0
-
-
-def _fail(message: str) -> int:
-    print(f"{PROG}: error: {message}", file=sys.stderr)
-    return 2
 
 
 if __name__ == "__main__":

@@ -28,6 +28,7 @@ from ovmap.ops.geometry import vertex_normals
 from ovmap.query import text_encoder_for
 from ovmap.segment2d.cache import CachingSegmenter
 from ovmap.semantic import semantic_labels
+from ovmap.utils.cli import fail
 from ovmap.utils.io import write_json_atomic, write_text_atomic
 from ovmap.viz import save_instance_picture
 
@@ -213,8 +214,7 @@ def _hydra_main(cfg: DictConfig) -> float:
         return run(cfg)
     except OvmapError as exc:  # a user's input is wrong: say so plainly, no traceback
         log.error("%s", exc)
-        print(f"ovmap: error: {exc}", file=sys.stderr)
-        sys.exit(2)
+        sys.exit(fail("ovmap", str(exc)))
 
 
 def main() -> None:

@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import argparse
 import math
-import sys
 import time
 from pathlib import Path
 
@@ -21,6 +20,7 @@ import torch
 
 from ovmap.errors import InputError, OvmapError
 from ovmap.ops.superpoints import segment_mesh, write_segs_json
+from ovmap.utils.cli import fail
 
 PROG = "ovmap-superpoints"
 
@@ -100,9 +100,9 @@ def main(argv: list[str] | None = None) -> int:
     except SystemExit as exc:  # argparse printed usage and the error (or --help)
         return int(exc.code or 0)
     if not (math.isfinite(args.k_thresh) and args.k_thresh >= 0):
-        return _fail(f"--k-thresh must be a finite number >= 0; got {args.k_thresh}")
+        return fail(PROG, f"--k-thresh must be a finite number >= 0; got {args.k_thresh}")
     if args.seg_min_verts < 0:
-        return _fail(f"--seg-min-verts must be >= 0; got {args.seg_min_verts}")
+        return fail(PROG, f"--seg-min-verts must be >= 0; got {args.seg_min_verts}")
     out = args.out if args.out is not None else default_out_path(args.mesh, args.k_thresh)
     try:
         t0 = time.perf_counter()
@@ -112,9 +112,9 @@ def main(argv: list[str] | None = None) -> int:
         t2 = time.perf_counter()
         write_segs_json(out, seg, scene_id_of(args.mesh), args.k_thresh, args.seg_min_verts)
     except OvmapError as exc:
-        return _fail(str(exc))
+        return fail(PROG, str(exc))
     except OSError as exc:
-        return _fail(f"cannot write {out}: {exc.strerror or exc}")
+        return fail(PROG, f"cannot write {out}: {exc.strerror or exc}")
     segments = int(torch.unique(seg).numel())
     print(
         f"{segments} segments on {points.shape[0]} vertices / {faces.shape[0]} faces "
@@ -122,11 +122,6 @@ def main(argv: list[str] | None = None) -> int:
         f"in {t2 - t1:.2f} s (read {t1 - t0:.2f} s) → {out}"
     )
     return 0
-
-
-def _fail(message: str) -> int:
-    print(f"{PROG}: error: {message}", file=sys.stderr)
-    return 2
 
 
 if __name__ == "__main__":
