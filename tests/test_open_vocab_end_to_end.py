@@ -2,40 +2,27 @@
 with head/common/tail, and `ovmap-query` on the saved map."""
 
 import json
-import subprocess
-import sys
-from pathlib import Path
 
 import pytest
 import torch
 
 from ovmap.map import InstanceMap
 
-ROOT = Path(__file__).resolve().parents[1]
-
 
 @pytest.mark.slow
-def test_embed_semantic_eval_and_query_cli(tmp_path):
-    exe = Path(sys.executable).with_name("ovmap")
+def test_embed_semantic_eval_and_query_cli(tmp_path, scripts):
     out = tmp_path / "run"
-    proc = subprocess.run(
-        [
-            str(exe),
-            "dataset.preset=tiny",
-            "embed=clip",
-            "embed.encoder.model=ViT-B-32",
-            "embed.encoder.pretrained=null",
-            "eval=scannet200",
-            "pictures=false",
-            "export_benchmark=true",
-            f"hydra.run.dir={out}",
-        ],
-        capture_output=True,
-        text=True,
-        cwd=ROOT,
-        timeout=600,
+    scripts.run(
+        "ovmap",
+        "dataset.preset=tiny",
+        "embed=clip",
+        "embed.encoder.model=ViT-B-32",
+        "embed.encoder.pretrained=null",
+        "eval=scannet200",
+        "pictures=false",
+        "export_benchmark=true",
+        f"hydra.run.dir={out}",
     )
-    assert proc.returncode == 0, proc.stderr[-3000:]
     metrics = json.loads((out / "metrics.json").read_text())
     assert metrics["benchmark"] == "scannet200"
     assert {"ap", "ap50", "ap25", "head", "common", "tail"} <= metrics.keys()
@@ -48,20 +35,11 @@ def test_embed_semantic_eval_and_query_cli(tmp_path):
         for line in (out / "benchmark" / "synthetic_tiny_s0.txt").read_text().splitlines()
     ]
     assert any(lab != "0" for lab in labels)  # semantic labels reach the benchmark files
-    q = subprocess.run(
-        [
-            str(exe.with_name("ovmap-query")),
-            str(out / "maps" / "synthetic_tiny_s0.npz"),
-            "a chair",
-            "--top-k",
-            "3",
-            "--out",
-            str(tmp_path / "answer.png"),
-        ],
-        capture_output=True,
-        text=True,
-        cwd=ROOT,
+    q = scripts.run(
+        "ovmap-query",
+        out / "maps" / "synthetic_tiny_s0.npz",
+        "a chair",
+        *("--top-k", "3", "--out", tmp_path / "answer.png"),
         timeout=300,
     )
-    assert q.returncode == 0, q.stderr[-3000:]
     assert "a chair" in q.stdout and (tmp_path / "answer.png").stat().st_size > 1000

@@ -1,9 +1,6 @@
 """The main job end to end on the tiny synthetic scene, as a user runs it."""
 
 import json
-import subprocess
-import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -16,27 +13,18 @@ from ovmap.data.synthetic import make_synthetic_scene
 from ovmap.map import InstanceMap
 from ovmap.run import run
 
-ROOT = Path(__file__).resolve().parents[1]
-
 
 @pytest.mark.slow
-def test_ovmap_console_script_writes_run_folder(tmp_path):
+def test_ovmap_console_script_writes_run_folder(tmp_path, scripts):
     out = tmp_path / "run"
-    exe = Path(sys.executable).with_name("ovmap")
-    proc = subprocess.run(
-        [
-            str(exe),
-            "dataset.preset=tiny",
-            f"hydra.run.dir={out}",
-            "export_benchmark=true",
-            "export_ply=true",
-        ],
-        capture_output=True,
-        text=True,
-        cwd=ROOT,
+    proc = scripts.run(
+        "ovmap",
+        "dataset.preset=tiny",
+        f"hydra.run.dir={out}",
+        "export_benchmark=true",
+        "export_ply=true",
         timeout=300,
     )
-    assert proc.returncode == 0, proc.stderr[-2000:]
     assert "AP50" in proc.stdout
     metrics = json.loads((out / "metrics.json").read_text())
     assert metrics["benchmark"] == "class_agnostic" and metrics["num_scenes"] == 1
@@ -49,39 +37,15 @@ def test_ovmap_console_script_writes_run_folder(tmp_path):
     # The exported ScanNet benchmark files score the same with ovmap-eval.
     scene = make_synthetic_scene("tiny", seed=0)
     write_ids_txt(tmp_path / "gt" / "synthetic_tiny_s0.txt", scene.gt.instance_ids.numpy())
-    proc = subprocess.run(
-        [
-            str(exe.with_name("ovmap-eval")),
-            "--pred-dir",
-            str(out / "benchmark"),
-            "--gt-dir",
-            str(tmp_path / "gt"),
-            "--benchmark",
-            "class_agnostic",
-            "--out",
-            str(tmp_path / "m.json"),
-        ],
-        capture_output=True,
-        text=True,
-        timeout=300,
-    )
-    assert proc.returncode == 0, proc.stderr
-    again = json.loads((tmp_path / "m.json").read_text())
+    again = scripts.eval_class_agnostic(out / "benchmark", tmp_path / "gt", tmp_path / "m.json")
     assert again["ap"] == pytest.approx(metrics["ap"]) and again["ap25"] == pytest.approx(
         metrics["ap25"]
     )
 
 
 @pytest.mark.slow
-def test_bad_override_is_a_clear_error(tmp_path):
-    exe = Path(sys.executable).with_name("ovmap")
-    proc = subprocess.run(
-        [str(exe), "dataset.preset=huge", f"hydra.run.dir={tmp_path}"],
-        capture_output=True,
-        text=True,
-        cwd=ROOT,
-        timeout=300,
-    )
+def test_bad_override_is_a_clear_error(tmp_path, scripts):
+    proc = scripts.run("ovmap", "dataset.preset=huge", f"hydra.run.dir={tmp_path}", ok=False)
     assert proc.returncode != 0
     assert "huge" in proc.stderr and "tiny" in proc.stderr and "Traceback" not in proc.stderr
 
@@ -104,24 +68,16 @@ def test_run_is_deterministic_and_perfect_masks_beat_noisy(tmp_path):
 
 
 @pytest.mark.slow
-def test_depth_ablation_sweep_runs_as_hydra_multirun(tmp_path):
-    exe = Path(sys.executable).with_name("ovmap")
-    proc = subprocess.run(
-        [
-            str(exe),
-            "experiment=ovmap_paper",
-            "sweep=depth_ablation",
-            "dataset.preset=tiny",
-            "pictures=false",
-            "save_maps=false",
-            f"hydra.sweep.dir={tmp_path}",
-        ],
-        capture_output=True,
-        text=True,
-        cwd=ROOT,
-        timeout=600,
+def test_depth_ablation_sweep_runs_as_hydra_multirun(tmp_path, scripts):
+    scripts.run(
+        "ovmap",
+        "experiment=ovmap_paper",
+        "sweep=depth_ablation",
+        "dataset.preset=tiny",
+        "pictures=false",
+        "save_maps=false",
+        f"hydra.sweep.dir={tmp_path}",
     )
-    assert proc.returncode == 0, proc.stderr[-2000:]
     runs = sorted(tmp_path.glob("*/metrics.json"))
     assert len(runs) == 3
     modes = {yaml.safe_load((p.parent / "config.yaml").read_text())["depth"]["mode"] for p in runs}
@@ -161,10 +117,9 @@ def test_shards_partition_the_split():
 
 @pytest.mark.slow
 @pytest.mark.parametrize("launcher", ["joblib", "submitit_local"])
-def test_split_as_multirun_shards_scores_like_one_run(tmp_path, launcher):
+def test_split_as_multirun_shards_scores_like_one_run(tmp_path, launcher, scripts):
     """Two scenes run as two launcher jobs into one benchmark folder; ovmap-eval over it gives
     the same table as one job mapping both scenes."""
-    exe = Path(sys.executable).with_name("ovmap")
     common = [
         "dataset.preset=tiny",
         "dataset.seeds=[0,1]",
@@ -172,54 +127,24 @@ def test_split_as_multirun_shards_scores_like_one_run(tmp_path, launcher):
         "export_benchmark=true",
     ]
     bench = tmp_path / "bench"
-    multi = subprocess.run(
-        [
-            str(exe),
-            "-m",
-            f"hydra/launcher={launcher}",
-            *common,
-            "num_shards=2",
-            "shard=0,1",
-            f"benchmark_dir={bench}",
-            f"hydra.sweep.dir={tmp_path / 'multi'}",
-        ],
-        capture_output=True,
-        text=True,
-        cwd=ROOT,
+    scripts.run(
+        "ovmap",
+        "-m",
+        f"hydra/launcher={launcher}",
+        *common,
+        "num_shards=2",
+        "shard=0,1",
+        f"benchmark_dir={bench}",
+        f"hydra.sweep.dir={tmp_path / 'multi'}",
         timeout=900,
     )
-    assert multi.returncode == 0, multi.stderr[-3000:]
     assert sorted(p.name for p in bench.glob("*.txt")) == [
         "synthetic_tiny_s0.txt",
         "synthetic_tiny_s1.txt",
     ]
     single = tmp_path / "single"
-    one = subprocess.run(
-        [str(exe), *common, f"hydra.run.dir={single}"],
-        capture_output=True,
-        text=True,
-        cwd=ROOT,
-        timeout=600,
-    )
-    assert one.returncode == 0, one.stderr[-3000:]
-    ev = subprocess.run(
-        [
-            str(exe.with_name("ovmap-eval")),
-            "--pred-dir",
-            str(bench),
-            "--gt-dir",
-            str(bench / "gt"),
-            "--benchmark",
-            "class_agnostic",
-            "--out",
-            str(tmp_path / "split.json"),
-        ],
-        capture_output=True,
-        text=True,
-        timeout=300,
-    )
-    assert ev.returncode == 0, ev.stderr
-    split = json.loads((tmp_path / "split.json").read_text())
+    scripts.run("ovmap", *common, f"hydra.run.dir={single}")
+    split = scripts.eval_class_agnostic(bench, bench / "gt", tmp_path / "split.json")
     whole = json.loads((single / "metrics.json").read_text())
     assert split["num_scenes"] == whole["num_scenes"] == 2
     assert split["ap"] == pytest.approx(whole["ap"]) and split["ap50"] == pytest.approx(

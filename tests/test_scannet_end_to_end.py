@@ -2,9 +2,6 @@
 segmenter=precomputed`, scored by `ovmap-eval` from the exported benchmark files."""
 
 import json
-import subprocess
-import sys
-from pathlib import Path
 
 import pytest
 
@@ -12,11 +9,9 @@ from ovmap.data.scannet import write_scannet_scene
 from ovmap.data.synthetic import make_synthetic_scene
 from ovmap.segment2d import SimulatedSegmenter, write_masks2d
 
-ROOT = Path(__file__).resolve().parents[1]
-
 
 @pytest.mark.slow
-def test_scannet_layout_precomputed_masks_and_ovmap_eval(tmp_path):
+def test_scannet_layout_precomputed_masks_and_ovmap_eval(tmp_path, scripts):
     scene = make_synthetic_scene("tiny", seed=0)
     data = tmp_path / "scannet"
     folder = write_scannet_scene(scene, data)
@@ -24,52 +19,29 @@ def test_scannet_layout_precomputed_masks_and_ovmap_eval(tmp_path):
     for i in range(len(scene.frames)):  # masks made "elsewhere", in the interchange format
         frame = scene.frames[i]
         write_masks2d(folder / "masks2d", str(frame.index), segmenter(frame))
-    exe = Path(sys.executable).with_name("ovmap")
     out = tmp_path / "run"
-    proc = subprocess.run(
-        [
-            str(exe),
-            "experiment=ovmap_paper",
-            "dataset=scannet",
-            f"dataset.root={data}",
-            f"dataset.scenes=[{scene.name}]",
-            "dataset.split=null",
-            "dataset.frame_stride=1",
-            "segmenter=precomputed",
-            "export_benchmark=true",
-            "pictures=false",
-            f"cache_dir={tmp_path / 'cache'}",
-            f"hydra.run.dir={out}",
-        ],
-        capture_output=True,
-        text=True,
-        cwd=ROOT,
-        timeout=600,
+    scripts.run(
+        "ovmap",
+        "experiment=ovmap_paper",
+        "dataset=scannet",
+        f"dataset.root={data}",
+        f"dataset.scenes=[{scene.name}]",
+        "dataset.split=null",
+        "dataset.frame_stride=1",
+        "segmenter=precomputed",
+        "export_benchmark=true",
+        "pictures=false",
+        f"cache_dir={tmp_path / 'cache'}",
+        f"hydra.run.dir={out}",
     )
-    assert proc.returncode == 0, proc.stderr[-3000:]
     metrics = json.loads((out / "metrics.json").read_text())
     assert metrics["ap50"] >= 0.8  # perfect masks
     cached = tmp_path / "cache" / scene.name
     assert list(cached.rglob("*.npy"))  # synthetic depth is cached ...
     assert not list(cached.rglob("*.png"))  # ... precomputed masks are not copied
-    ev = subprocess.run(
-        [
-            str(exe.with_name("ovmap-eval")),
-            "--pred-dir",
-            str(out / "benchmark"),
-            "--gt-dir",
-            str(out / "benchmark" / "gt"),
-            "--benchmark",
-            "class_agnostic",
-            "--out",
-            str(tmp_path / "e.json"),
-        ],
-        capture_output=True,
-        text=True,
-        timeout=300,
+    again = scripts.eval_class_agnostic(
+        out / "benchmark", out / "benchmark" / "gt", tmp_path / "e.json"
     )
-    assert ev.returncode == 0, ev.stderr
-    again = json.loads((tmp_path / "e.json").read_text())
     assert again["ap"] == pytest.approx(metrics["ap"]) and again["ap50"] == pytest.approx(
         metrics["ap50"]
     )
