@@ -296,7 +296,7 @@ def topk_view_crops(
     points first, ties to the earlier frame). A view's crops are cut once its frame is
     ``batch_size`` frames old, if the view is still among the top k then: a view pushed out by a
     better one within that window (common, as an object comes into sight over consecutive
-    frames) costs no crop or ``shrink``. So at most K·k·levels crops and ``2·batch_size``
+    frames) costs no crop or ``shrink``. So at most K·k·levels crops and about ``2·batch_size``
     frames are ever held, and no frame is read twice (the two-step form reads each chosen frame
     again). ``shrink`` as in ``view_crops``.
 
@@ -313,7 +313,8 @@ def topk_view_crops(
     # cut yet (its frame is in the window), [] = too few points for a crop.
     best: list[list[list]] = [[] for _ in range(kk)]
     kth = torch.zeros(kk, dtype=torch.int64)  # count a new view must beat (0 until k are held)
-    window: dict[int, tuple[Frame, list[tuple[int, tuple]]]] = {}  # frame → (frame, its views)
+    # Frames of the last batch_size with views still to cut: index → (frame, [(instance, box)]).
+    window: dict[int, tuple[Frame, list[tuple[int, tuple]]]] = {}
 
     def cut(f: int) -> None:
         frame, views = window.pop(f)
@@ -323,20 +324,19 @@ def topk_view_crops(
                     view[2] = _level_crops(frame.rgb, box, levels, expand, shrink)
 
     for f, frame, cnt, box in _frame_visibility(imap, frames, batch_size, depth_tol, boxes=True):
-        window[f] = frame, []
         # Frames come in index order, so an equal count never displaces a kept (earlier) view.
         for i in torch.nonzero(cnt > kth).squeeze(1).tolist():
             c = int(cnt[i])
             if c >= min_points:
-                window[f][1].append((i, tuple(box[i].tolist())))
+                window.setdefault(f, (frame, []))[1].append((i, tuple(box[i].tolist())))
             views = best[i]
             at = next((p for p, (cv, _, _) in enumerate(views) if cv < c), len(views))
             views.insert(at, [c, f, None if c >= min_points else []])
             del views[k:]
             if len(views) == k:
                 kth[i] = views[-1][0]
-        if len(window) > batch_size:
-            cut(min(window))
+        for g in [g for g in window if g <= f - batch_size]:
+            cut(g)
     for f in sorted(window):
         cut(f)
     entries = sorted(

@@ -208,3 +208,25 @@ def test_upscaled_colour_gives_scaled_boxes(tiny, tiny_imap):
     assert (
         large.boxes[:, 2:] - large.boxes[:, :2] > 2 * (small.boxes[:, 2:] - small.boxes[:, :2])
     ).all()
+
+
+def test_topk_view_crops_cut_only_views_that_outlive_the_window(tiny, tiny_imap):
+    scene, _, _ = tiny
+    calls = []
+
+    def shrink(crop):
+        calls.append(crop.shape)
+        return crop
+
+    t = len(scene.frames)
+    kw = dict(k=2, levels=2, min_points=1, depth_tol=None)
+    want = topk_view_crops(tiny_imap, scene.frames, **kw)
+    # A window as long as the scene: every pushed-out view is dropped before it is cut.
+    whole = topk_view_crops(tiny_imap, scene.frames, batch_size=t, shrink=shrink, **kw)
+    assert len(calls) == len(whole.crops) == len(want.crops)
+    assert all(torch.equal(a, b) for a, b in zip(whole.crops, want.crops))
+    # A one-frame window cuts more (views later pushed out), yet returns the same crops.
+    calls.clear()
+    short = topk_view_crops(tiny_imap, scene.frames, batch_size=1, shrink=shrink, **kw)
+    assert len(calls) > len(short.crops)
+    assert torch.equal(short.boxes, want.boxes) and torch.equal(short.frame, want.frame)
