@@ -8,7 +8,7 @@ from collections.abc import Iterable, Mapping
 from pathlib import Path
 
 from ovmap.errors import InputError
-from ovmap.utils.io import write_text_atomic
+from ovmap.utils.io import read_text, write_text_atomic
 
 LABEL_MAP_NAME = "scannetv2-labels.combined.tsv"
 """File name of the table; ScanNet ships it at the dataset root."""
@@ -38,16 +38,12 @@ def read_label_map(path: str | Path) -> dict[str, int]:
         {'chair': 2, 'coffee table': 24}
     """
     path = Path(path)
-    try:
-        text = path.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise InputError(
-            f"label table not found; expected ScanNet's {LABEL_MAP_NAME} here (it ships with "
-            "ScanNet, at the dataset root beside scans/)",
-            path=path,
-        ) from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise InputError(f"cannot read the label table ({exc})", path=path) from None
+    text = read_text(
+        path,
+        "label table",
+        f"label table not found; expected ScanNet's {LABEL_MAP_NAME} here (it ships with "
+        "ScanNet, at the dataset root beside scans/)",
+    )
     reader = csv.DictReader(io.StringIO(text), delimiter="\t")
     missing = [c for c in ("id", "raw_category") if c not in (reader.fieldnames or [])]
     if missing:

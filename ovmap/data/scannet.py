@@ -36,7 +36,7 @@ from ovmap.data.plyio import read_ply, write_ply
 from ovmap.data.types import Frame, FrameSource, GroundTruth, Scene
 from ovmap.errors import InputError
 from ovmap.ops.superpoints import read_segs_json, segment_mesh, write_segs_json
-from ovmap.utils.io import atomic_path, write_json_atomic, write_text_atomic
+from ovmap.utils.io import atomic_path, read_text, write_json_atomic, write_text_atomic
 
 logger = logging.getLogger(__name__)
 
@@ -68,12 +68,7 @@ def read_matrix(path: Path, what: str, sizes: tuple[int, ...] = (16,)) -> np.nda
     Raises:
         InputError: naming the file when it is missing, not numbers, or of the wrong size.
     """
-    try:
-        words = path.read_text().split()
-    except FileNotFoundError:
-        raise InputError(f"{what} file not found", path=path) from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise InputError(f"cannot read the {what} file ({exc})", path=path) from None
+    words = read_text(path, f"{what} file").split()
     try:
         values = np.array([float(w) for w in words], dtype=np.float64)
     except ValueError:
@@ -87,12 +82,9 @@ def read_matrix(path: Path, what: str, sizes: tuple[int, ...] = (16,)) -> np.nda
 
 def read_scene_info(path: Path) -> dict[str, str]:
     """Reads ScanNet's ``<scene>.txt`` (``key = value`` lines); {} when the file is absent."""
-    try:
-        text = path.read_text()
-    except FileNotFoundError:
+    if not path.exists():
         return {}
-    except (OSError, UnicodeDecodeError) as exc:
-        raise InputError(f"cannot read the scene info file ({exc})", path=path) from None
+    text = read_text(path, "scene info file")
     info = {}
     for line in text.splitlines():
         key, sep, value = line.partition("=")
@@ -301,12 +293,7 @@ class ScanNetDataset(Dataset):
         if split not in SPLITS:
             raise InputError(f"split must be one of {list(SPLITS)}; got {split!r}")
         path = self.root / f"scannetv2_{split}.txt"
-        try:
-            names = path.read_text().split()
-        except FileNotFoundError:
-            raise InputError(f"split file for {split!r} not found", path=path) from None
-        except (OSError, UnicodeDecodeError) as exc:
-            raise InputError(f"cannot read the split file ({exc})", path=path) from None
+        names = read_text(path, "split file", f"split file for {split!r} not found").split()
         if not names:
             raise InputError("split file lists no scenes", path=path)
         return names

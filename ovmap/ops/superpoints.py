@@ -55,7 +55,7 @@ from torch import Tensor
 
 from ovmap.errors import InputError
 from ovmap.ops.scatter import scatter_min
-from ovmap.utils.io import write_text_atomic
+from ovmap.utils.io import read_text, write_text_atomic
 
 #: The ``params`` ScanNet's released ``*.segs.json`` files carry, as strings (the segmentation
 #: tool of the ScanNet toolkit writes them so). Only kThresh and segMinVerts are ours.
@@ -368,12 +368,7 @@ def read_segs_json(path: str | Path, num_points: int | None = None) -> Tensor:
             ``segIndices`` (a non-empty list of integers >= 0, of length ``num_points``).
     """
     path = Path(path)
-    try:
-        text = path.read_text()
-    except FileNotFoundError:
-        raise InputError("segs.json file not found", path=path) from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise InputError(f"cannot read the segs.json file ({exc})", path=path) from None
+    text = read_text(path, "segs.json file")
     try:
         data = json.loads(text)
     except json.JSONDecodeError as exc:

@@ -1,4 +1,5 @@
-"""Atomic file writes: a killed run never leaves a half-written file that a later run trusts."""
+"""File I/O: atomic writes (a killed run never leaves a half-written file that a later run
+trusts) and text reads whose errors name the file."""
 
 from __future__ import annotations
 
@@ -8,6 +9,28 @@ import os
 import tempfile
 from collections.abc import Iterator
 from pathlib import Path
+
+from ovmap.errors import InputError
+
+
+def read_text(path: str | Path, what: str, not_found: str | None = None) -> str:
+    """The UTF-8 text of an input file.
+
+    Args:
+        path: the file.
+        what: what it is, for messages (``"pose file"``, ``"label table"``).
+        not_found: the message when the file is missing; default ``"<what> not found"``.
+
+    Raises:
+        InputError: naming the file when it is missing or cannot be read or decoded.
+    """
+    path = Path(path)
+    try:
+        return path.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise InputError(not_found or f"{what} not found", path=path) from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise InputError(f"cannot read the {what} ({exc})", path=path) from None
 
 
 @contextlib.contextmanager
