@@ -28,7 +28,9 @@ class InstanceMap:
         point_instance: (N,) int64 instance of each point, -1 = none; instances are 0..K-1.
         scores: (K,) float32 confidence of each instance.
         features: (K, C) float32 L2-normalised open-vocabulary features, or None.
-        best_view: (K,) int64 frame index of each instance's best view, -1 = unknown.
+        best_view: (K,) int64 frame index of each instance's best view (paper eq. 5), -1 = unknown.
+        best_label: (K,) int64 id of the 2D mask (in that frame's label image, 1..M) that gave
+            the best view, -1 = unknown.
         config: the resolved config that produced the map.
         provenance: free-form facts (package version, dataset, timings).
     """
@@ -40,6 +42,7 @@ class InstanceMap:
     scores: Tensor
     features: Tensor | None = None
     best_view: Tensor | None = None
+    best_label: Tensor | None = None
     config: dict = field(default_factory=dict)
     provenance: dict = field(default_factory=dict)
 
@@ -58,6 +61,9 @@ class InstanceMap:
         if self.best_view is None:
             self.best_view = torch.full((k,), -1, dtype=torch.int64)
         check_tensor("best_view", self.best_view, (k,), (torch.int64,), where)
+        if self.best_label is None:
+            self.best_label = torch.full((k,), -1, dtype=torch.int64)
+        check_tensor("best_label", self.best_label, (k,), (torch.int64,), where)
 
     @property
     def num_instances(self) -> int:
@@ -106,6 +112,7 @@ class InstanceMap:
             "point_instance": self.point_instance.cpu().numpy(),
             "scores": self.scores.cpu().numpy(),
             "best_view": self.best_view.cpu().numpy(),
+            "best_label": self.best_label.cpu().numpy(),
             "config_json": np.array(json.dumps(self.config, default=str)),
             "provenance_json": np.array(json.dumps(self.provenance, default=str)),
         }
@@ -143,6 +150,7 @@ class InstanceMap:
             scores=torch.from_numpy(data["scores"]),
             features=torch.from_numpy(data["features"]) if "features" in data else None,
             best_view=torch.from_numpy(data["best_view"]),
+            best_label=torch.from_numpy(data["best_label"]) if "best_label" in data else None,
             config=json.loads(str(data["config_json"])),
             provenance=json.loads(str(data["provenance_json"])),
         )

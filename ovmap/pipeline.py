@@ -112,6 +112,7 @@ class FrameBaselinePipeline:
         best_mask = torch.full((n,), -1, dtype=torch.int64, device=device)
         mask_frames: list[Tensor] = []
         mask_scores: list[Tensor] = []
+        mask_labels: list[Tensor] = []
         offset = 0
         batches = iter_frame_batches(scene, segmenter, self.batch_size, self.log_every, device)
         for frames, masks in batches:
@@ -125,11 +126,15 @@ class FrameBaselinePipeline:
             best_mask = torch.where(better, winner, best_mask)
             mask_frames.append(res.frame_index)
             mask_scores.append(res.scores)
+            mask_labels.append(res.lifted.mask_label)
             offset += g
         frame_of = (
             torch.cat(mask_frames).cpu() if mask_frames else torch.zeros(0, dtype=torch.int64)
         )
         score_of = torch.cat(mask_scores).cpu() if mask_scores else torch.zeros(0)
+        label_of = (
+            torch.cat(mask_labels).cpu().long() if mask_labels else torch.zeros(0, dtype=torch.int64)
+        )
         point_instance, kept = relabel_instances(best_mask.cpu(), offset, self.min_points)
         return InstanceMap(
             scene_name=scene.name,
@@ -138,6 +143,7 @@ class FrameBaselinePipeline:
             point_instance=point_instance,
             scores=score_of[kept].to(torch.float32),
             best_view=frame_of[kept],
+            best_label=label_of[kept],
             provenance={
                 "pipeline": self.name,
                 "num_frames": len(scene.frames),
@@ -245,6 +251,7 @@ class OVMapPipeline:
             point_instance=post.point_instance.cpu(),
             scores=groups.score[group_of].to(torch.float32).cpu(),
             best_view=groups.best_frame[group_of].cpu(),
+            best_label=groups.best_label[group_of].cpu(),
             provenance={
                 "pipeline": self.name,
                 "num_frames": len(scene.frames),

@@ -12,6 +12,7 @@ from torch import Tensor
 
 from ovmap.data.types import Frame, Masks2D
 from ovmap.errors import InputError
+from ovmap.ops.image import resample_labels
 from ovmap.segment2d.base import Segmenter, format_cache_key
 
 # Independent random streams, so changing one corruption's parameters leaves the others' draws alone.
@@ -271,7 +272,9 @@ class SimulatedSegmenter(Segmenter):
         gens = self._generators(frame.index)
         native = frame.instance_ids.to(torch.int64)  # (h, w)
         height, width = int(frame.rgb.shape[0]), int(frame.rgb.shape[1])
-        ids_img = _resize_nearest(native, height, width)  # (H, W)
+        ids_img = native  # (H, W): the depth-grid instance image on the colour grid
+        if tuple(native.shape) != (height, width):
+            ids_img = resample_labels(native, (height, width), frame.K, frame.color_K)
         device = ids_img.device
         image_area = height * width
 
@@ -511,16 +514,6 @@ class SimulatedSegmenter(Segmenter):
         rectangle = (along.abs() <= 1.0) & (across.abs() <= 1.0)
         masks = torch.where(is_ellipse.view(-1, 1, 1), ellipse, rectangle)  # (S, H, W)
         return masks, scores.to(torch.float32)
-
-
-def _resize_nearest(image: Tensor, height: int, width: int) -> Tensor:
-    """Nearest-neighbour resize of an (h, w) image to (height, width), pixel-centre aligned."""
-    h, w = image.shape
-    if (h, w) == (height, width):
-        return image
-    rows = ((torch.arange(height, device=image.device) + 0.5) * h / height).long().clamp(max=h - 1)
-    cols = ((torch.arange(width, device=image.device) + 0.5) * w / width).long().clamp(max=w - 1)
-    return image[rows[:, None], cols[None, :]]
 
 
 def _touching_pairs(ids: Tensor, depth: Tensor, depth_tol: float) -> Tensor:

@@ -9,15 +9,16 @@ from torch import Tensor
 
 from ovmap.data.types import Frame, Masks2D
 from ovmap.errors import InputError
+from ovmap.ops.image import resample_labels
 from ovmap.ops.lift import LiftedMasks, keep_masks, lift_masks_by_projection, mask_scores
 
 
-def _resize_labels(labels: Tensor, size: tuple[int, int]) -> Tensor:
-    """Nearest-neighbour resize of an (H, W) label image to ``size`` (colour → depth grid)."""
-    if tuple(labels.shape) == tuple(size):
-        return labels
-    out = torch.nn.functional.interpolate(labels[None, None].float(), size=size, mode="nearest")
-    return out[0, 0].to(labels.dtype)
+def labels_on_depth_grid(masks: Masks2D, frame: Frame) -> Tensor:
+    """(H, W) labels of ``masks`` (colour grid) on ``frame``'s depth grid (pixel-centre aligned,
+    through the colour and depth intrinsics when the grids differ)."""
+    if tuple(masks.labels.shape) == frame.image_size:
+        return masks.labels
+    return resample_labels(masks.labels, frame.image_size, frame.color_K, frame.K)
 
 
 @dataclass
@@ -71,7 +72,8 @@ class LiftStage:
         Args:
             points: (N, 3) scene cloud.
             frames: B frames of the batch (same depth size).
-            masks: their B label images (colour resolution; resized to depth's grid here).
+            masks: their B label images (colour resolution; sampled onto the depth grid through
+                the colour and depth intrinsics, ``ovmap.ops.image.resample_labels``).
             depths: optional B (H, W) depths to use instead of the frames' raw depth.
         """
         if len(frames) != len(masks):
@@ -80,7 +82,7 @@ class LiftStage:
         if any(f.image_size != size for f in frames):
             raise InputError("all frames of a lift batch must share the depth size")
         depth = torch.stack(depths if depths is not None else [f.depth for f in frames])
-        labels = torch.stack([_resize_labels(m.labels, size) for m in masks])
+        labels = torch.stack([labels_on_depth_grid(m, f) for m, f in zip(masks, frames)])
         K = torch.stack([f.K for f in frames]).to(points.dtype)
         c2w = torch.stack([f.cam_to_world for f in frames]).to(points.dtype)
         lifted = lift_masks_by_projection(
