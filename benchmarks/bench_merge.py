@@ -25,7 +25,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from ovmap.ops.merge import TreeMerger, groups_per_frame, make_groups, merge_tree
+from ovmap.ops.groups import make_groups
+from ovmap.ops.merge import TreeMerger, groups_per_frame, merge_tree
 from ovmap.ops.vote import vote_superpoints
 
 DEFAULT_OUT = Path(__file__).resolve().parent / "results" / "bench_merge.json"

@@ -33,7 +33,7 @@ from ovmap.run import eval_scene_of  # noqa: E402
 CONFIGS = {
     "ovmap_paper": ["experiment=ovmap_paper"],
     "baseline_sam3d": ["experiment=baseline_sam3d"],
-    "ovmap_with_sam3d_rule": ["experiment=ovmap_paper", "merge=sam3d"],
+    "ovmap_with_sam3d_ratio": ["experiment=ovmap_with_sam3d_ratio"],
     "abl_no_superpoints": ["experiment=abl_no_superpoints"],
     "abl_depth_raw": ["experiment=abl_depth_raw"],
     "abl_depth_synthetic": ["experiment=abl_depth_synthetic"],

@@ -18,8 +18,9 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from ovmap.data.segs import write_segs_json
 from ovmap.errors import InputError, OvmapError
-from ovmap.ops.superpoints import segment_mesh, write_segs_json
+from ovmap.ops.superpoints import segment_mesh
 from ovmap.utils.cli import fail
 
 PROG = "ovmap-superpoints"

@@ -11,7 +11,8 @@ import numpy as np
 import pytest
 import torch
 
-from ovmap.ops.superpoints import read_segs_json, segment_mesh
+from ovmap.data.segs import read_segs_json
+from ovmap.ops.superpoints import segment_mesh
 from ovmap.superpoints_cli import main
 
 o3d = pytest.importorskip("open3d")

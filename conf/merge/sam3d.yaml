@@ -1,7 +1,8 @@
-# SAM3D's rule on the same tree: overlap / min(|a|,|b|) >= 0.5 (symmetric, "both directions").
+# Placeholder until SAM3D's released algorithm lands: SAM3D's ratio on OV-MAP's tree.
 defaults:
   - merge_schema
   - _self_
-rule: sam3d
+rule: min_ratio
 threshold: 0.5
+compare: ge
 refine_voxel: null

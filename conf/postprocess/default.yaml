@@ -6,3 +6,4 @@ dbscan_eps: 0.1
 dbscan_min_samples: 5
 min_points: 50
 knn_smoothing_k: 0
+knn_rule: majority  # majority (ours: self and unassigned neighbours vote) | released (the released code)

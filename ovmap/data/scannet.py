@@ -33,9 +33,10 @@ from eval.classes import scannet200_classes
 from ovmap.data.base import Dataset
 from ovmap.data.labels import LABEL_MAP_NAME, read_label_map, write_label_map
 from ovmap.data.plyio import read_ply, write_ply
+from ovmap.data.segs import read_segs_json, write_segs_json
 from ovmap.data.types import Frame, FrameSource, GroundTruth, Scene
 from ovmap.errors import InputError
-from ovmap.ops.superpoints import read_segs_json, segment_mesh, write_segs_json
+from ovmap.ops.superpoints import segment_mesh
 from ovmap.utils.io import atomic_path, read_text, write_json_atomic, write_text_atomic
 
 logger = logging.getLogger(__name__)

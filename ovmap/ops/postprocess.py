@@ -182,18 +182,33 @@ def split_disconnected(
     return out
 
 
-def knn_smooth(points: Tensor, point_instance: Tensor, k: int = 20) -> Tensor:
+KNN_RULES = ("majority", "released")
+"""kNN smoothing rules: ours (self and unassigned neighbours vote) and the released code's."""
+
+
+def knn_smooth(
+    points: Tensor, point_instance: Tensor, k: int = 20, rule: str = "majority"
+) -> Tensor:
     """One vectorised pass of kNN majority smoothing of the instance labels.
 
-    Each point takes the most frequent label among its k nearest points of the cloud (itself
-    normally among them). Unassigned neighbours (-1) count as a label of their own, so a point
-    deep in unassigned space becomes unassigned; -1 is also the lowest id. Ties: a point keeps
-    its own label when that label is among the most frequent, else takes the lowest tied id.
+    ``rule="majority"``: each point takes the most frequent label among its k nearest points of
+    the cloud (itself normally among them). Unassigned neighbours (-1) count as a label of their
+    own, so a point deep in unassigned space becomes unassigned; -1 is also the lowest id. Ties:
+    a point keeps its own label when that label is among the most frequent, else takes the
+    lowest tied id.
+
+    ``rule="released"``: the released OV-MAP code's ``nearest_neighbor_smoothing``: the k
+    nearest points *other than the point itself* vote, unassigned neighbours are ignored, the
+    most frequent label wins with ties to the lowest id, and a point none of whose neighbours
+    is assigned keeps its own label (so it never becomes unassigned, and an unassigned point
+    with assigned neighbours joins them).
 
     Args:
         points: (N, 3) float scene cloud, metres.
         point_instance: (N,) int64 label per point, -1 = none.
-        k: neighbours (clamped to N); the reference smooths with k = 80 after voting.
+        k: neighbours (clamped to N, or N - 1 for ``released``); the reference smooths with
+            k = 80 after voting and k = 20 per frame.
+        rule: ``majority`` or ``released`` (``KNN_RULES``).
 
     Returns:
         (N,) int64 smoothed labels (same ids, nothing renumbered).
@@ -202,11 +217,17 @@ def knn_smooth(points: Tensor, point_instance: Tensor, k: int = 20) -> Tensor:
         >>> pts = torch.tensor([[0.0, 0, 0], [0.1, 0, 0], [0.2, 0, 0], [5.0, 0, 0]])
         >>> knn_smooth(pts, torch.tensor([1, 2, 1, 2]), k=3).tolist()
         [1, 1, 1, 2]
+        >>> knn_smooth(pts, torch.tensor([-1, 2, -1, -1]), k=1, rule="released").tolist()
+        [2, 2, 2, -1]
     """
     _check_cloud(points, point_instance)
     if isinstance(k, bool) or not isinstance(k, int) or k < 1:
         raise InputError(f"knn smoothing k must be an int >= 1; got {k!r}")
+    if rule not in KNN_RULES:
+        raise InputError(f"knn smoothing rule must be one of {'|'.join(KNN_RULES)}; got {rule!r}")
     n = int(point_instance.shape[0])
+    if rule == "released":
+        return _knn_smooth_released(points, point_instance, min(k, n - 1))
     k = min(k, n)
     if n == 0 or k == 1:
         return point_instance.clone()
@@ -221,6 +242,31 @@ def knn_smooth(points: Tensor, point_instance: Tensor, k: int = 20) -> Tensor:
     vote = 2 * count + (ordered == own)  # own label wins ties; argmax takes the first (lowest)
     best = torch.gather(ordered, 1, torch.argmax(vote, dim=1, keepdim=True)).squeeze(1)
     return best.to(point_instance.device)
+
+
+def _knn_smooth_released(points: Tensor, point_instance: Tensor, k: int) -> Tensor:
+    """``knn_smooth(rule="released")``: self left out, unassigned neighbours ignored."""
+    n = int(point_instance.shape[0])
+    if n <= 1 or k < 1:
+        return point_instance.clone()
+    xyz = points.detach().cpu().to(torch.float64).numpy()
+    _, nbr = cKDTree(xyz).query(xyz, k=k + 1, workers=-1)  # (N, k+1) by distance, self first
+    nbr = torch.from_numpy(nbr.astype(np.int64)).reshape(n, k + 1)
+    # Leave the point itself out (it is first unless coincident points tie with it).
+    is_self = nbr == torch.arange(n)[:, None]
+    drop = torch.where(is_self.any(1), is_self.float().argmax(1), torch.full((n,), k))
+    keep = torch.ones_like(nbr, dtype=torch.bool)
+    keep[torch.arange(n), drop] = False
+    nbr = nbr[keep].reshape(n, k)
+    labels = point_instance.cpu()[nbr]  # (N, k)
+    ordered = torch.sort(labels, dim=1).values
+    count = torch.searchsorted(ordered, ordered, right=True) - torch.searchsorted(ordered, ordered)
+    count = torch.where(ordered >= 0, count, 0)  # unassigned neighbours do not vote
+    arg = torch.argmax(count, dim=1, keepdim=True)  # first max = lowest label among ties
+    best = torch.gather(ordered, 1, arg).squeeze(1)
+    none = torch.gather(count, 1, arg).squeeze(1) == 0
+    out = torch.where(none, point_instance.cpu(), best)
+    return out.to(point_instance.device)
 
 
 def _first_index(label: Tensor) -> tuple[Tensor, Tensor]:

@@ -37,15 +37,12 @@ sum / count would not round alike). Where we differ from the C++ tool:
 
 The union-find pass and the running normal mean are sequential: they run as numba kernels over
 numpy arrays on the CPU; the rest is vectorised numpy. Results come back on the points' device.
-Reading and writing ScanNet's ``segs.json`` format also lives here (``read_segs_json``,
-``write_segs_json``).
+Reading and writing ScanNet's ``segs.json`` format is file I/O and lives in ``ovmap.data.segs``.
 """
 
 from __future__ import annotations
 
-import json
 import math
-from pathlib import Path
 from typing import NamedTuple
 
 import numba
@@ -55,20 +52,6 @@ from torch import Tensor
 
 from ovmap.errors import InputError
 from ovmap.ops.scatter import scatter_min
-from ovmap.utils.io import read_text, write_text_atomic
-
-#: The ``params`` ScanNet's released ``*.segs.json`` files carry, as strings (the segmentation
-#: tool of the ScanNet toolkit writes them so). Only kThresh and segMinVerts are ours.
-SEGS_JSON_DEFAULT_PARAMS = {
-    "kThresh": "0.0001",
-    "segMinVerts": "20",
-    "minPoints": "750",
-    "maxPoints": "30000",
-    "thinThresh": "0.05",
-    "flatThresh": "0.001",
-    "minLength": "0.02",
-    "maxLength": "1",
-}
 
 _NO_FACES = (
     "superpoints=felzenszwalb needs a mesh with faces; this scene has a bare cloud (no faces)"
@@ -351,86 +334,3 @@ def segment_mesh(
     )
     seg = torch.from_numpy(roots).to(points.device)
     return relabel_segments(seg) if relabel else seg
-
-
-def read_segs_json(path: str | Path, num_points: int | None = None) -> Tensor:
-    """Reads a ScanNet ``*.segs.json`` file's ``segIndices``.
-
-    Args:
-        path: the file.
-        num_points: when given, the number of vertices the file must cover.
-
-    Returns:
-        (N,) int64 segment id per vertex, as stored (ScanNet: root vertex indices).
-
-    Raises:
-        InputError: naming the file, when it is missing, not JSON, or has no valid
-            ``segIndices`` (a non-empty list of integers >= 0, of length ``num_points``).
-    """
-    path = Path(path)
-    text = read_text(path, "segs.json file")
-    try:
-        data = json.loads(text)
-    except json.JSONDecodeError as exc:
-        raise InputError(f"not valid JSON ({exc})", path=path) from None
-    if not isinstance(data, dict) or "segIndices" not in data:
-        raise InputError("not a segs.json file: no 'segIndices' key", path=path)
-    raw = data["segIndices"]
-    if not isinstance(raw, list) or not raw:
-        raise InputError("'segIndices' must be a non-empty list of integers", path=path)
-    if any(isinstance(x, bool) or not isinstance(x, int) for x in raw):
-        raise InputError("'segIndices' must hold only integers", path=path)
-    try:
-        seg = np.asarray(raw, dtype=np.int64)
-    except OverflowError:
-        raise InputError("'segIndices' holds integers beyond int64", path=path) from None
-    if int(seg.min()) < 0:
-        raise InputError(f"'segIndices' must be >= 0; found {int(seg.min())}", path=path)
-    if num_points is not None and seg.shape[0] != num_points:
-        raise InputError(
-            f"'segIndices' has {seg.shape[0]} entries but the mesh has {num_points} vertices",
-            path=path,
-        )
-    return torch.from_numpy(seg)
-
-
-def write_segs_json(
-    path: str | Path,
-    seg_indices: Tensor,
-    scene_id: str,
-    k_thresh: float,
-    seg_min_verts: int,
-) -> None:
-    """Writes ``segIndices`` atomically in ScanNet's ``*.segs.json`` format.
-
-    ``params`` holds every key of ScanNet's files, as strings like theirs; ``kThresh`` (written
-    as C++ streams a float, ``"0.05"``) and ``segMinVerts`` are ours, the rest keep ScanNet's
-    values (``SEGS_JSON_DEFAULT_PARAMS``).
-
-    Args:
-        path: the file to write (parent folders are made).
-        seg_indices: (N,) integer segment id per vertex.
-        scene_id: the ``sceneId`` field (``scene0000_00``).
-        k_thresh: the k the segments were made with.
-        seg_min_verts: the minimum segment size they were made with.
-
-    Example:
-        >>> import tempfile
-        >>> with tempfile.TemporaryDirectory() as tmp:
-        ...     write_segs_json(f"{tmp}/s.segs.json", torch.tensor([3, 3, 0]), "s", 0.05, 20)
-        ...     read_segs_json(f"{tmp}/s.segs.json").tolist()
-        [3, 3, 0]
-    """
-    if not isinstance(seg_indices, Tensor) or seg_indices.ndim != 1:
-        raise InputError("seg_indices must be an (N,) integer tensor")
-    if seg_indices.is_floating_point() or seg_indices.dtype == torch.bool:
-        raise InputError(f"seg_indices must be integers; got {seg_indices.dtype}")
-    params = dict(SEGS_JSON_DEFAULT_PARAMS)
-    params["kThresh"] = f"{float(k_thresh):g}"
-    params["segMinVerts"] = str(int(seg_min_verts))
-    body = {
-        "params": params,
-        "sceneId": str(scene_id),
-        "segIndices": seg_indices.to(torch.int64).cpu().tolist(),
-    }
-    write_text_atomic(path, json.dumps(body, separators=(",", ":")))

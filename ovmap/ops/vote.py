@@ -8,7 +8,7 @@ import torch
 from torch import Tensor
 
 from ovmap.errors import InputError
-from ovmap.ops.merge import Groups
+from ovmap.ops.groups import Groups
 from ovmap.ops.scatter import scatter_max, scatter_sum
 
 
@@ -41,7 +41,7 @@ def vote_superpoints(superpoint: Tensor, groups: Groups, num_superpoints: int) -
         ``VoteResult`` with (S,) fields.
 
     Example:
-        >>> from ovmap.ops.merge import make_groups
+        >>> from ovmap.ops.groups import make_groups
         >>> g = make_groups(torch.tensor([0, 1, 1, 2]), torch.tensor([0, 0, 1, 1]), torch.ones(2),
         ...                 torch.zeros(2, dtype=torch.long), torch.ones(2, dtype=torch.long))
         >>> r = vote_superpoints(torch.tensor([0, 0, 1, 2]), g, 3)

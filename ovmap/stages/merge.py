@@ -7,7 +7,8 @@ from collections.abc import Sequence
 from torch import Tensor
 
 from ovmap.errors import InputError
-from ovmap.ops.merge import Groups, TreeMerger, check_merge_args, merge_tree, refine_voxel
+from ovmap.ops.groups import Groups
+from ovmap.ops.merge import TreeMerger, check_merge_args, merge_tree, refine_voxel
 
 
 class MergeStage:
@@ -18,26 +19,35 @@ class MergeStage:
     give the same groups.
 
     Args:
-        rule: "ovmap" (|a∩b| / max > threshold), "sam3d" (|a∩b| / min >= threshold) or "none"
-            (every frame's groups kept side by side).
+        rule: the overlap ratio — ``ovmap`` |a∩b| / max (the paper's OR, eq. 2),
+            ``min_ratio`` |a∩b| / min (SAM3D's ratio on OV-MAP's one-to-one tree; SAM3D's own
+            algorithm is ``merge=sam3d``), ``iou`` — or ``none`` (every frame's groups kept
+            side by side).
         threshold: overlap threshold in (0, 1]; None = the rule's default (ovmap 0.3 — the
-            released evaluation setting; the build script used 0.2 — sam3d 0.5).
+            released evaluation setting; the build script used 0.2 — min_ratio 0.5).
         refine_voxel: voxel edge in metres for the paper's refinement (a quarter of the lift
             voxel, e.g. 0.0075); None = off.
+        compare: ``gt`` ratio > threshold (the paper's eq. 3) or ``ge`` ratio >= threshold
+            (the released code).
     """
 
     def __init__(
-        self, rule: str = "ovmap", threshold: float | None = None, refine_voxel: float | None = None
+        self,
+        rule: str = "ovmap",
+        threshold: float | None = None,
+        refine_voxel: float | None = None,
+        compare: str = "gt",
     ):
-        self.threshold = check_merge_args(rule, threshold)
+        self.threshold = check_merge_args(rule, threshold, compare)
         self.rule = rule
+        self.compare = compare
         if refine_voxel is not None and not refine_voxel > 0:
             raise InputError(f"merge.refine_voxel must be > 0 metres or None; got {refine_voxel}")
         self.refine_voxel = refine_voxel
 
     def start(self) -> TreeMerger:
         """A streaming merger (push one frame's groups at a time, then ``finish()``)."""
-        return TreeMerger(self.threshold, self.rule)
+        return TreeMerger(self.threshold, self.rule, compare=self.compare)
 
     def refine(self, groups: Groups, points: Tensor | None) -> Groups:
         """The voxel refinement of merged groups (identity when ``refine_voxel`` is None)."""
@@ -54,4 +64,6 @@ class MergeStage:
             frames: T canonical ``Groups``, one per frame.
             points: (N, 3) scene cloud, needed only with ``refine_voxel``.
         """
-        return self.refine(merge_tree(frames, self.threshold, self.rule), points)
+        return self.refine(
+            merge_tree(frames, self.threshold, self.rule, compare=self.compare), points
+        )

@@ -8,6 +8,7 @@ from torch import Tensor
 
 from ovmap.errors import InputError
 from ovmap.ops.postprocess import (
+    KNN_RULES,
     instance_source,
     knn_smooth,
     relabel_instances,
@@ -43,6 +44,9 @@ class PostprocessStage:
             piece (the reference's per-mask 0.6); None = keep all.
         min_points: smallest instance kept (the reference: 50).
         knn_smoothing_k: neighbours of the smoothing pass, 0 = off.
+        knn_rule: ``majority`` (ours: the point itself and unassigned neighbours vote) or
+            ``released`` (the released code: self left out, unassigned neighbours ignored, see
+            ``ovmap.ops.postprocess.knn_smooth``).
     """
 
     def __init__(
@@ -52,6 +56,7 @@ class PostprocessStage:
         dbscan_min_fraction: float | None = None,
         min_points: int = 50,
         knn_smoothing_k: int = 0,
+        knn_rule: str = "majority",
     ):
         if dbscan_eps is not None and not dbscan_eps > 0:
             raise InputError(f"postprocess.dbscan_eps must be > 0 metres or None; got {dbscan_eps}")
@@ -71,7 +76,12 @@ class PostprocessStage:
         self.dbscan_min_samples = dbscan_min_samples
         self.dbscan_min_fraction = dbscan_min_fraction
         self.min_points = min_points
+        if knn_rule not in KNN_RULES:
+            raise InputError(
+                f"postprocess.knn_rule must be one of {'|'.join(KNN_RULES)}; got {knn_rule!r}"
+            )
         self.knn_smoothing_k = knn_smoothing_k
+        self.knn_rule = knn_rule
 
     def run(self, points: Tensor, point_group: Tensor) -> PostprocessResult:
         """Post-processes and tracks each final instance's input label.
@@ -91,7 +101,7 @@ class PostprocessStage:
             )
             source = instance_source(point_group, labels)  # (K',) piece → input label
         if self.knn_smoothing_k > 0:
-            labels = knn_smooth(points, labels, self.knn_smoothing_k)
+            labels = knn_smooth(points, labels, self.knn_smoothing_k, self.knn_rule)
         num = int(labels.max()) + 1 if labels.numel() else 0
         point_instance, kept = relabel_instances(labels, max(num, 0), self.min_points)
         return PostprocessResult(point_instance, kept if source is None else source[kept])

@@ -7,7 +7,7 @@ from typing import NamedTuple
 from torch import Tensor
 
 from ovmap.errors import InputError
-from ovmap.ops.merge import Groups
+from ovmap.ops.groups import Groups
 from ovmap.ops.vote import instances_from_votes, vote_superpoints
 
 

@@ -8,7 +8,7 @@ PIPELINE_VARIANTS: list[list[str]] = [
     [],
     ["depth=raw"],
     ["depth=synthetic"],
-    ["merge=sam3d"],
+    ["merge.rule=min_ratio", "merge.threshold=0.5", "merge.compare=ge"],
     ["superpoints=none"],
     ["superpoints=precomputed"],
     ["postprocess.knn_smoothing_k=5"],

@@ -15,10 +15,11 @@ from PIL import Image
 from ovmap.data.labels import LABEL_MAP_NAME, read_label_map, write_label_map
 from ovmap.data.plyio import read_ply, write_ply
 from ovmap.data.scannet import ScanNetDataset, write_scannet_scene
+from ovmap.data.segs import write_segs_json
 from ovmap.data.synthetic import make_synthetic_scene
 from ovmap.data.types import Frame, GroundTruth, ListFrameSource, Scene
 from ovmap.errors import InputError
-from ovmap.ops.superpoints import segment_mesh, write_segs_json
+from ovmap.ops.superpoints import segment_mesh
 
 DEPTH_K = torch.tensor([[10.0, 0, 3.5], [0, 10.0, 2.5], [0, 0, 1]])
 

@@ -16,9 +16,16 @@ def _naive(labels, size, K_src=None, K_dst=None):
             if K_src is None:
                 x, y = (u + 0.5) * w / size[1] - 0.5, (v + 0.5) * h / size[0] - 0.5
             else:
-                p = K_src.double() @ torch.linalg.inv(K_dst.double()) @ torch.tensor([u, v, 1.0]).double()
+                p = (
+                    K_src.double()
+                    @ torch.linalg.inv(K_dst.double())
+                    @ torch.tensor([u, v, 1.0]).double()
+                )
                 x, y = float(p[0] / p[2]), float(p[1] / p[2])
-            su, sv = int(torch.floor(torch.tensor(x + 0.5))), int(torch.floor(torch.tensor(y + 0.5)))
+            su, sv = (
+                int(torch.floor(torch.tensor(x + 0.5))),
+                int(torch.floor(torch.tensor(y + 0.5))),
+            )
             if 0 <= su < w and 0 <= sv < h:
                 out[v, u] = labels[sv, su]
     return out

@@ -6,23 +6,25 @@ import pytest
 import torch
 
 from ovmap.errors import InputError
-from ovmap.ops.lift import LiftedMasks
-from ovmap.ops.merge import (
+from ovmap.ops.groups import (
+    BestView,
     Groups,
-    TreeMerger,
     check_groups,
     concat_groups,
     empty_groups,
-    greedy_match,
+    make_groups,
+)
+from ovmap.ops.lift import LiftedMasks
+from ovmap.ops.matching import greedy_match
+from ovmap.ops.merge import (
+    TreeMerger,
     groups_from_lift,
     groups_per_frame,
-    make_groups,
     merge_frame_pair,
     merge_tree,
-    overlap_counts,
-    overlap_ratio,
     refine_voxel,
 )
+from ovmap.ops.overlap import overlap_counts, overlap_ratio
 from ovmap.stages.lift import LiftResult
 from ovmap.stages.merge import MergeStage
 
@@ -75,8 +77,9 @@ def _to_py(groups: Groups):
     return out
 
 
-def _naive_pair(a, b, threshold, rule):
-    """The reference's merge_2_frames, on python dicts."""
+def _naive_pair(a, b, threshold, rule, compare="gt"):
+    """merge_2_frames_FGP as we read it in the released OV-MAP code, on python dicts
+    (consistency with our reading, not fidelity)."""
     if rule == "none":
         return a + b
     pa = [dict(e[0]) for e in a]
@@ -86,9 +89,10 @@ def _naive_pair(a, b, threshold, rule):
         inter = len(pa[i].keys() & pb[j].keys())
         if inter == 0:
             continue
-        denom = max if rule == "ovmap" else min
-        ratio = inter / denom(len(pa[i]), len(pb[j]))
-        ok = ratio > threshold if rule == "ovmap" else ratio >= threshold
+        na, nb = len(pa[i]), len(pb[j])
+        denom = {"ovmap": max(na, nb), "min_ratio": min(na, nb), "iou": na + nb - inter}[rule]
+        ratio = inter / denom
+        ok = ratio > threshold if compare == "gt" else ratio >= threshold
         if ok:
             cands.append((ratio, i, j))
     cands.sort(key=lambda c: (-c[0], c[1], c[2]))
@@ -108,11 +112,11 @@ def _naive_pair(a, b, threshold, rule):
     return out
 
 
-def _naive_tree(frames, threshold, rule):
+def _naive_tree(frames, threshold, rule, compare="gt"):
     nodes = list(frames)
     while len(nodes) > 1:
         nxt = [
-            _naive_pair(nodes[i], nodes[i + 1], threshold, rule)
+            _naive_pair(nodes[i], nodes[i + 1], threshold, rule, compare)
             for i in range(0, len(nodes) - 1, 2)
         ]
         if len(nodes) % 2:
@@ -122,8 +126,10 @@ def _naive_tree(frames, threshold, rule):
 
 
 def _assert_same(x: Groups, y: Groups):
-    for f in Groups._fields:
+    for f in ("point_idx", "group_idx", "votes"):
         assert torch.equal(getattr(x, f), getattr(y, f)), f
+    for f in BestView._fields:
+        assert torch.equal(getattr(x.best, f), getattr(y.best, f)), f
 
 
 def _frames(seed, t, num_points=40):
@@ -151,8 +157,8 @@ def test_make_groups_folds_and_sorts():
 
 
 def test_check_groups_rejects_unsorted():
-    bad = Groups(*[torch.tensor(x) for x in ([3, 1], [0, 0], [1, 1])], torch.ones(1),
-                 torch.zeros(1, dtype=torch.long), torch.ones(1, dtype=torch.long))  # fmt: skip
+    bad = Groups(*[torch.tensor(x) for x in ([3, 1], [0, 0], [1, 1])], BestView(torch.ones(1),
+                 torch.zeros(1, dtype=torch.long), torch.ones(1, dtype=torch.long)))  # fmt: skip
     with pytest.raises(InputError, match="sorted"):
         check_groups(bad)
     with pytest.raises(InputError, match="group_idx"):
@@ -222,9 +228,14 @@ def test_overlap_counts_and_ratio_match_naive(backend, seed):
     assert got_pairs == sorted(want)
     assert ov.count.tolist() == [want[p][0] for p in got_pairs]
     r_ov = overlap_ratio(ov.count, sa[ov.a_idx], sb[ov.b_idx], "ovmap")
-    r_sam = overlap_ratio(ov.count, sa[ov.a_idx], sb[ov.b_idx], "sam3d")
+    r_min = overlap_ratio(ov.count, sa[ov.a_idx], sb[ov.b_idx], "min_ratio")
+    r_iou = overlap_ratio(ov.count, sa[ov.a_idx], sb[ov.b_idx], "iou")
     assert r_ov.tolist() == [want[p][1] for p in got_pairs]
-    assert r_sam.tolist() == [want[p][2] for p in got_pairs]
+    assert r_min.tolist() == [want[p][2] for p in got_pairs]
+    sizes = {(i, j): (int(sa[i]), int(sb[j])) for i, j in got_pairs}
+    assert r_iou.tolist() == [
+        want[p][0] / (sizes[p][0] + sizes[p][1] - want[p][0]) for p in got_pairs
+    ]
 
 
 def test_overlap_with_empty_side():
@@ -237,8 +248,8 @@ def test_overlap_with_empty_side():
 
 
 def test_overlap_ratio_rejects_rule():
-    with pytest.raises(InputError, match="ovmap or sam3d"):
-        overlap_ratio(torch.tensor([1]), torch.tensor([1]), torch.tensor([1]), "iou")
+    with pytest.raises(InputError, match="ovmap\\|min_ratio\\|iou"):
+        overlap_ratio(torch.tensor([1]), torch.tensor([1]), torch.tensor([1]), "dice")
 
 
 # ----------------------------------------------------------------------------- greedy matching
@@ -305,6 +316,7 @@ def test_same_object_from_two_frames_merges():
     assert m.votes.tolist() == [1] * 4 + [2] * 6 + [1] * 4
     assert (m.score.item(), m.best_frame.item(), m.best_label.item()) == (9.0, 1, 3)
     assert merge_frame_pair(a, b, threshold=0.6).num_groups == 2  # OR must exceed the threshold
+    assert merge_frame_pair(a, b, threshold=0.6, compare="ge").num_groups == 1  # released: >=
 
 
 def test_big_mask_keeps_small_one_apart_under_ovmap_rule():
@@ -313,24 +325,39 @@ def test_big_mask_keeps_small_one_apart_under_ovmap_rule():
     ov = merge_frame_pair(big, small, rule="ovmap", threshold=0.3)
     assert ov.num_groups == 2
     assert ov.sizes().tolist() == [100, 20]
-    sam = merge_frame_pair(big, small, rule="sam3d")
+    sam = merge_frame_pair(big, small, rule="min_ratio", compare="ge")
     assert sam.num_groups == 1 and sam.sizes().tolist() == [100]
     assert sam.votes.sum().item() == 120
 
 
 @pytest.mark.parametrize("backend", BACKENDS)
 @pytest.mark.parametrize(
-    "rule,threshold", [("ovmap", 0.3), ("ovmap", 0.2), ("sam3d", 0.5), ("none", None)]
+    "rule,threshold,compare",
+    [
+        ("ovmap", 0.3, "gt"),
+        ("ovmap", 0.2, "ge"),
+        ("min_ratio", 0.5, "ge"),
+        ("iou", 0.3, "gt"),
+        ("none", None, "gt"),
+    ],
 )
 @pytest.mark.parametrize("seed", range(6))
-def test_merge_frame_pair_matches_naive(backend, rule, threshold, seed):
+def test_merge_frame_pair_matches_naive(backend, rule, threshold, compare, seed):
     a, b = _frames(seed, 2)
     if seed % 2:
         a = merge_frame_pair(a, _frames(seed + 100, 1)[0])  # a node with overlapping groups
-    m = merge_frame_pair(a, b, threshold, rule, backend=backend)
+    m = merge_frame_pair(a, b, threshold, rule, backend=backend, compare=compare)
     check_groups(m)
     thr = 0.3 if threshold is None else threshold
-    assert _to_py(m) == _naive_pair(_to_py(a), _to_py(b), thr, rule)
+    assert _to_py(m) == _naive_pair(_to_py(a), _to_py(b), thr, rule, compare)
+
+
+def test_compare_ge_merges_exact_ties_gt_does_not():
+    a = _box(range(10), 1, 0)
+    b = _box(range(7, 17), 1, 1)  # 3 / 10 = 0.3 exactly
+    assert merge_frame_pair(a, b, 0.3, compare="gt").num_groups == 2
+    assert merge_frame_pair(a, b, 0.3, compare="ge").num_groups == 1
+    assert MergeStage(threshold=0.3, compare="ge")([a, b]).num_groups == 1
 
 
 @pytest.mark.parametrize("seed", range(4))
@@ -347,25 +374,28 @@ def test_merge_is_deterministic():
 # ----------------------------------------------------------------------------- tree
 
 
-@pytest.mark.parametrize("rule", ["ovmap", "sam3d", "none"])
+@pytest.mark.parametrize("rule", ["ovmap", "min_ratio", "none"])
 def test_merge_tree_matches_naive_tree(rule):
+    compare = "ge" if rule == "min_ratio" else "gt"
     for t in (1, 2, 3, 5, 8, 11):
         frames = _frames(t, t)
-        got = merge_tree(frames, rule=rule)
+        got = merge_tree(frames, rule=rule, compare=compare)
         check_groups(got)
-        thr = 0.5 if rule == "sam3d" else 0.3
-        assert _to_py(got) == _naive_tree([_to_py(f) for f in frames], thr, rule)
+        thr = 0.5 if rule == "min_ratio" else 0.3
+        assert _to_py(got) == _naive_tree([_to_py(f) for f in frames], thr, rule, compare)
 
 
-@pytest.mark.parametrize("rule", ["ovmap", "sam3d", "none"])
-def test_tree_merger_equals_merge_tree_for_every_length(rule):
+@pytest.mark.parametrize(
+    "rule,compare", [("ovmap", "gt"), ("ovmap", "ge"), ("min_ratio", "ge"), ("none", "gt")]
+)
+def test_tree_merger_equals_merge_tree_for_every_length(rule, compare):
     frames = _frames(7, 40)
-    merger = TreeMerger(rule=rule)
+    merger = TreeMerger(rule=rule, compare=compare)
     for t in range(1, 41):
         merger.push(frames[t - 1])
         assert merger.num_nodes == bin(t).count("1")  # O(log T) nodes held
-        _assert_same(merger.current(), merge_tree(frames[:t], rule=rule))
-    _assert_same(merger.finish(), merge_tree(frames, rule=rule))
+        _assert_same(merger.current(), merge_tree(frames[:t], rule=rule, compare=compare))
+    _assert_same(merger.finish(), merge_tree(frames, rule=rule, compare=compare))
     assert merger.num_nodes == 0
 
 
@@ -384,8 +414,12 @@ def test_tree_merger_pairing_follows_frames():
 
 def test_errors():
     a = _frames(0, 1)[0]
-    with pytest.raises(InputError, match="ovmap\\|sam3d\\|none"):
-        merge_frame_pair(a, a, rule="iou")
+    with pytest.raises(InputError, match="ovmap\\|min_ratio\\|iou\\|none"):
+        merge_frame_pair(a, a, rule="dice")
+    with pytest.raises(InputError, match=r"rule=min_ratio.*baseline_sam3d"):
+        merge_frame_pair(a, a, rule="sam3d")
+    with pytest.raises(InputError, match="gt\\|ge"):
+        merge_frame_pair(a, a, compare=">")
     for bad in (0.0, 1.5, -0.1):
         with pytest.raises(InputError, match="\\(0, 1\\]"):
             merge_tree([a], threshold=bad)
@@ -393,7 +427,7 @@ def test_errors():
         merge_tree([])
     with pytest.raises(InputError, match="no frame was pushed"):
         TreeMerger().finish()
-    with pytest.raises(InputError, match="ovmap\\|sam3d\\|none"):
+    with pytest.raises(InputError, match="ovmap\\|min_ratio\\|iou\\|none"):
         MergeStage(rule="max")
     with pytest.raises(InputError, match="\\(0, 1\\]"):
         MergeStage(threshold=2.0)
@@ -444,14 +478,18 @@ def test_merge_stage_streaming_equals_batch():
     for f in frames:
         merger.push(f)
     _assert_same(stage.refine(merger.finish(), None), stage(frames))
-    assert MergeStage(rule="sam3d").threshold == 0.5
+    assert MergeStage(rule="min_ratio").threshold == 0.5
 
 
 @pytest.mark.gpu
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
 def test_merge_on_cuda_equals_cpu():
     frames = _frames(4, 9, num_points=60)
-    cuda = [Groups(*[x.cuda() for x in f]) for f in frames]
+
+    def to(g, device):
+        return Groups(*[x.to(device) for x in g[:3]], BestView(*[x.to(device) for x in g.best]))
+
+    cuda = [to(f, "cuda") for f in frames]
     got = merge_tree(cuda)
     assert got.point_idx.is_cuda
-    _assert_same(Groups(*[x.cpu() for x in got]), merge_tree(frames))
+    _assert_same(to(got, "cpu"), merge_tree(frames))

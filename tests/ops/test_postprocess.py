@@ -156,3 +156,39 @@ def test_errors():
         PostprocessStage(dbscan_eps=-1.0)
     with pytest.raises(InputError, match="knn_smoothing_k"):
         PostprocessStage(knn_smoothing_k=-2)
+
+
+def _naive_released_smoothing(points, labels, k):
+    """nearest_neighbor_smoothing of the released OV-MAP code as we read it, with loops
+    (consistency with our reading, not fidelity): k nearest other points vote, -1 ignored,
+    bincount-argmax (ties to the lowest label), own label kept when no neighbour is labelled."""
+    out = labels.clone()
+    d = torch.cdist(points.double(), points.double())
+    for i in range(points.shape[0]):
+        order = sorted(range(points.shape[0]), key=lambda j: (float(d[i, j]), j))
+        nbrs = [j for j in order if j != i][:k]
+        valid = [int(labels[j]) for j in nbrs if int(labels[j]) >= 0]
+        if valid:
+            counts = torch.bincount(torch.tensor(valid))
+            out[i] = int(torch.argmax(counts))  # first max: the lowest label
+    return out
+
+
+@pytest.mark.parametrize("seed", range(4))
+@pytest.mark.parametrize("k", [1, 4, 9])
+def test_knn_smooth_released_matches_naive(seed, k):
+    g = torch.Generator().manual_seed(seed)
+    points = torch.rand(60, 3, generator=g, dtype=torch.float64).float()
+    labels = torch.randint(-1, 4, (60,), generator=g)
+    got = knn_smooth(points, labels, k=k, rule="released")
+    assert got.tolist() == _naive_released_smoothing(points, labels, k).tolist()
+
+
+def test_knn_rule_is_checked_and_reaches_the_stage():
+    pts = torch.tensor([[0.0, 0, 0], [0.1, 0, 0], [0.2, 0, 0]])
+    with pytest.raises(InputError, match="majority\\|released"):
+        knn_smooth(pts, torch.tensor([0, 0, 0]), k=2, rule="vote")
+    with pytest.raises(InputError, match="knn_rule"):
+        PostprocessStage(knn_rule="vote")
+    stage = PostprocessStage(dbscan_eps=None, min_points=1, knn_smoothing_k=2, knn_rule="released")
+    assert stage(pts, torch.tensor([-1, 5, -1])).tolist() == [0, 0, 0]

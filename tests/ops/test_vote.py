@@ -4,7 +4,7 @@ import pytest
 import torch
 
 from ovmap.errors import InputError
-from ovmap.ops.merge import make_groups
+from ovmap.ops.groups import make_groups
 from ovmap.ops.vote import instances_from_votes, vote_superpoints
 from ovmap.stages.vote import VoteStage
 

@@ -42,7 +42,10 @@ def make_frame(index: int = 0, rgb_size: tuple[int, int] = (H, W)) -> Frame:
     depth = torch.full((H, W), 4.0)
     for r0, r1, c0, c1, z in BOXES.values():
         depth[r0:r1, c0:c1] = z
-    rgb_k = None if rgb_size == (H, W) else torch.eye(3)
+    rgb_k = None
+    if rgb_size != (H, W):  # the depth camera's K scaled to the colour grid (pixel centres)
+        sy, sx = rgb_size[0] / H, rgb_size[1] / W
+        rgb_k = torch.tensor([[sx, 0, (sx - 1) / 2], [0, sy, (sy - 1) / 2], [0, 0, 1.0]])
     return Frame(
         rgb=torch.zeros(*rgb_size, 3, dtype=torch.uint8),
         depth=depth,

@@ -1,0 +1,256 @@
+"""Packed 3D mask groups on the scene cloud P, and the best view (paper eq. 5) each carries.
+
+Groups travel packed (``Groups``): a flat list of (point, group) entries, each with a vote count,
+kept in **canonical order** — sorted by group, then by point, with no repeated (group, point)
+pair. Every op on groups returns canonical groups when given canonical groups, so a group's
+entries are one contiguous run and its size (unique points) is a ``bincount`` of ``group_idx``.
+Each group carries one ``BestView`` record: the score α·pixels + β·points of its best 2D mask
+(eq. 5), that mask's frame and its label; merging keeps the higher-scored record (paper III-C).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import NamedTuple
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from ovmap.errors import InputError
+from ovmap.ops.scatter import scatter_sum
+
+
+class BestView(NamedTuple):
+    """Each group's best view (paper eq. 5), one record per group, carried through merging.
+
+    Attributes:
+        score: (G,) float32 α · pixel count + β · point count of the group's best 2D mask.
+        frame: (G,) int64 scene frame index of that mask.
+        label: (G,) int64 that mask's id in its frame's label image (1..M).
+    """
+
+    score: Tensor
+    frame: Tensor
+    label: Tensor
+
+    @property
+    def num_groups(self) -> int:
+        return int(self.score.shape[0])
+
+    def take(self, idx: Tensor) -> BestView:
+        """The records of groups ``idx`` (G',) int64.
+
+        Example:
+            >>> bv = BestView(torch.tensor([1.0, 5.0]), torch.tensor([3, 4]), torch.tensor([1, 2]))
+            >>> bv.take(torch.tensor([1])).frame.tolist()
+            [4]
+        """
+        return BestView(self.score[idx], self.frame[idx], self.label[idx])
+
+    @staticmethod
+    def cat(views: Sequence[BestView]) -> BestView:
+        """The records of several group sets, one after the other."""
+        return BestView(
+            torch.cat([v.score for v in views]),
+            torch.cat([v.frame for v in views]),
+            torch.cat([v.label for v in views]),
+        )
+
+    @staticmethod
+    def better(a: BestView, b: BestView) -> BestView:
+        """Element-wise the higher-scored record (``a`` on ties): a merged group keeps the higher
+        score with its frame and label (paper III-C). Missing sides score ``-inf``.
+
+        Example:
+            >>> a = BestView(torch.tensor([2.0, 1.0]), torch.tensor([0, 0]), torch.tensor([1, 1]))
+            >>> b = BestView(torch.tensor([2.0, 3.0]), torch.tensor([9, 9]), torch.tensor([5, 5]))
+            >>> BestView.better(a, b).frame.tolist()
+            [0, 9]
+        """
+        from_a = a.score >= b.score
+        return BestView(
+            torch.where(from_a, a.score, b.score).to(torch.float32),
+            torch.where(from_a, a.frame, b.frame),
+            torch.where(from_a, a.label, b.label),
+        )
+
+
+class Groups(NamedTuple):
+    """Packed 3D mask groups on the scene cloud P, in canonical order (see the module doc).
+
+    Attributes:
+        point_idx: (E,) int64 index into P of each entry.
+        group_idx: (E,) int64 group of each entry, in 0..G-1, non-decreasing.
+        votes: (E,) int64 >= 1, how often the point was put in the group (merged point lists are
+            concatenated with duplicates kept, so votes add up).
+        best: each group's ``BestView`` (G records).
+    """
+
+    point_idx: Tensor
+    group_idx: Tensor
+    votes: Tensor
+    best: BestView
+
+    @property
+    def num_groups(self) -> int:
+        return self.best.num_groups
+
+    @property
+    def num_entries(self) -> int:
+        return int(self.point_idx.shape[0])
+
+    @property
+    def score(self) -> Tensor:
+        """(G,) float32 ``best.score``."""
+        return self.best.score
+
+    @property
+    def best_frame(self) -> Tensor:
+        """(G,) int64 ``best.frame``."""
+        return self.best.frame
+
+    @property
+    def best_label(self) -> Tensor:
+        """(G,) int64 ``best.label``."""
+        return self.best.label
+
+    def sizes(self) -> Tensor:
+        """(G,) int64 number of unique points of each group."""
+        ptr = group_offsets(self.group_idx, self.num_groups)
+        return ptr[1:] - ptr[:-1]
+
+
+def make_groups(
+    point_idx: Tensor,
+    group_idx: Tensor,
+    score: Tensor,
+    best_frame: Tensor,
+    best_label: Tensor,
+    votes: Tensor | None = None,
+) -> Groups:
+    """Builds canonical ``Groups`` from entries in any order, folding repeated pairs into votes.
+
+    Args:
+        point_idx: (E,) int64 point of each entry.
+        group_idx: (E,) int64 group of each entry in 0..G-1.
+        score: (G,) group scores.
+        best_frame: (G,) int64 frame of each group's best view.
+        best_label: (G,) int64 2D mask id in that view.
+        votes: (E,) int64 votes of each entry; 1 each when None.
+
+    Example:
+        >>> g = make_groups(torch.tensor([4, 2, 4]), torch.tensor([0, 0, 0]), torch.ones(1),
+        ...                 torch.tensor([7]), torch.tensor([1]))
+        >>> g.point_idx.tolist(), g.votes.tolist()
+        ([2, 4], [1, 2])
+    """
+    num_groups = int(score.shape[0])
+    if point_idx.shape != group_idx.shape or point_idx.ndim != 1:
+        raise InputError(
+            "point_idx and group_idx must be (E,) of one length; "
+            f"got {tuple(point_idx.shape)} and {tuple(group_idx.shape)}"
+        )
+    if best_frame.shape != (num_groups,) or best_label.shape != (num_groups,):
+        raise InputError(
+            f"score, best_frame and best_label must all be (G,); got {tuple(score.shape)}, "
+            f"{tuple(best_frame.shape)} and {tuple(best_label.shape)}"
+        )
+    if point_idx.numel() and (
+        int(group_idx.min()) < 0 or int(group_idx.max()) >= num_groups or int(point_idx.min()) < 0
+    ):
+        raise InputError(f"group_idx must lie in 0..{num_groups - 1} and point_idx be >= 0")
+    if votes is None:
+        votes = torch.ones_like(point_idx)
+    point, group, votes = fold_entries(point_idx.long(), group_idx.long(), votes.long())
+    return Groups(
+        point, group, votes, BestView(score.to(torch.float32), best_frame.long(), best_label.long())
+    )
+
+
+def empty_groups(device: torch.device | str | None = None) -> Groups:
+    """Groups with no group and no entry.
+
+    Example:
+        >>> empty_groups().num_groups
+        0
+    """
+    z = torch.zeros(0, dtype=torch.int64, device=device)
+    return Groups(z, z, z, BestView(torch.zeros(0, device=device), z, z))
+
+
+def concat_groups(groups: Sequence[Groups]) -> Groups:
+    """Concatenates several ``Groups`` into one, renumbering groups in order (no merging).
+
+    Example:
+        >>> a = make_groups(torch.tensor([1]), torch.tensor([0]), torch.ones(1), torch.tensor([0]), torch.tensor([1]))
+        >>> concat_groups([a, a]).group_idx.tolist()
+        [0, 1]
+    """
+    if not groups:
+        raise InputError("concat_groups needs at least one Groups")
+    offsets = np.cumsum([0] + [g.num_groups for g in groups[:-1]]).tolist()
+    return Groups(
+        torch.cat([g.point_idx for g in groups]),
+        torch.cat([g.group_idx + off for g, off in zip(groups, offsets)]),
+        torch.cat([g.votes for g in groups]),
+        BestView.cat([g.best for g in groups]),
+    )
+
+
+def check_groups(groups: Groups, name: str = "groups") -> None:
+    """Raises ``InputError`` unless ``groups`` is well-formed and canonical.
+
+    Example:
+        >>> check_groups(empty_groups())
+    """
+    e, g = groups.point_idx.shape, groups.score.shape
+    if len(e) != 1 or groups.group_idx.shape != e or groups.votes.shape != e:
+        raise InputError(
+            f"{name}: point_idx, group_idx and votes must be (E,) of one length; got "
+            f"{tuple(e)}, {tuple(groups.group_idx.shape)} and {tuple(groups.votes.shape)}"
+        )
+    if len(g) != 1 or groups.best_frame.shape != g or groups.best_label.shape != g:
+        raise InputError(
+            f"{name}: score, best_frame and best_label must be (G,) of one length; got "
+            f"{tuple(g)}, {tuple(groups.best_frame.shape)} and {tuple(groups.best_label.shape)}"
+        )
+    if groups.point_idx.numel() == 0:
+        return
+    grp, pt = groups.group_idx, groups.point_idx
+    if int(grp.min()) < 0 or int(grp.max()) >= g[0] or int(pt.min()) < 0:
+        raise InputError(f"{name}: group_idx must lie in 0..G-1 (G = {g[0]}) and point_idx >= 0")
+    if int(groups.votes.min()) < 1:
+        raise InputError(f"{name}: votes must be >= 1")
+    step_g, step_p = grp[1:] - grp[:-1], pt[1:] - pt[:-1]
+    if bool(((step_g < 0) | ((step_g == 0) & (step_p <= 0))).any()):
+        raise InputError(
+            f"{name}: entries must be sorted by (group, point) without repeats; "
+            "build groups with make_groups"
+        )
+
+
+def group_offsets(group_idx: Tensor, num_groups: int) -> Tensor:
+    """(G+1,) CSR offsets of canonical entries: group g's entries are ptr[g]:ptr[g+1].
+
+    Example:
+        >>> group_offsets(torch.tensor([0, 0, 2]), 3).tolist()
+        [0, 2, 2, 3]
+    """
+    bounds = torch.arange(num_groups + 1, device=group_idx.device)
+    return torch.searchsorted(group_idx, bounds)  # entries are sorted by group
+
+
+def fold_entries(point: Tensor, group: Tensor, votes: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    """Sorts entries by (group, point) and sums the votes of repeated pairs.
+
+    Example:
+        >>> p, g, v = fold_entries(torch.tensor([5, 1, 5]), torch.tensor([0, 0, 0]), torch.ones(3, dtype=torch.long))
+        >>> p.tolist(), v.tolist()
+        ([1, 5], [1, 2])
+    """
+    if point.numel() == 0:
+        return point, group, votes
+    n = int(point.max()) + 1
+    key, inv = torch.unique(group * n + point, return_inverse=True)  # (E',) sorted
+    return key % n, key // n, scatter_sum(votes, inv, key.shape[0])
