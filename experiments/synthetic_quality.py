@@ -1,10 +1,16 @@
-"""Class-agnostic AP of OV-MAP, its ablations and the SAM3D rule on a suite of synthetic scenes.
+"""Class-agnostic AP of OV-MAP (paper and released settings), SAM3D as released, the ablations and the
+paper-vs-release switches, side by side, on generated scenes — in memory or written in ScanNet's
+layout and read back through ``dataset=scannet segmenter=precomputed``.
 
-Each scene's frames and simulated masks (default noise, sensor artefacts on) are rendered once into
-a frame cache, so every configuration sees exactly the same inputs. Prints markdown tables and
-writes JSON + markdown next to this file (``experiments/results/``).
+Each scene's frames and simulated masks (default noise, sensor artefacts on) are made once, so every
+configuration sees exactly the same inputs: in memory through a frame cache, or (``--format
+scannet``) as a ScanNet scene folder whose colour is 2× the depth size (like ScanNet's
+1296×968 / 640×480) with the masks as precomputed 16-bit PNGs at colour resolution. Prints
+markdown tables (AP, AP50, AP25 and seconds per scene) and writes JSON + markdown to
+``experiments/results/``.
 
-    .venv/bin/python experiments/synthetic_quality.py --seeds 0 1 2 --preset default
+    .venv/bin/python experiments/synthetic_quality.py --preset default --seeds 0 1 2
+    .venv/bin/python experiments/synthetic_quality.py --format scannet --preset default --seeds 0 1
 """
 
 from __future__ import annotations
@@ -27,18 +33,44 @@ from hydra.utils import instantiate  # noqa: E402
 from eval import evaluate, get_benchmark  # noqa: E402
 from ovmap.config import CONF_DIR, register_configs  # noqa: E402
 from ovmap.data.cache import CachedFrameSource, CachedSegmenter, write_frame_cache  # noqa: E402
+from ovmap.data.scannet import ScanNetDataset, write_scannet_scene  # noqa: E402
 from ovmap.data.synthetic import make_synthetic_scene  # noqa: E402
 from ovmap.run import eval_scene_of  # noqa: E402
+from ovmap.segment2d import PrecomputedSegmenter, write_masks2d  # noqa: E402
+from ovmap.testing import upscale_colour  # noqa: E402
 
-CONFIGS = {
-    "ovmap_paper": ["experiment=ovmap_paper"],
-    "baseline_sam3d": ["experiment=baseline_sam3d"],
-    "ovmap_with_sam3d_ratio": ["experiment=ovmap_with_sam3d_ratio"],
-    "abl_no_superpoints": ["experiment=abl_no_superpoints"],
-    "abl_depth_raw": ["experiment=abl_depth_raw"],
-    "abl_depth_synthetic": ["experiment=abl_depth_synthetic"],
-    "abl_depth_supplemented": ["experiment=abl_depth_supplemented"],
-    "frame_baseline": ["experiment=frame_baseline"],
+# name → (Hydra overrides, what the row is)
+CONFIGS: dict[str, tuple[list[str], str]] = {
+    "ovmap_paper": (
+        ["experiment=ovmap_paper"],
+        "the paper's pipeline (projection lift, eq. 1 depth)",
+    ),
+    "ovmap_reference": (["experiment=ovmap_reference"], "the released code's settings"),
+    "baseline_sam3d": (["experiment=baseline_sam3d"], "SAM3D as released (no ensemble)"),
+    "baseline_sam3d_ensemble": (
+        ["experiment=baseline_sam3d_ensemble"],
+        "SAM3D as released with its superpoint ensemble",
+    ),
+    "ovmap_with_sam3d_ratio": (
+        ["experiment=ovmap_with_sam3d_ratio"],
+        "OV-MAP's tree and matching with SAM3D's min-ratio >= 0.5",
+    ),
+    "lift_unproject": (
+        ["experiment=ovmap_paper", "lift=unproject"],
+        "the paper's lift: pixels unprojected, scene points 1-NN within 3 cm",
+    ),
+    "lift_projection": (
+        ["experiment=ovmap_paper", "lift=projection"],
+        "our lift: P projected, depth test 3 cm (= ovmap_paper)",
+    ),
+    "depth_fill_holes": (
+        ["experiment=ovmap_paper", "depth.rule=fill_holes"],
+        "the released depth rule: synthetic only where raw is 0",
+    ),
+    "abl_no_superpoints": (["experiment=abl_no_superpoints"], "every point votes alone"),
+    "abl_depth_raw": (["experiment=abl_depth_raw"], "paper Table III: raw depth"),
+    "abl_depth_synthetic": (["experiment=abl_depth_synthetic"], "paper Table III: synthetic"),
+    "frame_baseline": (["experiment=frame_baseline"], "each frame's masks, no merging"),
 }
 THRESHOLDS = [0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9]
 
@@ -48,7 +80,8 @@ def _compose(overrides: list[str]):
         return compose("config", overrides)
 
 
-def _scenes(preset: str, seeds: list[int], cache_root: Path):
+def _synthetic_scenes(preset: str, seeds: list[int], cache_root: Path):
+    """(scene, segmenter) pairs read from a frame cache (the masks simulated once)."""
     segmenter = instantiate(_compose([]).segmenter)
     out = []
     for seed in seeds:
@@ -67,7 +100,36 @@ def _scenes(preset: str, seeds: list[int], cache_root: Path):
     return out
 
 
+def _scannet_scenes(preset: str, seeds: list[int], cache_root: Path):
+    """(scene, segmenter) pairs read back through ScanNetDataset and PrecomputedSegmenter from a
+    ScanNet-layout root (colour 2× depth; masks as 16-bit PNGs at colour resolution)."""
+    segmenter = instantiate(_compose([]).segmenter)
+    key = hashlib.sha1(segmenter.cache_key().encode()).hexdigest()[:10]
+    root = cache_root / f"scannet_{preset}_{key}"
+    names = []
+    for seed in seeds:
+        scene = make_synthetic_scene(preset, seed=seed)
+        names.append(scene.name)
+        folder = root / "scans" / scene.name
+        if (folder / "masks2d" / "done").is_file():
+            continue
+        t0 = time.perf_counter()
+        big = upscale_colour(scene, 2)
+        write_scannet_scene(big, root)
+        for i in range(len(big.frames)):
+            frame = big.frames[i]
+            write_masks2d(folder / "masks2d", str(frame.index), segmenter(frame))
+        (folder / "masks2d" / "done").write_text("")
+        print(
+            f"wrote {scene.name} (ScanNet layout): {len(big.frames)} frames in {time.perf_counter() - t0:.1f} s"
+        )
+    data = ScanNetDataset(str(root), scenes=names, frame_stride=1)
+    masks = PrecomputedSegmenter(root=str(root / "scans"))
+    return [(data.load_scene(n), masks) for n in names]
+
+
 def score(overrides: list[str], scenes) -> dict:
+    """Class-agnostic AP of one configuration over the scenes, and seconds per scene."""
     cfg = _compose(overrides)
     pipeline = instantiate(cfg.pipeline)
     t0 = time.perf_counter()
@@ -82,18 +144,24 @@ def score(overrides: list[str], scenes) -> dict:
         "ap": result["ap"],
         "ap50": result["ap50"],
         "ap25": result["ap25"],
-        "seconds": round(time.perf_counter() - t0, 1),
+        "seconds_per_scene": round((time.perf_counter() - t0) / len(scenes), 1),
     }
 
 
-def _row(name: str, m: dict) -> str:
-    return f"| {name} | {100 * m['ap']:.1f} | {100 * m['ap50']:.1f} | {100 * m['ap25']:.1f} |"
+def _row(name: str, m: dict, what: str = "") -> str:
+    cells = [name, f"{100 * m['ap']:.1f}", f"{100 * m['ap50']:.1f}", f"{100 * m['ap25']:.1f}"]
+    cells.append(f"{m['seconds_per_scene']:.1f}")
+    if what:
+        cells.append(what)
+    return "| " + " | ".join(cells) + " |"
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--preset", default="default")
     parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
+    parser.add_argument("--format", choices=["synthetic", "scannet"], default="synthetic")
+    parser.add_argument("--configs", nargs="+", default=list(CONFIGS), choices=list(CONFIGS))
     parser.add_argument(
         "--cache", type=Path, default=Path(tempfile.gettempdir()) / "ovmap_quality_cache"
     )
@@ -101,26 +169,40 @@ def main() -> None:
     parser.add_argument("--no-sweep", action="store_true")
     args = parser.parse_args()
     register_configs()
-    scenes = _scenes(args.preset, args.seeds, args.cache)
-    results = {"preset": args.preset, "seeds": args.seeds, "configs": {}, "merge_threshold": {}}
+    make = _synthetic_scenes if args.format == "synthetic" else _scannet_scenes
+    scenes = make(args.preset, args.seeds, args.cache)
+    results = {
+        "preset": args.preset,
+        "seeds": args.seeds,
+        "format": args.format,
+        "configs": {},
+        "merge_threshold": {},
+    }
+    source = (
+        "in memory"
+        if args.format == "synthetic"
+        else "ScanNet layout, `dataset=scannet segmenter=precomputed`"
+    )
     lines = [
-        f"Synthetic `{args.preset}` scenes, seeds {args.seeds}; class-agnostic AP (%), scores 1.0.",
+        f"Synthetic `{args.preset}` scenes, seeds {args.seeds}, {source}; class-agnostic AP (%), "
+        "every prediction scored 1.0.",
         "",
-        "| config | AP | AP50 | AP25 |",
-        "| --- | --- | --- | --- |",
+        "| config | AP | AP50 | AP25 | s / scene | what |",
+        "| --- | --- | --- | --- | --- | --- |",
     ]
-    for name, overrides in CONFIGS.items():
+    for name in args.configs:
+        overrides, what = CONFIGS[name]
         m = score(overrides, scenes)
-        results["configs"][name] = m
-        lines.append(_row(name, m))
-        print(lines[-1], f"({m['seconds']} s)", flush=True)
+        results["configs"][name] = {**m, "overrides": overrides}
+        lines.append(_row(name, m, what))
+        print(lines[-1], flush=True)
     if not args.no_sweep:
         lines += [
             "",
             "OR-threshold sweep (`experiment=ovmap_paper sweep=merge_threshold`):",
             "",
-            "| threshold | AP | AP50 | AP25 |",
-            "| --- | --- | --- | --- |",
+            "| threshold | AP | AP50 | AP25 | s / scene |",
+            "| --- | --- | --- | --- | --- |",
         ]
         for t in THRESHOLDS:
             m = score(["experiment=ovmap_paper", f"merge.threshold={t}"], scenes)
@@ -128,10 +210,9 @@ def main() -> None:
             lines.append(_row(str(t), m))
             print(lines[-1], flush=True)
     args.out.mkdir(parents=True, exist_ok=True)
-    (args.out / f"synthetic_quality_{args.preset}.json").write_text(
-        json.dumps(results, indent=2) + "\n"
-    )
-    (args.out / f"synthetic_quality_{args.preset}.md").write_text("\n".join(lines) + "\n")
+    stem = f"quality_{args.format}_{args.preset}"
+    (args.out / f"{stem}.json").write_text(json.dumps(results, indent=2) + "\n")
+    (args.out / f"{stem}.md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
 
 

@@ -176,9 +176,9 @@ class OVMapPipeline:
     Args:
         depth: which depth the lift uses (raw / synthetic / supplemented, paper eq. 1).
         lift: 2D masks → 3D masks on P, scored α·pixels + β·points (eq. 5).
-        merge: the OR-rule tree merge (eq. 3–4), or the SAM3D rule, or none.
+        merge: the OR-rule tree merge (OR eq. 2, merge rule eq. 3), another ratio, or none.
         superpoints: mesh segments voted on (Felzenszwalb, precomputed, none).
-        vote: dominant-group voting inside each superpoint (eq. 2).
+        vote: dominant-group voting inside each superpoint (eq. 4).
         postprocess: DBSCAN split, small-instance removal, optional kNN smoothing.
         batch_size: frames lifted together.
         log_every: progress line every this many frames (0 = none).

@@ -1,4 +1,4 @@
-# Dominant-group voting inside each superpoint (paper eq. 2).
+# Dominant-group voting inside each superpoint (paper eq. 4).
 defaults:
   - vote_schema
   - _self_

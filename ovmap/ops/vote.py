@@ -25,7 +25,7 @@ class VoteResult(NamedTuple):
 
 
 def vote_superpoints(superpoint: Tensor, groups: Groups, num_superpoints: int) -> VoteResult:
-    """The paper's dominant voting (eq. 6): ms_a' = vote(ms_a ∩ m3D_g).
+    """The paper's dominant voting (eq. 4): ms_a' = vote(ms_a ∩ m3D_g).
 
     Each entry (point p, group g, votes v) of the merged groups gives v votes to g in p's
     superpoint (so a point seen in g from several frames counts several times, as in the
