@@ -10,14 +10,15 @@ from ovmap.errors import InputError
 
 
 def border_band(height: int, width: int, border_frac: float, device=None) -> Tensor:
-    """(H, W) bool band along the image edges, ``round(border_frac·H)`` rows at the top and
-    bottom and ``round(border_frac·W)`` columns at the left and right.
+    """(H, W) bool band along the image edges, ``int(border_frac·H)`` rows at the top and
+    bottom and ``int(border_frac·W)`` columns at the left and right (truncated, as the released
+    OV-MAP code's ``remove_group_ids_near_edge``: 9 rows and 12 columns at 640×480).
 
     Example:
         >>> border_band(4, 5, 0.25).int().tolist()
         [[1, 1, 1, 1, 1], [1, 0, 0, 0, 1], [1, 0, 0, 0, 1], [1, 1, 1, 1, 1]]
     """
-    rows, cols = round(border_frac * height), round(border_frac * width)
+    rows, cols = int(border_frac * height), int(border_frac * width)
     band = torch.zeros(height, width, dtype=torch.bool, device=device)
     band[:rows] = True
     band[height - rows :] = True

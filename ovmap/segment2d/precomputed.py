@@ -38,13 +38,25 @@ class PrecomputedSegmenter(Segmenter):
         root: folder holding one sub-folder per scene; None = the scene's own folder,
             ``scene.meta["root"]`` (set by the loaders).
         folder: the masks' sub-folder inside a scene's folder.
-        min_score: lowest score kept.
+        min_score: lowest score kept (the released code keeps CropFormer masks >= 0.7 when it
+            makes them; 0 = keep all).
+        border_frac: the released code's border rule: masks with more than
+            ``max_border_ratio`` of their pixels within ``border_frac`` of the image edges are
+            dropped (it uses 0.02 and 0.7 on every frame's masks); 0 = off.
+        max_border_ratio: see ``border_frac``.
     """
 
     name = "precomputed"
     cacheable = False  # the masks are files already
 
-    def __init__(self, root: str | None = None, folder: str = "masks2d", min_score: float = 0.0):
+    def __init__(
+        self,
+        root: str | None = None,
+        folder: str = "masks2d",
+        min_score: float = 0.0,
+        border_frac: float = 0.0,
+        max_border_ratio: float = 0.7,
+    ):
         if not folder or Path(folder).is_absolute():
             raise InputError(f"folder must be a relative sub-folder name; got {folder!r}")
         if not math.isfinite(min_score):
@@ -52,6 +64,13 @@ class PrecomputedSegmenter(Segmenter):
         self.root = None if root is None else str(root)
         self.folder = str(folder)
         self.min_score = float(min_score)
+        if not 0.0 <= border_frac <= 0.5 or not 0.0 <= max_border_ratio <= 1.0:
+            raise InputError(
+                "segmenter.border_frac must be in [0, 0.5] and max_border_ratio in [0, 1]; got "
+                f"{border_frac} and {max_border_ratio}"
+            )
+        self.border_frac = float(border_frac)
+        self.max_border_ratio = float(max_border_ratio)
         self._mask_dir: Path | None = None
 
     def mask_dir(self, scene: Scene) -> Path:
@@ -90,13 +109,20 @@ class PrecomputedSegmenter(Segmenter):
                 f"{height}×{width}; masks must be at the colour image's resolution",
                 path=self._mask_dir / f"{frame.name}.png",
             )
-        kept = filter_masks(masks, min_score=self.min_score, border_frac=0.0, max_border_ratio=1.0)
+        border = self.border_frac > 0
+        kept = filter_masks(
+            masks,
+            min_score=self.min_score,
+            border_frac=self.border_frac if border else 0.0,
+            max_border_ratio=self.max_border_ratio if border else 1.0,
+        )
         return sort_by_score(kept)
 
     def cache_key(self) -> str:
-        return format_cache_key(
-            self.name, {"root": self.root, "folder": self.folder, "min_score": self.min_score}
-        )
+        params = {"root": self.root, "folder": self.folder, "min_score": self.min_score}
+        if self.border_frac > 0:  # keys of earlier caches stay valid
+            params |= {"border_frac": self.border_frac, "max_border_ratio": self.max_border_ratio}
+        return format_cache_key(self.name, params)
 
 
 def sort_by_score(masks: Masks2D) -> Masks2D:

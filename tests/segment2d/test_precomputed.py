@@ -190,3 +190,28 @@ def test_bad_parameters():
         PrecomputedSegmenter(folder="/abs")
     with pytest.raises(InputError, match="min_score"):
         PrecomputedSegmenter(min_score=float("nan"))
+
+
+def test_border_rule_of_the_released_code(tmp_path):
+    labels = torch.zeros(50, 100, dtype=torch.int32)
+    labels[0:1, 10:40] = 1  # inside the 1-row top band (int(0.02 * 50) = 1): dropped
+    labels[20:30, 20:30] = 2  # in the middle: kept
+    write_masks2d(tmp_path / "s" / "masks2d", "000000", Masks2D(labels, torch.tensor([0.9, 0.8])))
+    frame = Frame(
+        torch.zeros(50, 100, 3, dtype=torch.uint8),
+        torch.ones(50, 100),
+        torch.eye(3),
+        torch.eye(4),
+        0,
+    )
+    scene = Scene(
+        "s", torch.zeros(1, 3), torch.zeros(1, 3, dtype=torch.uint8), None, ListFrameSource([frame])
+    )
+    off = PrecomputedSegmenter(root=str(tmp_path))
+    off.prepare(scene)
+    assert off(frame).num_masks == 2
+    on = PrecomputedSegmenter(root=str(tmp_path), border_frac=0.02)
+    on.prepare(scene)
+    out = on(frame)
+    assert out.num_masks == 1 and bool((out.labels[20:30, 20:30] == 1).all())
+    assert on.cache_key() != off.cache_key()
