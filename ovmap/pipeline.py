@@ -17,9 +17,10 @@ from ovmap.ops.postprocess import relabel_instances
 from ovmap.ops.scatter import scatter_max
 from ovmap.segment2d.base import Segmenter
 from ovmap.stages.depth import DepthStage
-from ovmap.stages.lift import LiftStage
+from ovmap.stages.lift import LiftStage, labels_on_depth_grid
 from ovmap.stages.merge import MergeStage
 from ovmap.stages.postprocess import PostprocessStage
+from ovmap.stages.sam3d import SAM3DMergeStage
 from ovmap.stages.superpoints import SuperpointStage
 from ovmap.stages.vote import VoteStage
 from ovmap.utils.device import resolve_device
@@ -133,7 +134,9 @@ class FrameBaselinePipeline:
         )
         score_of = torch.cat(mask_scores).cpu() if mask_scores else torch.zeros(0)
         label_of = (
-            torch.cat(mask_labels).cpu().long() if mask_labels else torch.zeros(0, dtype=torch.int64)
+            torch.cat(mask_labels).cpu().long()
+            if mask_labels
+            else torch.zeros(0, dtype=torch.int64)
         )
         point_instance, kept = relabel_instances(best_mask.cpu(), offset, self.min_points)
         return InstanceMap(
@@ -174,7 +177,8 @@ class OVMapPipeline:
     Args:
         depth: which depth the lift uses (raw / synthetic / supplemented, paper eq. 1).
         lift: 2D masks → 3D masks on P, scored α·pixels + β·points (eq. 5).
-        merge: the OR-rule tree merge (eq. 3–4), or the SAM3D rule, or none.
+        merge: the OR-rule tree merge (eq. 3–4), or the SAM3D rule, or none (not SAM3D's own
+            released merge, ``merge=sam3d``: that runs in ``SAM3DPipeline``).
         superpoints: mesh segments voted on (Felzenszwalb, precomputed, none).
         vote: dominant-group voting inside each superpoint (eq. 2).
         postprocess: DBSCAN split, small-instance removal, optional kNN smoothing.
@@ -198,6 +202,13 @@ class OVMapPipeline:
         log_every: int = 50,
         device: str = "cpu",
     ):
+        if isinstance(merge, SAM3DMergeStage):
+            raise InputError(
+                "merge=sam3d is SAM3D's released merge (its own frame clouds, tree and transfer "
+                "to the scene) and runs only in its own pipeline: use pipeline=sam3d, or "
+                "experiment=baseline_sam3d for SAM3D as released. OV-MAP's tree with SAM3D's "
+                "min-ratio overlap is merge.rule=min_ratio."
+            )
         self.depth = depth
         self.lift = lift
         self.merge = merge
@@ -257,6 +268,118 @@ class OVMapPipeline:
                 "num_frames": len(scene.frames),
                 "num_groups": int(groups.score.shape[0]),
                 "num_superpoints": int(superpoint.max()) + 1 if superpoint.numel() else 0,
+                "device": str(device),
+                "stage_seconds": {k_: round(v, 4) for k_, v in timer.seconds.items()},
+            },
+        )
+
+
+class SAM3DPipeline:
+    """SAM3D as released (Pointcept/SegmentAnything3D): frame clouds → pairwise tree → scene.
+
+    Each frame's depth (``depth=raw`` for SAM3D as released) and its masks on the depth grid
+    (``labels_on_depth_grid``) become a voxelized labelled cloud; the clouds stream into the
+    merge's binary-counter tree, which holds O(log T) merged nodes — each no larger than the
+    scene at the merge voxel — rather than all T frame clouds, so memory stays bounded by the
+    scene, not the sequence. The merged cloud's labels are carried to the scene points, and
+    optionally fused with superpoints (``merge.ensemble``). Every instance scores 1.0 (SAM3D
+    has no scores) and has no best view (-1).
+
+    Args:
+        depth: which depth the frame clouds use (SAM3D: ``raw``).
+        merge: SAM3D's merge (``merge=sam3d``, a ``SAM3DMergeStage``).
+        superpoints: superpoints of the ensemble (computed only when ``merge.ensemble``).
+        batch_size: frames unprojected and voxelized together.
+        log_every: progress line every this many frames (0 = none).
+        device: where it runs: ``cpu``, ``cuda``, ``cuda:<i>`` or ``auto``; nearest-neighbour
+            searches run on the CPU either way (``ovmap.ops.sam3d.nearest_neighbors``). The
+            map comes back on the CPU.
+    """
+
+    name = "sam3d"
+
+    def __init__(
+        self,
+        depth: DepthStage,
+        merge: SAM3DMergeStage,
+        superpoints: SuperpointStage,
+        batch_size: int = 8,
+        log_every: int = 50,
+        device: str = "cpu",
+    ):
+        if not isinstance(merge, SAM3DMergeStage):
+            raise InputError(
+                "pipeline=sam3d runs SAM3D's released merge and needs merge=sam3d; got "
+                f"{type(merge).__name__} (use experiment=baseline_sam3d)"
+            )
+        if merge.ensemble and getattr(superpoints, "method", None) == "none":
+            raise InputError(
+                "merge.ensemble=true fuses SAM3D's labels with superpoints, but superpoints=none "
+                "makes every point its own; use superpoints=felzenszwalb or precomputed "
+                "(experiment=baseline_sam3d_ensemble)"
+            )
+        if isinstance(batch_size, bool) or not isinstance(batch_size, int) or batch_size < 1:
+            raise InputError(f"pipeline.batch_size must be an int >= 1; got {batch_size!r}")
+        self.depth = depth
+        self.merge = merge
+        self.superpoints = superpoints
+        self.batch_size = batch_size
+        self.log_every = log_every
+        self.device = device
+
+    def run(self, scene: Scene, segmenter: Segmenter) -> InstanceMap:
+        """Builds the instance map of ``scene`` with masks from ``segmenter``."""
+        timer = StageTimer()
+        t = time.perf_counter()
+        device = resolve_device(self.device)
+        on_device = scene.to(device)
+        points = on_device.points
+        superpoint = self.superpoints(on_device) if self.merge.ensemble else None  # (N,)
+        t = timer.add("superpoints", t)
+        self.depth.prepare(on_device)
+        t = timer.add("depth", t)
+        merger = self.merge.start()
+        batches = iter_frame_batches(scene, segmenter, self.batch_size, self.log_every, device)
+        while True:
+            batch = next(batches, None)
+            t = timer.add("load+segment", t)
+            if batch is None:
+                break
+            frames, masks = batch
+            depth = self.depth(points, frames)  # (B, H, W)
+            t = timer.add("depth", t)
+            labels = torch.stack([labels_on_depth_grid(m, f) for m, f in zip(masks, frames)])
+            K = torch.stack([f.K for f in frames]).to(device)  # the op works in float64
+            c2w = torch.stack([f.cam_to_world for f in frames]).to(device)
+            clouds = self.merge.frame_clouds(depth, labels.to(device), K, c2w)
+            t = timer.add("frame_clouds", t)
+            for b in range(len(frames)):
+                cloud = clouds.cloud(b)
+                if cloud.num_points:  # the release leaves frames without points out of the tree
+                    merger.push(cloud)
+            t = timer.add("merge", t)
+        num_clouds = merger.num_clouds
+        if num_clouds == 0:
+            raise InputError(f"scene {scene.name}: no frame gave SAM3D a point")
+        merged = merger.finish()
+        t = timer.add("merge", t)
+        point_instance = self.merge.finish(merged, points, superpoint).cpu()  # (N,)
+        timer.add("transfer", t)
+        k = int(point_instance.max()) + 1 if point_instance.numel() else 0
+        return InstanceMap(
+            scene_name=scene.name,
+            points=scene.points,
+            colors=scene.colors,
+            point_instance=point_instance,
+            scores=torch.ones(k, dtype=torch.float32),
+            best_view=torch.full((k,), -1, dtype=torch.int64),
+            best_label=torch.full((k,), -1, dtype=torch.int64),
+            provenance={
+                "pipeline": self.name,
+                "num_frames": len(scene.frames),
+                "num_frame_clouds": num_clouds,
+                "num_merged_points": merged.num_points,
+                "ensemble": self.merge.ensemble,
                 "device": str(device),
                 "stage_seconds": {k_: round(v, 4) for k_, v in timer.seconds.items()},
             },

@@ -1,7 +1,14 @@
 # @package _global_
-# SAM3D's merge rule (overlap / min >= 0.5, both directions) on the same lifted masks, points
-# voting for themselves (no superpoints), groups < 50 points dropped.
+# SAM3D as released (Pointcept/SegmentAnything3D sam3d.py, its main script): the sensor's raw
+# depth, SAM3D's own frame clouds and bidirectional many-to-one tree merge, labels carried to the
+# scene within 0.6 m, no superpoint ensemble. Every instance scores 1.0. (The release takes every
+# 20th ScanNet frame: with dataset=scannet add dataset.frame_stride=20.)
 defaults:
-  - ovmap_paper
+  - override /pipeline: sam3d
+  - override /depth: raw
   - override /merge: sam3d
   - override /superpoints: none
+merge:
+  ensemble: false
+eval:
+  uniform_scores: true

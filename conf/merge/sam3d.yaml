@@ -1,7 +1,20 @@
-# SAM3D's rule on the same tree: overlap / min(|a|,|b|) >= 0.5 (symmetric, "both directions").
+# SAM3D's merge as released (Pointcept/SegmentAnything3D sam3d.py), run by pipeline=sam3d only:
+# each frame's valid-depth pixels voxelized at 5 cm with their 2D mask ids; frames merged pairwise
+# (2t, 2t+1) level by level; points matched 1-NN within 1.5 voxels; each group relabelled to the
+# other cloud's group it overlaps most when overlap / min(|a|,|b|) >= 0.5, one direction then the
+# other (many-to-one, merges chain); unlabelled points take their match's label; groups < 50
+# points dropped before each pair and at the end; the merged cloud re-voxelized; scene points
+# take the label of their nearest merged point within 0.6 m. The superpoint ensemble
+# (pcd_ensemble) is off, as in the released main script. OV-MAP's tree with SAM3D's min-ratio
+# overlap is merge=ovmap with merge.rule=min_ratio, not this.
 defaults:
-  - merge_schema
+  - sam3d_schema
   - _self_
-rule: sam3d
-threshold: 0.5
-refine_voxel: null
+voxel_size: 0.05  # metres, frame and merged clouds
+match_radius: 1.5  # in voxels (7.5 cm)
+ratio: 0.5  # overlap / min(|a|,|b|)
+min_group_points: 50  # the release's th
+transfer_radius: 0.6  # metres, merged cloud → scene points
+ensemble: false
+ensemble_min_points: 20
+ensemble_ratio: 0.5

@@ -120,7 +120,7 @@ def register_configs() -> None:
     from ovmap.data.scannet import ScanNetDataset
     from ovmap.data.synthetic import SensorArtefacts, SyntheticDataset
     from ovmap.embed.stage import EmbedStage
-    from ovmap.pipeline import FrameBaselinePipeline, OVMapPipeline
+    from ovmap.pipeline import FrameBaselinePipeline, OVMapPipeline, SAM3DPipeline
     from ovmap.segment2d import PrecomputedSegmenter, SimulatedSegmenter
     from ovmap.segment2d.sam import SamSegmenter
     from ovmap.stages import (
@@ -128,6 +128,7 @@ def register_configs() -> None:
         LiftStage,
         MergeStage,
         PostprocessStage,
+        SAM3DMergeStage,
         SuperpointStage,
         VoteStage,
     )
@@ -146,9 +147,11 @@ def register_configs() -> None:
     cs.store(group="segmenter", name="sam_schema", node=schema_of(SamSegmenter))
     cs.store(group="pipeline", name="frame_baseline_schema", node=schema_of(FrameBaselinePipeline))
     cs.store(group="pipeline", name="ovmap_schema", node=schema_of(OVMapPipeline))
+    cs.store(group="pipeline", name="sam3d_schema", node=schema_of(SAM3DPipeline))
     cs.store(group="depth", name="depth_schema", node=schema_of(DepthStage))
     cs.store(group="lift", name="projection_schema", node=schema_of(LiftStage))
     cs.store(group="merge", name="merge_schema", node=schema_of(MergeStage))
+    cs.store(group="merge", name="sam3d_schema", node=schema_of(SAM3DMergeStage))
     cs.store(group="superpoints", name="superpoints_schema", node=schema_of(SuperpointStage))
     cs.store(group="vote", name="vote_schema", node=schema_of(VoteStage))
     cs.store(group="postprocess", name="postprocess_schema", node=schema_of(PostprocessStage))

@@ -4,6 +4,7 @@ from ovmap.stages.depth import DepthStage
 from ovmap.stages.lift import LiftStage
 from ovmap.stages.merge import MergeStage
 from ovmap.stages.postprocess import PostprocessStage
+from ovmap.stages.sam3d import SAM3DMergeStage
 from ovmap.stages.superpoints import SuperpointStage
 from ovmap.stages.vote import VoteStage
 
@@ -12,6 +13,7 @@ __all__ = [
     "LiftStage",
     "MergeStage",
     "PostprocessStage",
+    "SAM3DMergeStage",
     "SuperpointStage",
     "VoteStage",
 ]

@@ -8,7 +8,9 @@ PIPELINE_VARIANTS: list[list[str]] = [
     [],
     ["depth=raw"],
     ["depth=synthetic"],
-    ["merge=sam3d"],
+    ["merge.rule=sam3d"],
+    ["experiment=baseline_sam3d"],
+    ["experiment=baseline_sam3d_ensemble"],
     ["superpoints=none"],
     ["superpoints=precomputed"],
     ["postprocess.knn_smoothing_k=5"],
@@ -16,7 +18,7 @@ PIPELINE_VARIANTS: list[list[str]] = [
 ]
 """Hydra overrides (on top of ``experiment=ovmap_paper``) covering every stage option that runs
 different code on a device: each depth mode, both merge rules, each superpoint source, kNN
-smoothing and the frame baseline."""
+smoothing, the frame baseline and SAM3D as released (with and without its ensemble)."""
 
 __all__ = [
     "PIPELINE_VARIANTS",

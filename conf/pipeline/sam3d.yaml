@@ -1,0 +1,12 @@
+# SAM3D as released: frame clouds (depth + 2D masks) → SAM3D's pairwise tree merge → labels on
+# the scene points (→ optional superpoint ensemble). Needs merge=sam3d; see
+# experiment=baseline_sam3d.
+defaults:
+  - sam3d_schema
+  - _self_
+depth: ${depth}
+merge: ${merge}
+superpoints: ${superpoints}  # used only with merge.ensemble=true
+batch_size: 8
+log_every: 50
+device: ${device}  # cpu | cuda | cuda:<i> | auto

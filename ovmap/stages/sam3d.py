@@ -1,0 +1,151 @@
+"""The SAM3D merge stage: SAM3D's released merge (frame clouds → pairwise tree → scene labels)."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+from torch import Tensor
+
+from ovmap.errors import InputError
+from ovmap.ops.sam3d import (
+    CloudTreeMerger,
+    FrameClouds,
+    LabelledCloud,
+    ensemble_superpoints,
+    frame_clouds,
+    merge_cloud_tree,
+    remove_small_groups,
+    renumber_groups,
+    transfer_labels,
+)
+
+
+class SAM3DMergeStage:
+    """SAM3D's merge as released (Pointcept/SegmentAnything3D ``sam3d.py``), not OV-MAP's tree.
+
+    Each frame's valid-depth pixels become a cloud voxelized at ``voxel_size``, carrying their
+    2D mask ids; the clouds are merged pairwise (2t, 2t+1) level by level by the bidirectional
+    group-overlap relabel (many-to-one, merges chain); the merged cloud's groups under
+    ``min_group_points`` are dropped and every scene point takes the label of its nearest merged
+    point within ``transfer_radius``. With ``ensemble`` the labels are then fused with the
+    scene's superpoints (the release's ``pcd_ensemble``, not run by its main script).
+
+    Streaming use (what ``SAM3DPipeline`` does): ``clouds = stage.frame_clouds(...)`` per
+    batch, ``merger = stage.start()``, ``merger.push(cloud)`` per non-empty frame cloud, then
+    ``stage.finish(merger.finish(), points, superpoint)``; ``stage(clouds, points)`` gives the
+    same labels from a list of clouds.
+
+    Args:
+        voxel_size: voxel edge of the frame and merged clouds, metres (released: 0.05).
+        match_radius: point match distance in voxels (released: 1.5, i.e. 7.5 cm).
+        ratio: overlap / min(|a|, |b|) needed to relabel a group (released: 0.5).
+        min_group_points: groups under this many points dropped before each pair merge and
+            at the end (released: ``th`` = 50).
+        transfer_radius: farthest merged point a scene point takes its label from, metres
+            (released: 0.6).
+        ensemble: fuse with superpoints (released: off; ``pcd_ensemble`` is a separate step).
+        ensemble_min_points: SAM3D groups under this many points dropped before the ensemble
+            (released: 20).
+        ensemble_ratio: overlap / min(|group|, |superpoint|) needed for a superpoint to join
+            a group (released: 0.5).
+    """
+
+    def __init__(
+        self,
+        voxel_size: float = 0.05,
+        match_radius: float = 1.5,
+        ratio: float = 0.5,
+        min_group_points: int = 50,
+        transfer_radius: float = 0.6,
+        ensemble: bool = False,
+        ensemble_min_points: int = 20,
+        ensemble_ratio: float = 0.5,
+    ):
+        for name, value in (
+            ("voxel_size", voxel_size),
+            ("match_radius", match_radius),
+            ("transfer_radius", transfer_radius),
+        ):
+            if isinstance(value, bool) or not isinstance(value, int | float) or not value > 0:
+                raise InputError(f"merge.{name} must be a number > 0; got {value!r}")
+        for name, value in (("ratio", ratio), ("ensemble_ratio", ensemble_ratio)):
+            if isinstance(value, bool) or not isinstance(value, int | float) or not 0 < value <= 1:
+                raise InputError(f"merge.{name} must be a number in (0, 1]; got {value!r}")
+        for name, value in (
+            ("min_group_points", min_group_points),
+            ("ensemble_min_points", ensemble_min_points),
+        ):
+            if isinstance(value, bool) or not isinstance(value, int) or value < 0:
+                raise InputError(f"merge.{name} must be an int >= 0; got {value!r}")
+        self.voxel_size = float(voxel_size)
+        self.match_radius = float(match_radius)
+        self.ratio = float(ratio)
+        self.min_group_points = int(min_group_points)
+        self.transfer_radius = float(transfer_radius)
+        self.ensemble = bool(ensemble)
+        self.ensemble_min_points = int(ensemble_min_points)
+        self.ensemble_ratio = float(ensemble_ratio)
+
+    def frame_clouds(
+        self, depth: Tensor, labels: Tensor, K: Tensor, cam_to_world: Tensor
+    ) -> FrameClouds:
+        """A batch's voxelized frame clouds (``ovmap.ops.sam3d.frame_clouds``).
+
+        Args:
+            depth: (B, H, W) float32 metres, 0 = invalid.
+            labels: (B, H, W) int mask ids on the depth grid, 0 = none.
+            K: (B, 3, 3) depth intrinsics.
+            cam_to_world: (B, 4, 4) poses.
+        """
+        return frame_clouds(depth, labels, K, cam_to_world, self.voxel_size)
+
+    def start(self) -> CloudTreeMerger:
+        """A streaming tree merger (push each non-empty frame cloud in order, then finish)."""
+        return CloudTreeMerger(
+            self.voxel_size, self.match_radius, self.ratio, self.min_group_points
+        )
+
+    def finish(
+        self, merged: LabelledCloud, points: Tensor, superpoint: Tensor | None = None
+    ) -> Tensor:
+        """(N,) int64 label per scene point (-1 = none; none with the ensemble), 0..K-1.
+
+        Args:
+            merged: the tree's merged cloud.
+            points: (N, 3) scene points, metres.
+            superpoint: (N,) int64 superpoint per point; required with ``ensemble``.
+        """
+        cloud = LabelledCloud(
+            merged.coord,
+            renumber_groups(remove_small_groups(merged.group, self.min_group_points)),
+        )
+        labels = transfer_labels(points, cloud, self.transfer_radius)  # (N,)
+        if not self.ensemble:
+            return labels
+        if superpoint is None:
+            raise InputError("merge.ensemble=true needs the scene's superpoints")
+        return ensemble_superpoints(
+            labels, superpoint, self.ensemble_min_points, self.ensemble_ratio
+        )
+
+    def __call__(
+        self,
+        clouds: Sequence[LabelledCloud],
+        points: Tensor,
+        superpoint: Tensor | None = None,
+    ) -> Tensor:
+        """Scene labels from T frame clouds in frame order (empty ones are left out)."""
+        kept = [c for c in clouds if c.num_points]
+        if not kept:
+            raise InputError("SAM3D's merge needs at least one frame with valid depth")
+        merged = merge_cloud_tree(
+            kept, self.voxel_size, self.match_radius, self.ratio, self.min_group_points
+        )
+        return self.finish(merged, points, superpoint)
+
+    def __repr__(self) -> str:
+        return (
+            f"SAM3DMergeStage(voxel_size={self.voxel_size}, match_radius={self.match_radius}, "
+            f"ratio={self.ratio}, min_group_points={self.min_group_points}, "
+            f"transfer_radius={self.transfer_radius}, ensemble={self.ensemble})"
+        )
