@@ -48,6 +48,16 @@ class SAM3DMergeStage:
             (released: 20).
         ensemble_ratio: overlap / min(|group|, |superpoint|) needed for a superpoint to join
             a group (released: 0.5).
+
+    Example:
+        >>> import torch
+        >>> stage = SAM3DMergeStage(min_group_points=1)
+        >>> K = torch.tensor([[2.0, 0, 1.5], [0, 2.0, 1.5], [0, 0, 1]])
+        >>> depth, labels = torch.ones(2, 4, 4), torch.ones(2, 4, 4, dtype=torch.int64)
+        >>> clouds = stage.frame_clouds(depth, labels, K, torch.eye(4).repeat(2, 1, 1))
+        >>> points = torch.tensor([[0.0, 0.0, 1.0], [0.0, 0.0, 9.0]])
+        >>> stage([clouds.cloud(0), clouds.cloud(1)], points).tolist()
+        [0, -1]
     """
 
     def __init__(
