@@ -136,7 +136,7 @@ def _map_scenes(cfg: DictConfig, dataset: Dataset, out: Path, timings: dict) -> 
             imap.provenance["config_key"] = key
             if embedder is not None:
                 t_embed = time.perf_counter()
-                imap.features = embedder(imap, scene)
+                imap.features = embedder(imap, scene, segmenter)
                 imap.provenance["stage_seconds"]["embed"] = round(time.perf_counter() - t_embed, 4)
         label_ids = None
         if semantic:  # zero-shot classes from the instances' CLIP features

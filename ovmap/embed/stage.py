@@ -12,10 +12,19 @@ from torch import Tensor
 
 from ovmap.data.types import Scene
 from ovmap.embed.clip import ClipEncoder
-from ovmap.embed.views import DEPTH_TOL, ViewCrops, best_view_crops, topk_view_crops
+from ovmap.embed.remask import PointPromptMasker
+from ovmap.embed.views import (
+    CROPS,
+    DEPTH_TOL,
+    VIS_THRESHOLD,
+    ViewCrops,
+    best_view_crops,
+    topk_view_crops,
+)
 from ovmap.errors import InputError
 from ovmap.map import InstanceMap
 from ovmap.ops.scatter import scatter_sum
+from ovmap.segment2d.base import Segmenter
 
 log = logging.getLogger(__name__)
 
@@ -26,66 +35,111 @@ class EmbedStage:
     Args:
         encoder: the CLIP encoder (``load_open_clip(...)`` or any ``ClipEncoder``).
         views: ``"best"`` = the paper's best-scoring view (``InstanceMap.best_view``);
-            ``"topk"`` = the released code's top-k frames by visible points.
+            ``"topk"`` = the released code's extractor (OpenMask3D's): the top-k frames by
+            distinct visible depth pixels, SAM re-masking, multi-level crops
+            (``ovmap.embed.views``).
+        crop: for ``"best"``: ``"mask_box"`` = the box of the best 2D mask (the paper's "crops
+            corresponding to the g mask area"), ``"mask_box_masked"`` = that box with pixels
+            outside the mask black, ``"points"`` = the box of the visible projected points.
+            The mask crops need ``segmenter`` in the call.
         top_k: views per instance for ``"topk"`` (OpenMask3D: 5).
-        levels: multi-level crops per view (OpenMask3D: 3).
+        levels: multi-level crops per view; None = the policy's own (``"best"`` 1, the paper's
+            single crop; ``"topk"`` 3, OpenMask3D's).
         expand: box expansion per level (OpenMask3D: 0.1).
         batch_size: crops per forward pass.
-        min_points: visible instance points a view needs to give a crop.
-        depth_tol: occlusion tolerance (metres) of the visibility test; None = off.
+        min_points: visible instance points a points' box needs (``"best"`` only).
+        depth_tol: one-sided occlusion tolerance (metres) of the points' boxes; None = off.
+        vis_threshold: ``"topk"``'s two-sided ``|depth − z|`` visibility test, metres (the
+            released config's 0.3; OpenMask3D's own 0.2).
+        sam: ``"topk"``'s SAM re-masking (``ovmap.embed.remask.load_point_masker``); None = the
+            box of the visible pixels.
+        frame_batch: frames projected together by ``"topk"`` (and its cut window).
         preprocess_workers: threads that preprocess (resize, normalise) the next batches' crops
             while the model encodes the current one; 0 = one after the other in this thread.
             Preprocessing costs about 2.4 ms a crop on one core, so with a GPU, whose model
             takes far less, use 4–8. Features do not depend on it.
 
-    Instances without any crop (no best view, or too few visible points) get an all-zero
-    feature: their similarity to every query is 0.
+    Instances without any crop (no best view, or nothing visible) get an all-zero feature:
+    their similarity to every query is 0.
     """
 
     def __init__(
         self,
         encoder: ClipEncoder,
         views: str = "best",
+        crop: str = "mask_box",
         top_k: int = 5,
-        levels: int = 1,
+        levels: int | None = None,
         expand: float = 0.1,
         batch_size: int = 64,
         min_points: int = 5,
         depth_tol: float | None = DEPTH_TOL,
+        vis_threshold: float = VIS_THRESHOLD,
+        sam: PointPromptMasker | None = None,
+        frame_batch: int = 8,
         preprocess_workers: int = 0,
     ):
         if views not in ("best", "topk"):
             raise InputError(f"views must be 'best' or 'topk'; got {views!r}")
+        if crop not in CROPS:
+            raise InputError(f"crop must be one of {', '.join(CROPS)}; got {crop!r}")
         if isinstance(preprocess_workers, bool) or not (
             isinstance(preprocess_workers, int) and preprocess_workers >= 0
         ):
             raise InputError(f"preprocess_workers must be an int >= 0; got {preprocess_workers!r}")
-        if batch_size < 1 or top_k < 1 or levels < 1:
+        if levels is None:
+            levels = 1 if views == "best" else 3
+        if batch_size < 1 or top_k < 1 or levels < 1 or frame_batch < 1:
             raise InputError(
-                f"batch_size, top_k and levels must be >= 1; got {batch_size}, {top_k}, {levels}"
+                "batch_size, top_k, levels and frame_batch must be >= 1; got "
+                f"{batch_size}, {top_k}, {levels}, {frame_batch}"
             )
+        if not vis_threshold >= 0:
+            raise InputError(f"vis_threshold must be >= 0 metres; got {vis_threshold}")
         self.encoder = encoder
         self.views = views
+        self.crop = crop
         self.top_k = top_k
         self.levels = levels
         self.expand = expand
         self.batch_size = batch_size
         self.min_points = min_points
         self.depth_tol = depth_tol
+        self.vis_threshold = vis_threshold
+        self.sam = sam
+        self.frame_batch = frame_batch
         self.preprocess_workers = preprocess_workers
 
-    def crops(self, imap: InstanceMap, scene: Scene) -> ViewCrops:
-        """The crops the stage embeds, each shrunk by the encoder as it is cut."""
-        kw = dict(
-            levels=self.levels,
-            expand=self.expand,
+    def crops(
+        self, imap: InstanceMap, scene: Scene, segmenter: Segmenter | None = None
+    ) -> ViewCrops:
+        """The crops the stage embeds, each shrunk by the encoder as it is cut.
+
+        ``segmenter`` (the one that made the map) gives the best frames' 2D masks to
+        ``crop="mask_box"`` / ``"mask_box_masked"``; it is prepared for ``scene`` here.
+        """
+        kw = dict(levels=self.levels, expand=self.expand, shrink=self.encoder.shrink)
+        if self.views == "topk":
+            return topk_view_crops(
+                imap,
+                scene.frames,
+                k=self.top_k,
+                vis_threshold=self.vis_threshold,
+                batch_size=self.frame_batch,
+                masker=self.sam,
+                **kw,
+            )
+        if segmenter is not None and self.crop != "points":
+            segmenter.prepare(scene)
+        return best_view_crops(
+            imap,
+            scene.frames,
             min_points=self.min_points,
             depth_tol=self.depth_tol,
-            shrink=self.encoder.shrink,
+            crop=self.crop,
+            segmenter=segmenter,
+            **kw,
         )
-        if self.views == "best":
-            return best_view_crops(imap, scene.frames, **kw)
-        return topk_view_crops(imap, scene.frames, k=self.top_k, **kw)
 
     @torch.no_grad()
     def encode_crops(self, crops: list[Tensor]) -> Tensor:
@@ -116,9 +170,15 @@ class EmbedStage:
                 yield torch.stack([f.result() for f in pending.popleft()])
 
     @torch.no_grad()
-    def __call__(self, imap: InstanceMap, scene: Scene) -> Tensor:
-        """(K, C) float32 L2-normalised features (zero rows for instances without crops)."""
-        vc = self.crops(imap, scene)
+    def __call__(
+        self, imap: InstanceMap, scene: Scene, segmenter: Segmenter | None = None
+    ) -> Tensor:
+        """(K, C) float32 L2-normalised features (zero rows for instances without crops).
+
+        ``segmenter``: the 2D mask source that made ``imap``; used only by the mask crops of
+        ``views="best"`` (their best frames are segmented again, once each).
+        """
+        vc = self.crops(imap, scene, segmenter)
         feats = torch.nn.functional.normalize(self.encode_crops(vc.crops), dim=-1)
         k = imap.num_instances
         summed = scatter_sum(feats, vc.instance, k)

@@ -2,18 +2,41 @@
 
 Two view policies (DESIGN.md, "CLIP"):
 
-- the paper's: each instance's best-scoring view (``InstanceMap.best_view``, score
-  α·pixels + β·points chosen upstream) → ``best_view_crops``;
-- the released code's (OpenMask3D's extractor): the top-k frames by visible projected points →
-  ``topk_view_crops`` (one pass over the frames; ``topk_views`` then ``view_crops`` is the same
-  in two passes).
+- the paper's (Sec. III-C): each instance's best-scoring view (``InstanceMap.best_view``, score
+  α·pixels + β·points chosen upstream), cropped to "the g mask area" → ``best_view_crops``.
+  ``crop="mask_box"`` cuts the box of the best 2D mask (``best_label`` in that frame's masks,
+  colour grid; the paper's reading), ``"mask_box_masked"`` the same box with the pixels outside
+  the mask set to black (0, 0, 0), ``"points"`` the box of the instance's visible projected
+  points (the rule before ``best_label`` existed). An instance without a best mask
+  (``best_label`` −1) is cropped by its points' box.
+- the released code's (OpenMask3D's ``FeaturesExtractor``, used by OV-MAP's release):
+  ``topk_view_crops``, described below.
 
-A point is *visible* in a frame when it projects inside the colour image in front of the camera
-and, with a depth test, is not behind the frame's depth by more than ``depth_tol`` metres (pixels
-with depth 0 = invalid never occlude). The depth test projects with the depth intrinsics ``K``,
-so it works whatever the colour resolution. Crops are OpenMask3D's multi-level boxes: the
-bounding box of the visible projected points, expanded on each side by ``int(side · expand) · l``
-for level l = 0..levels−1 and clipped to the image. Frame indices are positions in ``frames``.
+Frame indices are positions in ``frames``. Multi-level crops are OpenMask3D's
+(``mask2box_multi_level``): a box expanded on each side by ``int(side · expand) · l`` for level
+l = 0..levels−1 and clipped to the image.
+
+**The released extractor** (``topk_views``, ``topk_view_crops``). Every instance's points are
+projected into every frame's *depth* image with its intrinsics, pixel coordinates truncated to
+int (as the release does). A point is visible when it lies in front of the camera, inside the
+image, on a valid depth pixel, and ``|depth − z| <= vis_threshold`` (two-sided; the released
+config's 0.3 m, OpenMask3D's own 0.2 m). Per (frame, instance) the *distinct* pixels hit by
+visible points are counted; each instance takes the ``k`` frames with most pixels (ties → the
+lower frame index), frames with none excluded. In each chosen view the pixel set is mapped onto
+the colour image (each depth pixel's footprint: the colour pixels that ``resample_labels``
+would give it), SAM is prompted from it when a ``masker`` is given (``ovmap.embed.remask``) and
+its mask's box is cropped; without SAM (or when SAM gives no mask) the box of the footprint of
+the visible pixels is cropped. Departures from the release, each for a reason:
+
+- an invalid depth pixel (0) sees nothing; the release compares with 0 and so counts points
+  within ``vis_threshold`` of the camera plane as visible on holes;
+- a point must lie in front of the camera (z > 0); the release projects any z ≠ 0;
+- ties in the ranking go to the lower frame index (the release's argsort is unstable);
+- SAM prompts and crops are placed on the colour image through the depth→colour pixel mapping;
+  the release feeds depth-grid coordinates to SAM on the full colour image, which misplaces them
+  when colour and depth differ in size (ScanNet: 1296×968 vs 640×480);
+- a depth pixel whose footprint on the colour grid is empty (colour coarser than depth) gives
+  neither a prompt nor box extent.
 
 Crops are copied out of their frame as they are cut and, given ``shrink`` (the encoder's
 ``ClipEncoder.shrink``), reduced at once to what the model needs, so the crops held before
@@ -22,19 +45,25 @@ encoding cost at most about the model input's size each, not a piece of a 1296×
 
 from __future__ import annotations
 
+import logging
 from collections.abc import Callable, Iterator, Sequence
 from typing import NamedTuple
 
 import torch
 from torch import Tensor
 
-from ovmap.data.types import Frame
+from ovmap.data.types import Frame, Masks2D
 from ovmap.errors import InputError
 from ovmap.map import InstanceMap
 from ovmap.ops.camera import project_to_cameras
+from ovmap.ops.image import resample_labels
 from ovmap.ops.scatter import scatter_max, scatter_min
 
-DEPTH_TOL = 0.25  # OpenMask3D's visibility threshold (metres)
+log = logging.getLogger(__name__)
+
+DEPTH_TOL = 0.25  # one-sided occlusion tolerance of the point boxes (metres)
+VIS_THRESHOLD = 0.3  # the released extractor's two-sided test (OV-MAP's config; OpenMask3D: 0.2)
+CROPS = ("mask_box", "mask_box_masked", "points")
 
 
 class ViewCrops(NamedTuple):
@@ -55,6 +84,347 @@ class ViewCrops(NamedTuple):
     boxes: Tensor
 
 
+# --------------------------------------------------------------------------------------------
+# The released extractor's visibility: distinct depth pixels of visible points.
+
+
+class VisiblePixels(NamedTuple):
+    """The distinct depth pixels hit by visible instance points in B frames, packed.
+
+    Attributes:
+        frame: (P,) int64 position of each entry's frame in the batch.
+        instance: (P,) int64 instance of each entry.
+        pixel: (P,) int64 flat depth pixel ``v · W + u``.
+        counts: (B, K) int64 distinct visible pixels of each instance in each frame.
+
+    Entries are unique and sorted by (frame, instance, pixel).
+    """
+
+    frame: Tensor
+    instance: Tensor
+    pixel: Tensor
+    counts: Tensor
+
+
+def visible_pixels(
+    points: Tensor,
+    point_instance: Tensor,
+    num_instances: int,
+    depth: Tensor,
+    K: Tensor,
+    cam_to_world: Tensor,
+    vis_threshold: float = VIS_THRESHOLD,
+) -> VisiblePixels:
+    """The distinct pixels of each instance's visible points in each frame (OpenMask3D's
+    ``visible_points_in_view_in_mask``, packed instead of a dense (B, K, H, W) array).
+
+    Pixel coordinates are truncated to int, as the release does. A point is visible when
+    z > 0, its pixel lies in the image, the pixel's depth d is valid (> 0) and
+    ``|d − z| <= vis_threshold``.
+
+    Args:
+        points: (N, 3) world points, metres.
+        point_instance: (N,) int64 instance of each point, 0..K−1.
+        num_instances: K.
+        depth: (B, H, W) float32 metres, 0 = invalid.
+        K: (B, 3, 3) or (3, 3) intrinsics of ``depth``.
+        cam_to_world: (B, 4, 4) camera-to-world poses, OpenCV axes.
+        vis_threshold: metres.
+
+    Returns:
+        ``VisiblePixels`` on ``points``' device.
+
+    Example:
+        >>> K = torch.tensor([[2.0, 0, 1.5], [0, 2.0, 1.5], [0, 0, 1]])
+        >>> pts = torch.tensor([[0.0, 0, 2], [0.1, 0, 2], [0.0, 0, 3]])  # the last is occluded
+        >>> vp = visible_pixels(pts, torch.tensor([0, 0, 1]), 2, torch.full((1, 4, 4), 2.0),
+        ...                     K, torch.eye(4)[None])
+        >>> vp.pixel.tolist(), vp.counts.tolist()  # both points of 0 hit pixel (1, 1)
+        ([5], [[1, 0]])
+    """
+    if points.ndim != 2 or points.shape[1] != 3:
+        raise InputError(f"points must be (N, 3); got {tuple(points.shape)}")
+    if point_instance.shape != points.shape[:1]:
+        raise InputError(
+            f"point_instance must be ({points.shape[0]},); got {tuple(point_instance.shape)}"
+        )
+    if depth.ndim != 3:
+        raise InputError(f"depth must be (B, H, W); got {tuple(depth.shape)}")
+    if cam_to_world.shape != (depth.shape[0], 4, 4):
+        raise InputError(
+            f"cam_to_world must be ({depth.shape[0]}, 4, 4); got {tuple(cam_to_world.shape)}"
+        )
+    b, h, w = depth.shape
+    kk, n = int(num_instances), points.shape[0]
+    proj = project_to_cameras(points.double(), K.double(), cam_to_world.double())
+    # Clamped first so that a point near the camera plane cannot overflow int64.
+    px = torch.trunc(proj.uv.clamp(-2.0, 2.0**40)).long()  # (B, N, 2)
+    u, v = px[..., 0], px[..., 1]
+    inside = (proj.z > 0) & (u >= 0) & (u < w) & (v >= 0) & (v < h)  # (B, N)
+    flat = v.clamp(0, h - 1) * w + u.clamp(0, w - 1)  # (B, N)
+    d = torch.gather(depth.reshape(b, -1).double(), 1, flat)  # (B, N)
+    vis = inside & (d > 0) & ((d - proj.z).abs() <= vis_threshold)
+    row = torch.arange(b, device=points.device).unsqueeze(1).expand(b, n)
+    bins = row[vis] * kk + point_instance.unsqueeze(0).expand(b, n)[vis]  # (V,)
+    key = torch.unique(bins * (h * w) + flat[vis])  # sorted (frame, instance, pixel)
+    pair = key // (h * w)
+    counts = torch.bincount(pair, minlength=b * kk).reshape(b, kk)
+    return VisiblePixels(pair // kk, pair % kk, key % (h * w), counts)
+
+
+def _frame_pixels(
+    imap: InstanceMap, frames: Sequence[Frame], batch_size: int, vis_threshold: float
+) -> Iterator[tuple[int, Frame, Tensor, Tensor, Tensor]]:
+    """Per frame, in index order and read once: ``(index, frame, counts (K,), offsets (K+1,),
+    pixels (P,))``; instance i's distinct visible pixels are ``pixels[offsets[i]:offsets[i+1]]``
+    (sorted). Frames of a batch that share a depth size are projected together."""
+    kk = imap.num_instances
+    keep = imap.point_instance >= 0
+    pts, ids = imap.points[keep], imap.point_instance[keep]
+    for start in range(0, len(frames), batch_size):
+        loaded = [frames[i] for i in range(start, min(start + batch_size, len(frames)))]
+        groups: dict[tuple, list[int]] = {}
+        for j, f in enumerate(loaded):
+            groups.setdefault(tuple(f.depth.shape), []).append(j)
+        stats: dict[int, tuple[Tensor, Tensor, Tensor]] = {}
+        for js in groups.values():
+            vp = visible_pixels(
+                pts,
+                ids,
+                kk,
+                torch.stack([loaded[j].depth for j in js]),
+                torch.stack([loaded[j].K for j in js]),
+                torch.stack([loaded[j].cam_to_world for j in js]),
+                vis_threshold,
+            )
+            ends = torch.searchsorted(vp.frame, torch.arange(len(js) + 1), right=False)
+            for r, j in enumerate(js):
+                offsets = torch.zeros(kk + 1, dtype=torch.int64)
+                offsets[1:] = torch.cumsum(vp.counts[r], 0)
+                stats[j] = vp.counts[r], offsets, vp.pixel[ends[r] : ends[r + 1]]
+        for j, frame in enumerate(loaded):
+            yield start + j, frame, *stats[j]
+
+
+def pixel_footprints(frame: Frame) -> Tensor:
+    """(H·W, 4) int64 box ``(x0, y0, x1, y1)`` (x1/y1 exclusive) on the colour grid of each
+    depth pixel's footprint: the colour pixels that take it when the depth grid is resampled
+    onto the colour grid (``resample_labels``, pixel-centre aligned, through the intrinsics).
+    An empty footprint is ``(Wc, Hc, 0, 0)``, so that it drops out of min/max reductions.
+
+    Example:
+        >>> f = Frame(torch.zeros(4, 4, 3, dtype=torch.uint8), torch.ones(2, 2),
+        ...           torch.tensor([[1.0, 0, 0.5], [0, 1.0, 0.5], [0, 0, 1]]), torch.eye(4), 0,
+        ...           rgb_K=torch.tensor([[2.0, 0, 1.5], [0, 2.0, 1.5], [0, 0, 1]]))
+        >>> pixel_footprints(f).tolist()  # each depth pixel covers 2×2 colour pixels
+        [[0, 0, 2, 2], [2, 0, 4, 2], [0, 2, 2, 4], [2, 2, 4, 4]]
+    """
+    h, w = frame.image_size
+    hc, wc = frame.rgb.shape[:2]
+    if frame.rgb_K is None:  # one grid: each pixel is its own footprint
+        flat = torch.arange(h * w)
+        u, v = flat % w, flat // w
+        return torch.stack([u, v, u + 1, v + 1], dim=1)
+    ids = torch.arange(1, h * w + 1, dtype=torch.int64).reshape(h, w)
+    src = resample_labels(ids, (hc, wc), frame.K, frame.rgb_K).reshape(-1) - 1  # (Hc·Wc,)
+    cu = torch.arange(wc).repeat(hc)
+    cv = torch.arange(hc).repeat_interleave(wc)
+    ok = src >= 0
+    src, cu, cv = src[ok], cu[ok], cv[ok]
+    return torch.stack(
+        [
+            scatter_min(cu, src, h * w, fill=wc)[0],
+            scatter_min(cv, src, h * w, fill=hc)[0],
+            scatter_max(cu, src, h * w, fill=-1)[0] + 1,
+            scatter_max(cv, src, h * w, fill=-1)[0] + 1,
+        ],
+        dim=1,
+    )
+
+
+def _footprints_of(frame: Frame, cache: dict) -> Tensor:
+    """``pixel_footprints(frame)``, computed once per camera geometry."""
+    key = (
+        tuple(frame.depth.shape),
+        tuple(frame.rgb.shape),
+        tuple(frame.K.flatten().tolist()),
+        None if frame.rgb_K is None else tuple(frame.rgb_K.flatten().tolist()),
+    )
+    if key not in cache:
+        cache[key] = pixel_footprints(frame)
+    return cache[key]
+
+
+def mask_box(mask: Tensor) -> tuple[int, int, int, int] | None:
+    """``(x0, y0, x1, y1)`` box (x1/y1 exclusive) of a (H, W) bool mask; None when empty
+    (OpenMask3D's ``mask2box``).
+
+    Example:
+        >>> m = torch.zeros(4, 5, dtype=torch.bool); m[1:3, 2] = True
+        >>> mask_box(m)
+        (2, 1, 3, 3)
+    """
+    cols = torch.nonzero(mask.any(dim=0)).squeeze(1)
+    if cols.numel() == 0:
+        return None
+    rows = torch.nonzero(mask.any(dim=1)).squeeze(1)
+    return int(cols[0]), int(rows[0]), int(cols[-1]) + 1, int(rows[-1]) + 1
+
+
+def topk_views(
+    imap: InstanceMap,
+    frames: Sequence[Frame],
+    k: int = 5,
+    batch_size: int = 8,
+    vis_threshold: float = VIS_THRESHOLD,
+) -> Tensor:
+    """The k frames in which each instance's visible points hit most distinct depth pixels
+    (the released extractor's view selection; see the module docstring). Every frame is read
+    once.
+
+    Returns:
+        (K, k) int64 frame indices, best first (ties → lower frame index); -1 where fewer than k
+        frames see the instance at all.
+    """
+    if k < 1:
+        raise InputError(f"k must be >= 1; got {k}")
+    t = _check(imap, frames)
+    counts = torch.zeros((imap.num_instances, t), dtype=torch.int64)
+    for i, _, cnt, _, _ in _frame_pixels(imap, frames, batch_size, vis_threshold):
+        counts[:, i] = cnt
+    order = torch.sort(counts, dim=1, descending=True, stable=True).indices[:, :k]
+    seen = torch.gather(counts, 1, order) > 0
+    out = torch.where(seen, order, torch.full_like(order, -1))
+    if out.shape[1] < k:
+        out = torch.cat([out, out.new_full((out.shape[0], k - out.shape[1]), -1)], dim=1)
+    return out
+
+
+def topk_view_crops(
+    imap: InstanceMap,
+    frames: Sequence[Frame],
+    k: int = 5,
+    levels: int = 3,
+    expand: float = 0.1,
+    vis_threshold: float = VIS_THRESHOLD,
+    batch_size: int = 8,
+    shrink: Callable[[Tensor], Tensor] | None = None,
+    masker: Callable | None = None,
+) -> ViewCrops:
+    """The released extractor's crops: per instance its ``topk_views``, each cut around SAM's
+    mask from the view's visible pixels (``masker``, a ``PointPromptMasker``) or, without one,
+    around the visible pixels' footprint on the colour grid; ``levels`` boxes per view.
+
+    Frames stream in index order and are read once; each instance keeps its running top-k views
+    (most distinct pixels first, ties to the earlier frame). A view is cut (SAM, crops) once its
+    frame is ``batch_size`` frames old, if it is still among the top k then: a view pushed out by
+    a better one within that window costs nothing; one pushed out later was cut for nothing but
+    is dropped (a view that leaves the top k never returns, so every final view was cut). At most
+    K·k·levels crops, about ``2·batch_size`` frames and their views' pixel sets are held. SAM
+    embeds each frame once for all of its views to cut.
+
+    Args:
+        imap: the instance map (points and point_instance are used).
+        frames: the scene's frames (lazy).
+        k: views per instance (OpenMask3D: 5).
+        levels: crop levels per view (OpenMask3D: 3).
+        expand: expansion ratio per level (OpenMask3D: 0.1).
+        vis_threshold: the two-sided depth test, metres (released config 0.3, OpenMask3D 0.2).
+        batch_size: frames projected together, and the cut window.
+        shrink: applied to each crop as it is cut (``ClipEncoder.shrink``); None = keep it.
+        masker: ``masker(rgb, prompts, keys)`` → one (Hc, Wc) bool mask or None per view
+            (``ovmap.embed.remask.PointPromptMasker``); None = the pixels' box.
+
+    Returns:
+        ``ViewCrops`` ordered by frame, instance, level.
+    """
+    if k < 1:
+        raise InputError(f"k must be >= 1; got {k}")
+    if levels < 1:
+        raise InputError(f"levels must be >= 1; got {levels}")
+    _check(imap, frames)
+    kk = imap.num_instances
+    # Per instance, its top views so far as [count, frame, crops], best first; crops None = not
+    # cut yet (its frame is in the window).
+    best: list[list[list]] = [[] for _ in range(kk)]
+    kth = torch.zeros(kk, dtype=torch.int64)  # count a new view must beat (0 until k are held)
+    # Frames of the last batch_size with views still to cut: index → (frame, [(instance, pixels)]).
+    window: dict[int, tuple[Frame, list[tuple[int, Tensor]]]] = {}
+    footprint_cache: dict = {}
+    no_mask = [0]
+
+    def cut(f: int) -> None:
+        frame, views = window.pop(f)
+        kept = {i: view for i, _ in views for view in best[i] if view[1] == f}
+        views = [(i, pix) for i, pix in views if i in kept]
+        if not views:
+            return
+        fp = _footprints_of(frame, footprint_cache)
+        boxes, prompts = [], []
+        for _, pix in views:
+            own = fp[pix]  # (P, 4)
+            own = own[own[:, 2] > own[:, 0]]
+            boxes.append(
+                None
+                if own.numel() == 0
+                else (
+                    int(own[:, 0].min()),
+                    int(own[:, 1].min()),
+                    int(own[:, 2].max()),
+                    int(own[:, 3].max()),
+                )
+            )
+            # Each pixel prompts at its footprint's centre (itself when the grids are one).
+            centre = torch.stack([own[:, 0] + own[:, 2] - 1, own[:, 1] + own[:, 3] - 1], 1)
+            prompts.append(centre.double() / 2)  # (P, 2) (x, y)
+        if masker is not None:
+            masks = masker(frame.rgb, prompts, [(f, i) for i, _ in views])
+            for r, mask in enumerate(masks):
+                box = None if mask is None else mask_box(mask)
+                if box is None:
+                    no_mask[0] += boxes[r] is not None
+                else:
+                    boxes[r] = box
+        for (i, _), box in zip(views, boxes):
+            kept[i][2] = [] if box is None else _level_crops(frame.rgb, box, levels, expand, shrink)
+
+    for f, frame, cnt, offsets, pixels in _frame_pixels(imap, frames, batch_size, vis_threshold):
+        # Frames come in index order, so an equal count never displaces a kept (earlier) view.
+        for i in torch.nonzero(cnt > kth).squeeze(1).tolist():
+            c = int(cnt[i])
+            pix = pixels[offsets[i] : offsets[i + 1]].clone()
+            window.setdefault(f, (frame, []))[1].append((i, pix))
+            views = best[i]
+            at = next((p for p, (cv, _, _) in enumerate(views) if cv < c), len(views))
+            views.insert(at, [c, f, None])
+            del views[k:]
+            if len(views) == k:
+                kth[i] = views[-1][0]
+        for g in [g for g in window if g <= f - batch_size]:
+            cut(g)
+    for f in sorted(window):
+        cut(f)
+    if no_mask[0]:
+        log.info("embed: SAM gave no mask in %d views: their visible pixels' box", no_mask[0])
+    entries = sorted(
+        (f, i, lev, b, crop)
+        for i, views in enumerate(best)
+        for _, f, crops in views
+        for lev, b, crop in crops
+    )
+    return _view_crops(
+        [e[4] for e in entries],
+        [e[1] for e in entries],
+        [e[0] for e in entries],
+        [e[2] for e in entries],
+        [e[3] for e in entries],
+    )
+
+
+# --------------------------------------------------------------------------------------------
+# Point boxes (the best view's ``crop="points"`` and its fallback).
+
+
 def _in_image(px: Tensor, z: Tensor, height: int, width: int) -> Tensor:
     """Whether rounded pixels (..., 2) of points at depth ``z`` (...) lie in front, in the image."""
     u, v = px[..., 0], px[..., 1]
@@ -64,6 +434,9 @@ def _in_image(px: Tensor, z: Tensor, height: int, width: int) -> Tensor:
 def _visibility(points: Tensor, frames: Sequence[Frame], depth_tol: float | None):
     """(B, M) visibility and (B, M, 2) rounded colour pixels of ``points`` in B frames.
 
+    A point is visible when it projects inside the colour image in front of the camera and, with
+    a depth test, is not behind the frame's depth by more than ``depth_tol`` metres (pixels with
+    depth 0 = invalid never occlude). The depth test projects with the depth intrinsics ``K``.
     Frames must share colour and depth sizes (they are projected in one batch).
     """
     hc, wc = frames[0].rgb.shape[:2]
@@ -91,79 +464,42 @@ def _check(imap: InstanceMap, frames: Sequence[Frame]) -> int:
     return t
 
 
-def _frame_visibility(
-    imap: InstanceMap,
-    frames: Sequence[Frame],
-    batch_size: int,
-    depth_tol: float | None,
-    boxes: bool,
-) -> Iterator[tuple[int, Frame, Tensor, Tensor | None]]:
-    """Per frame, in index order and read once: ``(index, frame, counts (K,), boxes (K, 4))``.
+class _Segments(NamedTuple):
+    """Points sorted by instance: instance i's are ``order[offsets[i]:offsets[i + 1]]``."""
 
-    ``counts`` are each instance's visible points; ``boxes`` (when asked for) the
-    ``(x0, y0, x1, y1)`` colour-pixel box of those points, x1/y1 exclusive (0 where none).
-    All instance points are projected into ``batch_size`` frames at a time (frames of a batch
-    that share image sizes in one projection) and counted with one bincount.
-    """
-    kk = imap.num_instances
-    keep = imap.point_instance >= 0
-    pts, ids = imap.points[keep], imap.point_instance[keep]
-    for start in range(0, len(frames), batch_size):
-        loaded = [frames[i] for i in range(start, min(start + batch_size, len(frames)))]
-        groups: dict[tuple, list[int]] = {}
-        for j, f in enumerate(loaded):
-            groups.setdefault((tuple(f.rgb.shape), tuple(f.depth.shape)), []).append(j)
-        stats: dict[int, tuple[Tensor, Tensor | None]] = {}
-        for js in groups.values():
-            vis, px = _visibility(pts, [loaded[j] for j in js], depth_tol)  # (B, M)
-            b = len(js)
-            bins = (torch.arange(b).unsqueeze(1) * kk + ids.unsqueeze(0))[vis]  # (V,)
-            cnt = torch.bincount(bins, minlength=b * kk).reshape(b, kk)
-            box = None
-            if boxes:
-                u, v = px[..., 0][vis], px[..., 1][vis]
-                box = torch.stack(
-                    [
-                        scatter_min(u, bins, b * kk, fill=0)[0],
-                        scatter_min(v, bins, b * kk, fill=0)[0],
-                        scatter_max(u, bins, b * kk, fill=-1)[0] + 1,
-                        scatter_max(v, bins, b * kk, fill=-1)[0] + 1,
-                    ],
-                    dim=1,
-                ).reshape(b, kk, 4)
-            for r, j in enumerate(js):
-                stats[j] = cnt[r], None if box is None else box[r]
-        for j, frame in enumerate(loaded):
-            yield start + j, frame, *stats[j]
+    order: Tensor
+    offsets: Tensor
 
 
-def topk_views(
-    imap: InstanceMap,
-    frames: Sequence[Frame],
-    k: int = 5,
-    batch_size: int = 8,
-    depth_tol: float | None = DEPTH_TOL,
-) -> Tensor:
-    """The k frames seeing most of each instance's points (OpenMask3D's view selection).
+def _segments(imap: InstanceMap) -> _Segments:
+    pid = imap.point_instance
+    order = torch.argsort(pid, stable=True)
+    order = order[pid[order] >= 0]
+    offsets = torch.zeros(imap.num_instances + 1, dtype=torch.int64)
+    offsets[1:] = torch.cumsum(imap.instance_sizes(), 0)
+    return _Segments(order, offsets)
 
-    Every frame is read once (``_frame_visibility``).
 
-    Returns:
-        (K, k) int64 frame indices, best first (ties → lower frame index); -1 where fewer than k
-        frames see the instance at all.
-    """
-    if k < 1:
-        raise InputError(f"k must be >= 1; got {k}")
-    t = _check(imap, frames)
-    counts = torch.zeros((imap.num_instances, t), dtype=torch.int64)
-    for i, _, cnt, _ in _frame_visibility(imap, frames, batch_size, depth_tol, boxes=False):
-        counts[:, i] = cnt
-    order = torch.sort(counts, dim=1, descending=True, stable=True).indices[:, :k]
-    seen = torch.gather(counts, 1, order) > 0
-    out = torch.where(seen, order, torch.full_like(order, -1))
-    if out.shape[1] < k:
-        out = torch.cat([out, out.new_full((out.shape[0], k - out.shape[1]), -1)], dim=1)
-    return out
+def _point_boxes(
+    imap: InstanceMap, segs: _Segments, frame: Frame, insts: list[int], depth_tol: float | None
+) -> tuple[Tensor, list[tuple[int, int, int, int]]]:
+    """Visible point counts (n,) of instances ``insts`` in ``frame`` and their colour boxes."""
+    parts = [segs.order[segs.offsets[i] : segs.offsets[i + 1]] for i in insts]
+    sel = torch.cat(parts)
+    local = torch.repeat_interleave(
+        torch.arange(len(insts)), torch.tensor([len(s) for s in parts], dtype=torch.int64)
+    )
+    vis, px = _visibility(imap.points[sel], [frame], depth_tol)
+    vis, px = vis[0], px[0]
+    lv, u, v = local[vis], px[vis, 0], px[vis, 1]
+    n = len(insts)
+    cnt = torch.bincount(lv, minlength=n)
+    x0, _ = scatter_min(u, lv, n, fill=0)
+    x1, _ = scatter_max(u, lv, n, fill=0)
+    y0, _ = scatter_min(v, lv, n, fill=0)
+    y1, _ = scatter_max(v, lv, n, fill=0)
+    boxes = [(int(x0[j]), int(y0[j]), int(x1[j]) + 1, int(y1[j]) + 1) for j in range(n)]
+    return cnt, boxes
 
 
 def view_crops(
@@ -177,7 +513,9 @@ def view_crops(
     depth_tol: float | None = DEPTH_TOL,
     shrink: Callable[[Tensor], Tensor] | None = None,
 ) -> ViewCrops:
-    """Multi-level crops of instances in given views; each needed frame is read once.
+    """Multi-level crops around instances' visible projected points in given views (the colour
+    box of the points that project inside the colour image, in front, not occluded by more than
+    ``depth_tol``); each needed frame is read once.
 
     Args:
         imap: the instance map (points and point_instance are used).
@@ -195,6 +533,22 @@ def view_crops(
     """
     if levels < 1:
         raise InputError(f"levels must be >= 1; got {levels}")
+    instance_ids, views = _rows(imap, frames, views, instance_ids)
+    segs = _segments(imap)
+    rows, cols = torch.nonzero(views >= 0, as_tuple=True)
+    pair_inst, pair_frame = instance_ids[rows], views[rows, cols]
+    out = _Collector()
+    for f in torch.unique(pair_frame).tolist():
+        insts = torch.unique(pair_inst[pair_frame == f]).tolist()
+        frame = frames[f]
+        cnt, boxes = _point_boxes(imap, segs, frame, insts, depth_tol)
+        for j, i in enumerate(insts):
+            if int(cnt[j]) >= min_points:
+                out.add(i, f, _level_crops(frame.rgb, boxes[j], levels, expand, shrink))
+    return out.done()
+
+
+def _rows(imap, frames, views, instance_ids) -> tuple[Tensor, Tensor]:
     if instance_ids is None:
         instance_ids = torch.arange(imap.num_instances, dtype=torch.int64)
     instance_ids = torch.as_tensor(instance_ids, dtype=torch.int64).reshape(-1)
@@ -202,43 +556,163 @@ def view_crops(
     t = _check(imap, frames)
     if (views >= t).any():
         raise InputError(f"view indices must be < {t} frames; got {int(views.max())}")
-    # Points sorted by instance: segment i is order[offsets[i]:offsets[i + 1]].
-    pid = imap.point_instance
-    order = torch.argsort(pid, stable=True)
-    order = order[pid[order] >= 0]
-    offsets = torch.zeros(imap.num_instances + 1, dtype=torch.int64)
-    offsets[1:] = torch.cumsum(imap.instance_sizes(), 0)
-    rows, cols = torch.nonzero(views >= 0, as_tuple=True)
-    pair_inst, pair_frame = instance_ids[rows], views[rows, cols]
-    crops, inst_out, frame_out, level_out, boxes = [], [], [], [], []
-    for f in torch.unique(pair_frame).tolist():
-        insts = torch.unique(pair_inst[pair_frame == f]).tolist()
-        segs = [order[offsets[i] : offsets[i + 1]] for i in insts]
-        sel = torch.cat(segs)
-        local = torch.repeat_interleave(
-            torch.arange(len(insts)), torch.tensor([len(s) for s in segs])
+    return instance_ids, views
+
+
+class _Collector:
+    """Gathers (instance, frame, level crops) into a ``ViewCrops``."""
+
+    def __init__(self):
+        self.crops, self.instance, self.frame, self.level, self.boxes = [], [], [], [], []
+
+    def add(self, i: int, f: int, level_crops) -> None:
+        for lev, b, crop in level_crops:
+            self.crops.append(crop)
+            self.instance.append(i)
+            self.frame.append(f)
+            self.level.append(lev)
+            self.boxes.append(b)
+
+    def done(self) -> ViewCrops:
+        return _view_crops(self.crops, self.instance, self.frame, self.level, self.boxes)
+
+
+# --------------------------------------------------------------------------------------------
+# The paper's best view.
+
+
+def label_boxes(labels: Tensor, num_labels: int) -> Tensor:
+    """(M + 1, 4) int64 box ``(x0, y0, x1, y1)`` (x1/y1 exclusive) of each id 0..M of a label
+    image; an absent id gets ``(W, H, 0, 0)`` (x1 <= x0).
+
+    Args:
+        labels: (H, W) integer label image, 0 = none, 1..M.
+        num_labels: M.
+
+    Example:
+        >>> lab = torch.tensor([[0, 1, 1], [2, 0, 1]])
+        >>> label_boxes(lab, 3)[1:].tolist()
+        [[1, 0, 3, 2], [0, 1, 1, 2], [3, 2, 0, 0]]
+    """
+    if labels.ndim != 2:
+        raise InputError(f"labels must be (H, W); got {tuple(labels.shape)}")
+    h, w = labels.shape
+    ids = labels.reshape(-1).long()
+    keep = (ids >= 0) & (ids <= num_labels)
+    cu = torch.arange(w, device=labels.device).repeat(h)[keep]
+    cv = torch.arange(h, device=labels.device).repeat_interleave(w)[keep]
+    ids, m = ids[keep], num_labels + 1
+    return torch.stack(
+        [
+            scatter_min(cu, ids, m, fill=w)[0],
+            scatter_min(cv, ids, m, fill=h)[0],
+            scatter_max(cu, ids, m, fill=-1)[0] + 1,
+            scatter_max(cv, ids, m, fill=-1)[0] + 1,
+        ],
+        dim=1,
+    )
+
+
+def best_view_crops(
+    imap: InstanceMap,
+    frames: Sequence[Frame],
+    instance_ids: Tensor | None = None,
+    levels: int = 1,
+    expand: float = 0.1,
+    min_points: int = 5,
+    depth_tol: float | None = DEPTH_TOL,
+    shrink: Callable[[Tensor], Tensor] | None = None,
+    crop: str = "points",
+    segmenter: Callable[[Frame], Masks2D] | None = None,
+) -> ViewCrops:
+    """Crops of each instance in its best view (``imap.best_view``; -1 = no crop), the paper's
+    policy; each best frame is read, and segmented, once.
+
+    Args:
+        crop: ``"mask_box"`` = the box of the best 2D mask (id ``imap.best_label`` in
+            ``segmenter(frame)``, colour grid); ``"mask_box_masked"`` = that box with pixels
+            outside the mask set to black (0, 0, 0); ``"points"`` = the box of the visible
+            projected points (``view_crops``). Instances with ``best_label`` −1, or whose id is
+            not among the frame's masks, take the points' box (counted in the log).
+        segmenter: the frame → masks source that made the map (already prepared for the
+            scene); needed by the mask crops when an instance has a best mask.
+        The others as ``view_crops``; ``min_points`` applies to the points' boxes only.
+
+    Returns:
+        ``ViewCrops`` ordered by frame, then instance, then level.
+    """
+    if crop not in CROPS:
+        raise InputError(f"crop must be one of {', '.join(CROPS)}; got {crop!r}")
+    if levels < 1:
+        raise InputError(f"levels must be >= 1; got {levels}")
+    if instance_ids is None:
+        instance_ids = torch.arange(imap.num_instances, dtype=torch.int64)
+    instance_ids = torch.as_tensor(instance_ids, dtype=torch.int64).reshape(-1)
+    views = imap.best_view[instance_ids].unsqueeze(1)
+    if crop == "points":
+        return view_crops(
+            imap, frames, views, instance_ids, levels, expand, min_points, depth_tol, shrink
         )
+    instance_ids, views = _rows(imap, frames, views, instance_ids)
+    seen = views[:, 0] >= 0
+    inst, frame_of = instance_ids[seen], views[seen, 0]
+    label_of = imap.best_label[inst]
+    if segmenter is None and bool((label_of >= 1).any()):
+        raise InputError(
+            f"crop={crop!r} cuts the best 2D mask of each instance and needs the segmenter that "
+            "made the map: call the stage as stage(imap, scene, segmenter), or use crop='points'"
+        )
+    segs = _segments(imap)
+    out = _Collector()
+    unlabelled = int((label_of < 1).sum())
+    absent = 0
+    for f in torch.unique(frame_of).tolist():
+        here = frame_of == f
+        insts, labels = inst[here].tolist(), label_of[here].tolist()
         frame = frames[f]
-        vis, px = _visibility(imap.points[sel], [frame], depth_tol)
-        vis, px = vis[0], px[0]
-        lv, u, v = local[vis], px[vis, 0], px[vis, 1]
-        n = len(insts)
-        cnt = torch.bincount(lv, minlength=n)
-        x0, _ = scatter_min(u, lv, n, fill=0)
-        x1, _ = scatter_max(u, lv, n, fill=0)
-        y0, _ = scatter_min(v, lv, n, fill=0)
-        y1, _ = scatter_max(v, lv, n, fill=0)
-        for j, i in enumerate(insts):
-            if int(cnt[j]) < min_points:
-                continue
-            box = (int(x0[j]), int(y0[j]), int(x1[j]) + 1, int(y1[j]) + 1)
-            for lev, b, crop in _level_crops(frame.rgb, box, levels, expand, shrink):
-                crops.append(crop)
-                inst_out.append(i)
-                frame_out.append(f)
-                level_out.append(lev)
-                boxes.append(b)
-    return _view_crops(crops, inst_out, frame_out, level_out, boxes)
+        points_box = [i for i, lab in zip(insts, labels) if lab < 1]
+        mask_crops: dict[int, list] = {}
+        if len(points_box) < len(insts):
+            masks = segmenter(frame)
+            m = masks.num_masks
+            lab_img = masks.labels
+            boxes = label_boxes(lab_img, m)  # (M + 1, 4)
+            for i, lab in zip(insts, labels):
+                if lab < 1:
+                    continue
+                b = boxes[lab].tolist() if lab <= m else [0, 0, 0, 0]
+                if b[2] <= b[0]:
+                    absent += 1
+                    points_box.append(i)
+                    continue
+                keep = lab_img == lab if crop == "mask_box_masked" else None
+                mask_crops[i] = _level_crops(frame.rgb, tuple(b), levels, expand, shrink, keep)
+        if points_box:
+            points_box.sort()
+            cnt, pboxes = _point_boxes(imap, segs, frame, points_box, depth_tol)
+            for j, i in enumerate(points_box):
+                if int(cnt[j]) >= min_points:
+                    mask_crops[i] = _level_crops(frame.rgb, pboxes[j], levels, expand, shrink)
+        for i in sorted(mask_crops):
+            out.add(i, f, mask_crops[i])
+    if unlabelled:
+        log.info(
+            "embed: %d of %d instances have no best 2D mask (best_label -1): cropped by their "
+            "visible points' box",
+            unlabelled,
+            len(inst),
+        )
+    if absent:
+        log.warning(
+            "embed: the best 2D mask of %d instances is not among their frame's masks (is the "
+            "segmenter the one that made the map?): cropped by their visible points' box",
+            absent,
+        )
+    return out.done()
+
+
+# --------------------------------------------------------------------------------------------
+# Crops.
 
 
 def _level_crops(
@@ -247,9 +721,11 @@ def _level_crops(
     levels: int,
     expand: float,
     shrink: Callable[[Tensor], Tensor] | None = None,
+    keep: Tensor | None = None,
 ):
     """(level, box, crop) of OpenMask3D's multi-level crops around ``box`` (x0, y0, x1, y1);
-    each crop is a copy (not a view holding the frame), passed through ``shrink`` if given."""
+    each crop is a copy (not a view holding the frame), its pixels outside ``keep`` ((Hc, Wc)
+    bool, None = all kept) set to black, then passed through ``shrink`` if given."""
     hc, wc = rgb.shape[:2]
     bx0, by0, bx1, by1 = box
     out = []
@@ -258,7 +734,11 @@ def _level_crops(
         ey = int((by1 - by0) * expand) * lev
         b = (max(0, bx0 - ex), max(0, by0 - ey), min(wc, bx1 + ex), min(hc, by1 + ey))
         crop = rgb[b[1] : b[3], b[0] : b[2]]
-        out.append((lev, b, crop.clone() if shrink is None else _own(shrink(crop), rgb)))
+        if keep is not None:
+            crop = crop * keep[b[1] : b[3], b[0] : b[2], None].to(crop.dtype)  # a new tensor
+        elif shrink is None:
+            crop = crop.clone()
+        out.append((lev, b, crop if shrink is None else _own(shrink(crop), rgb)))
     return out
 
 
@@ -276,101 +756,4 @@ def _view_crops(crops, instance, frame, level, boxes) -> ViewCrops:
         frame=torch.tensor(frame, dtype=torch.int64),
         level=torch.tensor(level, dtype=torch.int64),
         boxes=torch.tensor(boxes, dtype=torch.int64).reshape(-1, 4),
-    )
-
-
-def topk_view_crops(
-    imap: InstanceMap,
-    frames: Sequence[Frame],
-    k: int = 5,
-    levels: int = 1,
-    expand: float = 0.1,
-    min_points: int = 5,
-    depth_tol: float | None = DEPTH_TOL,
-    batch_size: int = 8,
-    shrink: Callable[[Tensor], Tensor] | None = None,
-) -> ViewCrops:
-    """``view_crops(imap, frames, topk_views(imap, frames, k))`` reading every frame once.
-
-    Frames stream in index order; each instance keeps its running top-k views (most visible
-    points first, ties to the earlier frame). A view's crops are cut once its frame is
-    ``batch_size`` frames old, if the view is still among the top k then: a view pushed out by a
-    better one within that window (common, as an object comes into sight over consecutive
-    frames) costs no crop or ``shrink``. So at most K·k·levels crops and about ``2·batch_size``
-    frames are ever held, and no frame is read twice (the two-step form reads each chosen frame
-    again). ``shrink`` as in ``view_crops``.
-
-    Returns:
-        ``ViewCrops`` equal to the two-step form's, ordered by frame, instance, level.
-    """
-    if k < 1:
-        raise InputError(f"k must be >= 1; got {k}")
-    if levels < 1:
-        raise InputError(f"levels must be >= 1; got {levels}")
-    _check(imap, frames)
-    kk = imap.num_instances
-    # Per instance, its top views so far as [count, frame, crops], best first; crops None = not
-    # cut yet (its frame is in the window), [] = too few points for a crop.
-    best: list[list[list]] = [[] for _ in range(kk)]
-    kth = torch.zeros(kk, dtype=torch.int64)  # count a new view must beat (0 until k are held)
-    # Frames of the last batch_size with views still to cut: index → (frame, [(instance, box)]).
-    window: dict[int, tuple[Frame, list[tuple[int, tuple]]]] = {}
-
-    def cut(f: int) -> None:
-        frame, views = window.pop(f)
-        for i, box in views:
-            for view in best[i]:
-                if view[1] == f:  # still kept
-                    view[2] = _level_crops(frame.rgb, box, levels, expand, shrink)
-
-    for f, frame, cnt, box in _frame_visibility(imap, frames, batch_size, depth_tol, boxes=True):
-        # Frames come in index order, so an equal count never displaces a kept (earlier) view.
-        for i in torch.nonzero(cnt > kth).squeeze(1).tolist():
-            c = int(cnt[i])
-            if c >= min_points:
-                window.setdefault(f, (frame, []))[1].append((i, tuple(box[i].tolist())))
-            views = best[i]
-            at = next((p for p, (cv, _, _) in enumerate(views) if cv < c), len(views))
-            views.insert(at, [c, f, None if c >= min_points else []])
-            del views[k:]
-            if len(views) == k:
-                kth[i] = views[-1][0]
-        for g in [g for g in window if g <= f - batch_size]:
-            cut(g)
-    for f in sorted(window):
-        cut(f)
-    entries = sorted(
-        (f, i, lev, b, crop)
-        for i, views in enumerate(best)
-        for _, f, crops in views
-        for lev, b, crop in crops
-    )
-    return _view_crops(
-        [e[4] for e in entries],
-        [e[1] for e in entries],
-        [e[0] for e in entries],
-        [e[2] for e in entries],
-        [e[3] for e in entries],
-    )
-
-
-def best_view_crops(
-    imap: InstanceMap,
-    frames: Sequence[Frame],
-    instance_ids: Tensor | None = None,
-    levels: int = 1,
-    expand: float = 0.1,
-    min_points: int = 5,
-    depth_tol: float | None = DEPTH_TOL,
-    shrink: Callable[[Tensor], Tensor] | None = None,
-) -> ViewCrops:
-    """Crops of each instance in its best view (``imap.best_view``; -1 = no crop), the paper's
-    policy. Arguments as ``view_crops``; instances with fewer than ``min_points`` visible points
-    in their best view give no crop."""
-    if instance_ids is None:
-        instance_ids = torch.arange(imap.num_instances, dtype=torch.int64)
-    instance_ids = torch.as_tensor(instance_ids, dtype=torch.int64).reshape(-1)
-    views = imap.best_view[instance_ids].unsqueeze(1)
-    return view_crops(
-        imap, frames, views, instance_ids, levels, expand, min_points, depth_tol, shrink
     )

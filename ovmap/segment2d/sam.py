@@ -24,6 +24,30 @@ from ovmap.utils.device import resolve_device
 MODEL_TYPES = ("vit_h", "vit_l", "vit_b")
 
 
+def check_sam_args(model_type: str, checkpoint: str | None, random_weights: bool) -> None:
+    """Raises ``InputError`` for an unknown model type or a missing local checkpoint."""
+    if model_type not in MODEL_TYPES:
+        raise InputError(
+            f"unknown SAM model_type {model_type!r}; valid: {', '.join(MODEL_TYPES)}"
+        )
+    if checkpoint is None and not random_weights:
+        raise InputError(
+            "SAM needs a local checkpoint: set checkpoint=/path/sam_vit_h_4b8939.pth "
+            "(from the segment-anything release)"
+        )
+    if checkpoint is not None and not Path(checkpoint).is_file():
+        raise InputError("SAM checkpoint not found", path=checkpoint)
+
+
+def load_sam_model(model_type: str, checkpoint: str | None, device: str = "cpu"):
+    """The segment-anything ``Sam`` model from a local checkpoint (None = random weights, for
+    tests), on ``device`` in eval mode. Nothing is downloaded."""
+    from segment_anything import sam_model_registry
+
+    sam = sam_model_registry[model_type](checkpoint=checkpoint)
+    return sam.to(resolve_device(device)).eval()
+
+
 def masks_from_records(
     records: Sequence[dict],
     image_size: tuple[int, int],
@@ -86,17 +110,12 @@ class SamSegmenter(Segmenter):
         device: str = "cpu",
         random_weights: bool = False,
     ):
-        if model_type not in MODEL_TYPES:
-            raise InputError(
-                f"unknown SAM model_type {model_type!r}; valid: {', '.join(MODEL_TYPES)}"
-            )
-        if checkpoint is None and not random_weights:
+        if model_type in MODEL_TYPES and checkpoint is None and not random_weights:
             raise InputError(
                 "segmenter=sam needs a local checkpoint: set segmenter.checkpoint="
                 "/path/sam_vit_h_4b8939.pth (from the segment-anything release)"
             )
-        if checkpoint is not None and not Path(checkpoint).is_file():
-            raise InputError("SAM checkpoint not found", path=checkpoint)
+        check_sam_args(model_type, checkpoint, random_weights)
         self.model_type, self.checkpoint, self.device = model_type, checkpoint, device
         self.generator_args = dict(
             points_per_side=points_per_side,
@@ -111,10 +130,9 @@ class SamSegmenter(Segmenter):
 
     def _load(self):
         if self._generator is None:
-            from segment_anything import SamAutomaticMaskGenerator, sam_model_registry
+            from segment_anything import SamAutomaticMaskGenerator
 
-            sam = sam_model_registry[self.model_type](checkpoint=self.checkpoint)
-            sam.to(resolve_device(self.device)).eval()
+            sam = load_sam_model(self.model_type, self.checkpoint, self.device)
             self._generator = SamAutomaticMaskGenerator(sam, **self.generator_args)
         return self._generator
 

@@ -1,4 +1,8 @@
-"""View selection and crops (ovmap.embed.views) against naive loops and known geometry."""
+"""The paper's best-view crops by points (ovmap.embed.views) against naive loops and known geometry.
+
+The released extractor (``views=topk``) is tested in test_embed_topk.py, the mask crops in
+test_embed_mask_crops.py.
+"""
 
 from __future__ import annotations
 
@@ -6,7 +10,7 @@ import pytest
 import torch
 
 from ovmap.data.types import Frame, FrameSource, ListFrameSource
-from ovmap.embed.views import best_view_crops, topk_view_crops, topk_views, view_crops
+from ovmap.embed.views import best_view_crops, view_crops
 from ovmap.errors import InputError
 from ovmap.map import InstanceMap
 
@@ -47,32 +51,6 @@ def _naive_visible(points: torch.Tensor, frame: Frame, tol: float) -> torch.Tens
     d = torch.zeros_like(z)
     d[inside] = frame.depth[vd[inside], ud[inside]].double()
     return vis & ~(inside & (d > 0) & (z > d + tol))
-
-
-def test_topk_views_match_naive_loop(tiny, tiny_imap):
-    scene, _, _ = tiny
-    frames = CountingFrames(scene.frames)
-    got = topk_views(tiny_imap, frames, k=5, batch_size=7)
-    assert got.shape == (tiny_imap.num_instances, 5) and got.dtype == torch.int64
-    assert all(n == 1 for n in frames.loads.values()) and len(frames.loads) == len(frames)
-    counts = torch.zeros((tiny_imap.num_instances, len(frames)), dtype=torch.int64)
-    for t in range(len(frames)):
-        frame = scene.frames[t]
-        for i in range(tiny_imap.num_instances):
-            pts = tiny_imap.points[tiny_imap.point_instance == i]
-            counts[i, t] = int(_naive_visible(pts, frame, 0.25).sum())
-    for i in range(tiny_imap.num_instances):
-        ranked = sorted(range(len(frames)), key=lambda t: (-int(counts[i, t]), t))[:5]
-        expect = [t if counts[i, t] > 0 else -1 for t in ranked]
-        assert got[i].tolist() == expect
-    assert (got == -1).any()  # some objects are seen by fewer than 5 frames
-
-
-def test_topk_views_follow_gt_visibility(tiny, tiny_imap):
-    _, counts, _ = tiny
-    got = topk_views(tiny_imap, tiny[0].frames, k=1)[:, 0]
-    # the chosen frame sees the object in the GT render
-    assert (counts[torch.arange(len(got)), got] > 0).all()
 
 
 def test_best_view_crops_lie_where_the_object_projects(tiny, tiny_imap):
@@ -164,33 +142,6 @@ def test_view_crops_subset_and_errors(tiny, tiny_imap):
     assert len(best_view_crops(none, scene.frames).crops) == 0
 
 
-@pytest.mark.parametrize(("k", "levels", "batch_size"), [(5, 3, 7), (1, 1, 20), (3, 2, 1)])
-def test_topk_view_crops_equal_two_pass_and_read_each_frame_once(
-    tiny, tiny_imap, k, levels, batch_size
-):
-    scene, _, _ = tiny
-    frames = CountingFrames(scene.frames)
-    got = topk_view_crops(
-        tiny_imap, frames, k=k, levels=levels, min_points=30, batch_size=batch_size
-    )
-    assert sorted(frames.loads) == list(range(len(frames))) and set(frames.loads.values()) == {1}
-    views = topk_views(tiny_imap, scene.frames, k=k)
-    want = view_crops(tiny_imap, scene.frames, views, levels=levels, min_points=30)
-    assert len(got.crops) == len(want.crops) > 0
-    for name in ("instance", "frame", "level", "boxes"):
-        assert torch.equal(getattr(got, name), getattr(want, name)), name
-    assert all(torch.equal(a, b) for a, b in zip(got.crops, want.crops, strict=True))
-
-
-def test_topk_view_crops_ties_go_to_the_earlier_frame():
-    imap, frames = _two_square_scene()
-    same = ListFrameSource([frames[0], frames[0], frames[0]])  # three identical views
-    got = topk_view_crops(imap, same, k=2, depth_tol=None)
-    assert set(got.frame.tolist()) == {0, 1}
-    with pytest.raises(InputError, match="k must be"):
-        topk_view_crops(imap, same, k=0)
-
-
 def test_upscaled_colour_gives_scaled_boxes(tiny, tiny_imap):
     from ovmap.testing import upscale_colour
 
@@ -210,23 +161,18 @@ def test_upscaled_colour_gives_scaled_boxes(tiny, tiny_imap):
     ).all()
 
 
-def test_topk_view_crops_cut_only_views_that_outlive_the_window(tiny, tiny_imap):
+def test_point_boxes_match_naive_visibility(tiny, tiny_imap):
+    """The points' box is the box of the points ``_naive_visible`` finds (consistency with our
+    own reading of the rule, not fidelity to a peer)."""
     scene, _, _ = tiny
-    calls = []
-
-    def shrink(crop):
-        calls.append(crop.shape)
-        return crop
-
-    t = len(scene.frames)
-    kw = dict(k=2, levels=2, min_points=1, depth_tol=None)
-    want = topk_view_crops(tiny_imap, scene.frames, **kw)
-    # A window as long as the scene: every pushed-out view is dropped before it is cut.
-    whole = topk_view_crops(tiny_imap, scene.frames, batch_size=t, shrink=shrink, **kw)
-    assert len(calls) == len(whole.crops) == len(want.crops)
-    assert all(torch.equal(a, b) for a, b in zip(whole.crops, want.crops))
-    # A one-frame window cuts more (views later pushed out), yet returns the same crops.
-    calls.clear()
-    short = topk_view_crops(tiny_imap, scene.frames, batch_size=1, shrink=shrink, **kw)
-    assert len(calls) > len(short.crops)
-    assert torch.equal(short.boxes, want.boxes) and torch.equal(short.frame, want.frame)
+    vc = best_view_crops(tiny_imap, scene.frames, min_points=1)
+    for i, f, box in zip(vc.instance.tolist(), vc.frame.tolist(), vc.boxes.tolist()):
+        frame = scene.frames[f]
+        pts = tiny_imap.points[tiny_imap.point_instance == i]
+        vis = _naive_visible(pts, frame, 0.25)
+        T = frame.cam_to_world.double()
+        cam = (pts[vis].double() - T[:3, 3]) @ T[:3, :3]
+        K = frame.color_K.double()
+        u = torch.round(K[0, 0] * cam[:, 0] / cam[:, 2] + K[0, 2]).long()
+        v = torch.round(K[1, 1] * cam[:, 1] / cam[:, 2] + K[1, 2]).long()
+        assert box == [int(u.min()), int(v.min()), int(u.max()) + 1, int(v.max()) + 1]
