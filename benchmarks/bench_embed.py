@@ -101,7 +101,8 @@ def main() -> None:
     imap, scene, t_read, t_map = _ovmap_map(args.preset, args.device, args.colour_scale)
     stages = []
     for policy, kw in [
-        ("best, 1 level", dict(views="best", levels=1)),
+        # the points' box: the frames here carry no GT images, so the simulated masks cannot be redone
+        ("best, 1 level", dict(views="best", levels=1, crop="points")),
         ("topk 5, 3 levels", dict(views="topk", top_k=5, levels=3)),
     ]:
         runs = [(1, 0), (args.scene_batch, 0)] + [(args.scene_batch, w) for w in args.workers]

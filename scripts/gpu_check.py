@@ -122,15 +122,16 @@ def check_models(root: Path, scene: Scene) -> list:
     rows = []
     try:
         cfg = _cfg(root, scene.name, "cpu", [])
-        imap = instantiate(cfg.pipeline).run(scene, instantiate(cfg.segmenter))
+        segmenter = instantiate(cfg.segmenter)  # the embed stage's mask crops segment again
+        imap = instantiate(cfg.pipeline).run(scene, segmenter)
         cpu = load_open_clip("ViT-B-32", pretrained=None, device="cpu")
         gpu = load_open_clip("ViT-B-32", pretrained=None, device="cuda")
         gpu.model.load_state_dict(cpu.model.state_dict())
         for views in ("best", "topk"):
             kw = dict(views=views, top_k=5, levels=3 if views == "topk" else 1)
-            f_cpu = EmbedStage(cpu, **kw)(imap, scene)
+            f_cpu = EmbedStage(cpu, **kw)(imap, scene, segmenter)
             stage = EmbedStage(gpu, batch_size=64, **kw)
-            crops = stage.crops(imap, scene).crops
+            crops = stage.crops(imap, scene, segmenter).crops
             stage.encode_crops(crops[:4])  # warm-up
             speed = {}
             for b in (1, 64):
@@ -141,7 +142,7 @@ def check_models(root: Path, scene: Scene) -> list:
                 _sync()
                 speed[b] = len(crops) / (time.perf_counter() - t0)
             stage.batch_size = 64
-            f_gpu = stage(imap, scene)
+            f_gpu = stage(imap, scene, segmenter)
             diff = float((f_gpu - f_cpu).abs().max()) if f_cpu.numel() else 0.0
             rows.append(
                 {

@@ -27,9 +27,7 @@ MODEL_TYPES = ("vit_h", "vit_l", "vit_b")
 def check_sam_args(model_type: str, checkpoint: str | None, random_weights: bool) -> None:
     """Raises ``InputError`` for an unknown model type or a missing local checkpoint."""
     if model_type not in MODEL_TYPES:
-        raise InputError(
-            f"unknown SAM model_type {model_type!r}; valid: {', '.join(MODEL_TYPES)}"
-        )
+        raise InputError(f"unknown SAM model_type {model_type!r}; valid: {', '.join(MODEL_TYPES)}")
     if checkpoint is None and not random_weights:
         raise InputError(
             "SAM needs a local checkpoint: set checkpoint=/path/sam_vit_h_4b8939.pth "

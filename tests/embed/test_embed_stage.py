@@ -138,3 +138,110 @@ def test_large_crops_are_shrunk_as_cut_without_changing_features(b32, tiny, tiny
     assert max(c.shape[0] * c.shape[1] for c in raw.crops) > 4 * s * s
     assert torch.equal(raw.boxes, vc.boxes) and torch.equal(raw.instance, vc.instance)
     assert torch.equal(stage(tiny_imap, big), feats)
+
+
+def test_policy_defaults_and_bad_crop():
+    assert EmbedStage(MeanColour()).levels == 1  # the paper's one crop
+    assert EmbedStage(MeanColour(), views="topk").levels == 3  # OpenMask3D's
+    assert EmbedStage(MeanColour(), views="topk", levels=2).levels == 2
+    stage = EmbedStage(MeanColour())
+    assert (stage.crop, stage.vis_threshold, stage.sam) == ("mask_box", 0.3, None)
+    with pytest.raises(InputError, match="crop must be"):
+        EmbedStage(MeanColour(), crop="box")
+    with pytest.raises(InputError, match="vis_threshold"):
+        EmbedStage(MeanColour(), vis_threshold=-0.1)
+
+
+def test_config_composes_both_policies():
+    from hydra import compose, initialize_config_dir
+    from hydra.utils import instantiate
+
+    from ovmap.config import CONF_DIR, register_configs
+
+    register_configs()
+    enc = ["embed=clip", "embed.encoder.model=ViT-B-32", "embed.encoder.pretrained=null"]
+    with initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):
+        best = compose(config_name="config", overrides=enc)
+        topk = compose(config_name="config", overrides=[*enc, "embed.views=topk"])
+        masked = compose(config_name="config", overrides=[*enc, "embed.crop=mask_box_masked"])
+    assert best.embed.crop == "mask_box" and best.embed.levels is None
+    assert topk.embed.vis_threshold == 0.3 and topk.embed.sam.checkpoint is None
+    assert masked.embed.crop == "mask_box_masked"
+    stage = instantiate(topk.embed)
+    assert stage.views == "topk" and stage.levels == 3 and stage.sam is None
+    assert (stage.top_k, stage.expand) == (5, 0.1)
+
+
+class _GTSegmenter:
+    """The frame's GT instances as masks (dense GT index + 1); counts calls and prepares."""
+
+    def __init__(self, ids):
+        self.ids, self.calls, self.prepared = ids, [], 0
+
+    def prepare(self, scene):
+        self.prepared += 1
+
+    def __call__(self, frame):
+        from ovmap.data.types import Masks2D
+
+        self.calls.append(frame.index)
+        dense = torch.searchsorted(self.ids, frame.instance_ids) + 1
+        dense[frame.instance_ids == 0] = 0
+        return Masks2D(dense.to(torch.int32), torch.ones(len(self.ids)))
+
+
+def test_best_mask_box_end_to_end_with_open_clip(b32, tiny, tiny_imap):
+    scene, _, ids = tiny
+    imap = tiny_imap
+    imap.best_label = torch.arange(1, imap.num_instances + 1)
+    seg = _GTSegmenter(ids)
+    stage = EmbedStage(b32, views="best", batch_size=8)  # crop=mask_box
+    feats = stage(imap, scene, seg)
+    assert seg.prepared == 1 and sorted(seg.calls) == sorted(set(imap.best_view.tolist()))
+    assert feats.shape == (imap.num_instances, 512)
+    torch.testing.assert_close(feats.norm(dim=1), torch.ones(imap.num_instances))
+    vc = stage.crops(imap, scene, _GTSegmenter(ids))
+    want = torch.nn.functional.normalize(stage.encode_crops(vc.crops), dim=-1)
+    torch.testing.assert_close(feats[vc.instance], want, rtol=1e-5, atol=1e-6)  # one crop each
+    with pytest.raises(InputError, match="needs the segmenter"):
+        stage(imap, scene)
+    masked = EmbedStage(b32, crop="mask_box_masked", batch_size=8)(imap, scene, seg)
+    assert not torch.allclose(masked, feats)  # blanking changes what CLIP sees
+    points = EmbedStage(b32, crop="points", batch_size=8)
+    torch.testing.assert_close(points(imap, scene, seg), points(imap, scene))  # seg unused
+
+
+def test_topk_end_to_end_with_open_clip_and_sam(b32, tiny, tiny_imap):
+    from test_embed_topk import FakePredictor
+
+    from ovmap.embed.remask import PointPromptMasker
+
+    scene, _, _ = tiny
+    fake = FakePredictor()  # its scores cycle over 3 calls: 3 rounds give each view the same
+    sam = PointPromptMasker(fake, rounds=3, points=5)
+    stage = EmbedStage(b32, views="topk", top_k=1, batch_size=32, sam=sam)
+    feats = stage(tiny_imap, scene)
+    assert feats.shape == (tiny_imap.num_instances, 512) and len(fake.prompts) > 0
+    torch.testing.assert_close(feats.norm(dim=1), torch.ones(tiny_imap.num_instances))
+    vc = stage.crops(tiny_imap, scene)
+    assert set(vc.level.tolist()) == {0, 1, 2}
+    # the feature is the renormalised mean of the crops' normalised features (OpenMask3D's mean)
+    each = torch.nn.functional.normalize(stage.encode_crops(vc.crops), dim=-1)
+    for i in range(tiny_imap.num_instances):
+        mean = each[vc.instance == i].mean(0)
+        torch.testing.assert_close(feats[i], mean / mean.norm(), rtol=1e-4, atol=1e-5)
+    torch.testing.assert_close(stage(tiny_imap, scene), feats, rtol=0, atol=0)
+
+
+def test_topk_with_a_tiny_random_sam_is_reproducible(b32, tiny_sam):
+    from test_embed_topk import _two_instance_scene
+
+    from ovmap.data.types import Scene
+    from ovmap.embed.remask import PointPromptMasker
+
+    imap, frames = _two_instance_scene(2)
+    scene = Scene("two", imap.points, imap.colors, None, frames)
+    stage = EmbedStage(b32, views="topk", top_k=1, sam=PointPromptMasker(tiny_sam, 2, 5, seed=3))
+    feats = stage(imap, scene)
+    assert feats.shape == (2, 512)
+    torch.testing.assert_close(stage(imap, scene), feats, rtol=0, atol=0)
