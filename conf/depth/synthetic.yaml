@@ -1,4 +1,5 @@
-# Depth the lift uses: synthetic depth I_d' splatted from the scene cloud P.
+# Depth the lift uses: synthetic depth I_d' splatted from the scene cloud P (depth.rule,
+# paper | fill_holes, only matters for depth=supplemented).
 defaults:
   - depth_schema
   - _self_

@@ -141,34 +141,50 @@ def render_synthetic_depth(
     return render.depth
 
 
-def supplement_depth(raw: Tensor, synthetic: Tensor) -> Tensor:
-    """Supplemented depth I_sd, exactly the paper's eq. (1).
+SUPPLEMENT_RULES = ("paper", "fill_holes")
+"""How ``supplement_depth`` combines raw and synthetic depth: eq. (1) as written, or the
+released code's ``np.where(raw == 0, synthetic, raw)``."""
 
-    ``I_sd = I_d'`` where ``I_d == 0`` or ``I_d' == 0``, else ``I_d``: raw depth is kept
-    wherever both images have depth, and holes of the raw depth are filled from the synthetic
-    one. As written, the equation also gives 0 where the cloud has no point even if the raw
-    depth has one (a window the scan never reconstructed); that is harmless for lifting, which
-    can only attach points of P, and there are none to attach there.
+
+def supplement_depth(raw: Tensor, synthetic: Tensor, rule: str = "paper") -> Tensor:
+    """Supplemented depth I_sd: the paper's eq. (1), or the released code's hole filling.
+
+    ``rule="paper"`` is eq. (1) exactly: ``I_sd = I_d'`` where ``I_d == 0`` or ``I_d' == 0``,
+    else ``I_d``: raw depth is kept wherever both images have depth, and holes of the raw
+    depth are filled from the synthetic one. As written, the equation also gives 0 where the
+    cloud has no point even if the raw depth has one (a window the scan never reconstructed);
+    that is harmless for the projection lift, which can only attach points of P, and there are
+    none to attach there. ``rule="fill_holes"`` is the released code
+    (``np.where(raw == 0, synthetic, raw)``): synthetic depth only where raw depth is 0, raw
+    depth kept where the cloud has no point (those pixels then reach the unprojection lift).
 
     Args:
         raw: (B, H, W) float32 sensor depth I_d, metres, 0 = invalid.
         synthetic: (B, H, W) float32 synthetic depth I_d', metres, 0 = no point.
+        rule: ``paper`` or ``fill_holes``.
 
     Returns:
         (B, H, W) float32 supplemented depth I_sd, metres, 0 = invalid.
 
     Raises:
-        InputError: the two are not both (B, H, W) of one shape.
+        InputError: the two are not both (B, H, W) of one shape, or an unknown rule.
 
     Example:
         >>> raw = torch.tensor([[[0.0, 1.0, 1.0]]]); syn = torch.tensor([[[2.0, 2.0, 0.0]]])
-        >>> supplement_depth(raw, syn).tolist()
-        [[[2.0, 1.0, 0.0]]]
+        >>> supplement_depth(raw, syn).tolist(), supplement_depth(raw, syn, "fill_holes").tolist()
+        ([[[2.0, 1.0, 0.0]]], [[[2.0, 1.0, 1.0]]])
     """
+    if rule not in SUPPLEMENT_RULES:
+        raise InputError(
+            f"unknown supplement rule {rule!r}; valid rules: {', '.join(SUPPLEMENT_RULES)}"
+        )
     if raw.ndim != 3 or raw.shape != synthetic.shape:
         raise InputError(
             "raw and synthetic depth must both be (B, H, W) of one shape; "
             f"got {tuple(raw.shape)} and {tuple(synthetic.shape)}"
         )
     synthetic = synthetic.to(device=raw.device, dtype=raw.dtype)
-    return torch.where((raw == 0).logical_or_(synthetic == 0), synthetic, raw)
+    take_synthetic = raw == 0
+    if rule == "paper":
+        take_synthetic.logical_or_(synthetic == 0)
+    return torch.where(take_synthetic, synthetic, raw)

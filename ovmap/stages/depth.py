@@ -11,7 +11,12 @@ from torch import Tensor
 
 from ovmap.data.types import Frame, Scene
 from ovmap.errors import InputError
-from ovmap.ops.depth import estimate_point_spacing, render_synthetic_depth, supplement_depth
+from ovmap.ops.depth import (
+    SUPPLEMENT_RULES,
+    estimate_point_spacing,
+    render_synthetic_depth,
+    supplement_depth,
+)
 from ovmap.ops.geometry import vertex_normals
 from ovmap.utils.io import atomic_path
 
@@ -41,6 +46,10 @@ class DepthStage:
         cache_dir: when set, each frame's synthetic depth is kept in
             ``<cache_dir>/<scene>/depth-<key>/<frame>.npy``, ``key`` hashing the cloud, the pose,
             intrinsics and every splat setting, so sweeps over later stages render it once.
+        rule: how ``supplemented`` combines the two (``supplement_depth``): ``paper`` (eq. 1 as
+            written: synthetic where raw is 0 or synthetic is 0) or ``fill_holes`` (the released
+            code: synthetic only where raw is 0). Applied after the cache, so it is not part of
+            the cache key; the other modes ignore it.
 
     Example:
         >>> stage = DepthStage("raw")
@@ -58,6 +67,7 @@ class DepthStage:
         use_normals: bool = True,
         max_radius_px: int = 64,
         cache_dir: str | None = None,
+        rule: str = "paper",
     ):
         if mode not in MODES:
             raise InputError(f"unknown depth mode {mode!r}; valid modes: {', '.join(MODES)}")
@@ -65,9 +75,14 @@ class DepthStage:
             raise InputError(f"depth.spacing must be > 0 metres or None; got {spacing}")
         if not splat_scale > 0:
             raise InputError(f"depth.splat_scale must be > 0; got {splat_scale}")
+        if rule not in SUPPLEMENT_RULES:
+            raise InputError(
+                f"unknown depth.rule {rule!r}; valid rules: {', '.join(SUPPLEMENT_RULES)}"
+            )
         if int(max_radius_px) < 1:
             raise InputError(f"depth.max_radius_px must be >= 1; got {max_radius_px}")
         self.mode = mode
+        self.rule = rule
         self.spacing = spacing
         self.splat_scale = float(splat_scale)
         self.close = bool(close)
@@ -183,7 +198,7 @@ class DepthStage:
         if self.mode == "synthetic":
             return synthetic
         raw = torch.stack([f.depth for f in frames]).to(device=device, dtype=torch.float32)
-        return supplement_depth(raw, synthetic)
+        return supplement_depth(raw, synthetic, self.rule)
 
 
 def _frame_cache_name(frame: Frame) -> str:

@@ -145,6 +145,63 @@ def test_supplement_depth_is_equation_1():
         supplement_depth(raw, syn[:, :4])
 
 
+def test_supplement_depth_rules_on_a_hand_made_image():
+    """Both rules on one 2x3 image whose pixels cover every (raw, synthetic) zero pattern."""
+    raw = torch.tensor([[[0.0, 1.0, 1.0], [0.0, 1.5, 2.5]]])
+    syn = torch.tensor([[[2.0, 2.0, 0.0], [0.0, 1.4, 0.0]]])
+    paper = supplement_depth(raw, syn, rule="paper")
+    fill = supplement_depth(raw, syn, rule="fill_holes")
+    assert paper.tolist() == [[[2.0, 1.0, 0.0], [0.0, 1.5, 0.0]]]  # eq. 1: no point -> 0
+    assert fill.tolist() == [[[2.0, 1.0, 1.0], [0.0, 1.5, 2.5]]]  # raw kept where no point
+    assert torch.equal(supplement_depth(raw, syn), paper)  # the default is the paper's
+    with pytest.raises(InputError, match="paper, fill_holes"):
+        supplement_depth(raw, syn, rule="raw_first")
+
+
+def _naive_fill_holes(raw, syn):
+    out = torch.empty_like(raw)
+    for idx in torch.cartesian_prod(*(torch.arange(n) for n in raw.shape)).tolist():
+        d, ds = float(raw[tuple(idx)]), float(syn[tuple(idx)])
+        out[tuple(idx)] = ds if d == 0 else d
+    return out
+
+
+def test_supplement_depth_fill_holes_matches_naive_loop():
+    """Shows consistency with our reading of the released ``np.where(raw == 0, syn, raw)``."""
+    g = torch.Generator().manual_seed(2)
+    raw = torch.rand(2, 5, 6, generator=g) * 3
+    syn = torch.rand(2, 5, 6, generator=g) * 3
+    raw[torch.rand(raw.shape, generator=g) < 0.3] = 0
+    syn[torch.rand(syn.shape, generator=g) < 0.3] = 0
+    out = supplement_depth(raw, syn, rule="fill_holes")
+    assert torch.equal(out, _naive_fill_holes(raw, syn))
+    assert bool((out[(syn == 0) & (raw > 0)] > 0).all())
+
+
+def test_depth_stage_rule():
+    points, _, K, poses, s = _small_scene(2)
+    raw = torch.full((2, 18, 24), 1.5)
+    raw[0, :4] = 0
+    frames = [_frame(raw[b], K, poses[b], b) for b in range(2)]
+    syn = DepthStage("synthetic", spacing=s)(points, frames)
+    for rule in ("paper", "fill_holes"):
+        got = DepthStage("supplemented", spacing=s, rule=rule)(points, frames)
+        assert torch.equal(got, supplement_depth(raw, syn, rule=rule))
+    assert bool(((syn == 0) & (raw > 0)).any())  # the rules differ on this scene
+    with pytest.raises(InputError, match=r"depth\.rule"):
+        DepthStage(rule="nearest")
+
+
+def test_depth_rule_does_not_change_the_cache_key(tmp_path):
+    scene = make_synthetic_scene("tiny", seed=0, frames=2)
+    folders = []
+    for rule in ("paper", "fill_holes"):
+        stage = DepthStage("supplemented", cache_dir=str(tmp_path), rule=rule)
+        stage.prepare(scene)
+        folders.append(stage._cache_folder)
+    assert folders[0] == folders[1] and folders[0] is not None
+
+
 def test_estimate_point_spacing_mesh_and_cloud():
     from ovmap.data.synthetic.primitives import grid_rect
 
