@@ -25,7 +25,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from ovmap.ops.merge import TreeMerger, groups_per_frame, make_groups, merge_tree
+from ovmap.ops.merge import TreeMerger, make_groups, merge_tree
 from ovmap.ops.vote import vote_superpoints
 
 DEFAULT_OUT = Path(__file__).resolve().parent / "results" / "bench_merge.json"
@@ -69,7 +69,7 @@ def lifted_frames(preset: str, seed: int = 0):
     """Per-frame groups of a rendered, segmented and lifted synthetic scene."""
     from ovmap.data.synthetic import make_synthetic_scene
     from ovmap.segment2d.simulated import SimulatedSegmenter
-    from ovmap.stages.lift import LiftStage
+    from ovmap.stages.lift import LiftStage, groups_per_frame
 
     scene = make_synthetic_scene(preset, seed=seed)
     seg, lift = SimulatedSegmenter(seed=seed), LiftStage()

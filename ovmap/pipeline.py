@@ -12,12 +12,11 @@ from torch import Tensor
 from ovmap.data.types import Frame, Masks2D, Scene
 from ovmap.errors import InputError
 from ovmap.map import InstanceMap
-from ovmap.ops.merge import groups_per_frame
 from ovmap.ops.postprocess import relabel_instances
 from ovmap.ops.scatter import scatter_max
 from ovmap.segment2d.base import Segmenter
 from ovmap.stages.depth import DepthStage
-from ovmap.stages.lift import LiftStage
+from ovmap.stages.lift import LiftStage, groups_per_frame
 from ovmap.stages.merge import MergeStage
 from ovmap.stages.postprocess import PostprocessStage
 from ovmap.stages.superpoints import SuperpointStage
@@ -133,7 +132,9 @@ class FrameBaselinePipeline:
         )
         score_of = torch.cat(mask_scores).cpu() if mask_scores else torch.zeros(0)
         label_of = (
-            torch.cat(mask_labels).cpu().long() if mask_labels else torch.zeros(0, dtype=torch.int64)
+            torch.cat(mask_labels).cpu().long()
+            if mask_labels
+            else torch.zeros(0, dtype=torch.int64)
         )
         point_instance, kept = relabel_instances(best_mask.cpu(), offset, self.min_points)
         return InstanceMap(

@@ -129,6 +129,7 @@ def register_configs() -> None:
         MergeStage,
         PostprocessStage,
         SuperpointStage,
+        UnprojectLiftStage,
         VoteStage,
     )
 
@@ -148,6 +149,7 @@ def register_configs() -> None:
     cs.store(group="pipeline", name="ovmap_schema", node=schema_of(OVMapPipeline))
     cs.store(group="depth", name="depth_schema", node=schema_of(DepthStage))
     cs.store(group="lift", name="projection_schema", node=schema_of(LiftStage))
+    cs.store(group="lift", name="unproject_schema", node=schema_of(UnprojectLiftStage))
     cs.store(group="merge", name="merge_schema", node=schema_of(MergeStage))
     cs.store(group="superpoints", name="superpoints_schema", node=schema_of(SuperpointStage))
     cs.store(group="vote", name="vote_schema", node=schema_of(VoteStage))

@@ -99,6 +99,66 @@ def project_to_cameras(points: Tensor, K: Tensor, cam_to_world: Tensor) -> Proje
     return Projection(uv=uv, z=z)
 
 
+def points_near_frustum(
+    points: Tensor,
+    K: Tensor,
+    cam_to_world: Tensor,
+    image_size: tuple[int, int],
+    depth_range: Tensor,
+    margin: float,
+) -> Tensor:
+    """Which points lie within ``margin`` of each camera's pixel frustum (one GEMM).
+
+    The frustum of a camera is the set of points whose pixel coordinates lie in
+    ``[0, W-1] × [0, H-1]`` (the pixel centres) and whose depth lies in ``depth_range``. A point
+    passes when its signed distance to each of the six bounding planes is at least ``-margin``,
+    so every point within ``margin`` of a point inside the frustum passes (the test is
+    conservative: a few points a little farther pass too, near the frustum's edges).
+
+    Args:
+        points: (N, 3) world points in metres.
+        K: (B, 3, 3) or (3, 3) pixel intrinsics.
+        cam_to_world: (B, 4, 4) camera-to-world, OpenCV axes.
+        image_size: (H, W).
+        depth_range: (B, 2) nearest and farthest camera depth of each frustum, metres.
+        margin: metres a point may lie outside the frustum.
+
+    Returns:
+        (B, N) bool.
+
+    Example:
+        >>> K = torch.tensor([[2.0, 0, 1], [0, 2.0, 1], [0, 0, 1]])
+        >>> pts = torch.tensor([[0.0, 0, 1], [0.55, 0, 1], [0.8, 0, 1], [0, 0, 3]])  # edge: x = 0.5
+        >>> points_near_frustum(pts, K, torch.eye(4)[None], (3, 3), torch.tensor([[0.5, 2.0]]), 0.1)
+        tensor([[ True,  True, False, False]])
+    """
+    if points.ndim != 2 or points.shape[1] != 3:
+        raise InputError(f"points must be (N, 3); got {tuple(points.shape)}")
+    if cam_to_world.ndim != 3 or cam_to_world.shape[1:] != (4, 4):
+        raise InputError(f"cam_to_world must be (B, 4, 4); got {tuple(cam_to_world.shape)}")
+    b = cam_to_world.shape[0]
+    if depth_range.shape != (b, 2):
+        raise InputError(f"depth_range must be (B, 2) with B = {b}; got {tuple(depth_range.shape)}")
+    h, w = image_size
+    Kb = _batched(K, b).to(points.dtype)
+    k0, k1, k2 = Kb[:, 0], Kb[:, 1], Kb[:, 2]  # (B, 3); u·z = k0·p, v·z = k1·p, z = k2·p
+    zero = torch.zeros_like(k2)
+    z_axis = torch.stack([zero[:, 0], zero[:, 0], torch.ones_like(zero[:, 0])], dim=1)  # (B, 3)
+    normals = torch.stack(
+        [k0, (w - 1) * k2 - k0, k1, (h - 1) * k2 - k1, z_axis, -z_axis], dim=1
+    )  # (B, 6, 3) inward normals in camera coordinates (u >= 0, u <= W-1, v ..., near, far)
+    normals = normals / normals.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+    offset = torch.zeros(b, 6, dtype=points.dtype, device=points.device)
+    rng = depth_range.to(points.dtype)
+    offset[:, 4], offset[:, 5] = -rng[:, 0], rng[:, 1]
+    world_to_cam = inverse_transformation(cam_to_world.to(points.dtype))  # (B, 4, 4)
+    planes = torch.matmul(normals, world_to_cam[:, :3, :])  # (B, 6, 4) planes in world coords
+    planes[..., 3] += offset
+    homo = torch.cat([points, torch.ones_like(points[:, :1])], dim=1)  # (N, 4)
+    dist = homo @ planes.reshape(b * 6, 4).T  # (N, 6B) signed distances, metres
+    return (dist.reshape(-1, b, 6) >= -margin).all(dim=2).T  # (B, N)
+
+
 def look_at(eye: Tensor, target: Tensor, up: Tensor | None = None) -> Tensor:
     """Camera-to-world pose (4, 4) of an OpenCV camera at ``eye`` looking at ``target``.
 

@@ -1,14 +1,38 @@
-"""Lifting 2D masks onto the scene cloud: per-frame 3D masks as packed (point, mask) pairs."""
+"""Lifting 2D masks onto the scene cloud: per-frame 3D masks as packed (point, mask) pairs.
+
+Two lifts give the same ``LiftedMasks``: ``lift_masks_by_projection`` projects the cloud into
+each frame (a depth-consistency test), ``lift_masks_by_unprojection`` unprojects each frame's
+valid-depth pixels (the paper, Sec. III-A) and attaches every scene point to its nearest pixel
+point within a radius (the released code), optionally after the released per-frame cleanup
+(``voxelize_frame_cloud``, ``smooth_frame_labels``, ``filter_frame_masks``). Neighbour searches
+run on the CPU (scipy's cKDTree, float64); results come back on the inputs' device.
+"""
 
 from __future__ import annotations
 
+import math
 from typing import NamedTuple
 
+import numpy as np
 import torch
+from scipy.spatial import cKDTree
 from torch import Tensor
 
 from ovmap.errors import InputError
-from ovmap.ops.camera import project_to_cameras
+from ovmap.ops.camera import points_near_frustum, project_to_cameras, unproject_depth
+from ovmap.ops.postprocess import dbscan_clusters
+from ovmap.ops.scatter import scatter_count, scatter_max, scatter_min
+
+MEDIAN_OF = ("world_z", "depth")
+"""What ``filter_frame_masks`` takes the median of: world z (the released code) or camera depth."""
+
+FRACTION_SCOPES = ("mask", "frame")
+"""Whose largest piece sets ``filter_frame_masks``' size cut: each mask's own, or (the released
+code's bug) the first mask of the frame that is clustered."""
+
+SMALL_MASK_POINTS = 30
+"""Masks of at most this many points are clustered with ``small_eps`` when it is set (the
+released code: 0.5 m; reachable only with ``min_points`` < 30, its Replica setting 8)."""
 
 
 class LiftedMasks(NamedTuple):
@@ -84,8 +108,13 @@ def lift_masks_by_projection(
     d = depth.reshape(b, h * w)[frame, pix]
     lab = labels.reshape(b, h * w)[frame, pix].long()
     keep = (d > 0) & ((d - proj.z[frame, point]).abs() <= depth_tolerance) & (lab > 0)
-    frame, point, lab = frame[keep], point[keep], lab[keep]  # (E,)
+    return _pack(frame[keep], point[keep], lab[keep], labels)
 
+
+def _pack(frame: Tensor, point: Tensor, lab: Tensor, labels: Tensor) -> LiftedMasks:
+    """``LiftedMasks`` of (E,) attached (frame, point, label) triples, each pair at most once;
+    ``labels`` (B, H, W) gives the 2D masks' pixel counts."""
+    b = labels.shape[0]
     num_labels = int(labels.max()) + 1 if labels.numel() else 1
     key = frame * num_labels + lab
     mask_keys, mask_idx = torch.unique(key, return_inverse=True)  # (G,), (E,)
@@ -129,3 +158,484 @@ def keep_masks(lifted: LiftedMasks, keep: Tensor) -> LiftedMasks:
         lifted.pixel_count[keep],
         lifted.point_count[keep],
     )
+
+
+# ------------------------------------------------------------------------- unprojection lift
+
+
+class FrameCloud(NamedTuple):
+    """The valid-depth pixels of B frames as world points, packed frame after frame.
+
+    Points come in (frame, pixel raster) order; frame b's points are those with ``frame == b``.
+
+    Attributes:
+        xyz: (P, 3) float world points, metres.
+        frame: (P,) int64 batch position of each point, non-decreasing.
+        pixel: (P,) int64 flat pixel index ``v * W + u`` it was unprojected from.
+        depth: (P,) float its camera depth, metres (> 0).
+        label: (P,) int64 the 2D mask id of its pixel, 0 = none.
+    """
+
+    xyz: Tensor
+    frame: Tensor
+    pixel: Tensor
+    depth: Tensor
+    label: Tensor
+
+    @property
+    def num_points(self) -> int:
+        return int(self.frame.shape[0])
+
+    def select(self, keep: Tensor) -> FrameCloud:
+        """The points where ``keep`` ((P,) bool, or ascending (P',) int64 indices) selects."""
+        return FrameCloud(*(t[keep] for t in self))
+
+
+class MaskFilter(NamedTuple):
+    """Settings of ``filter_frame_masks``; the defaults are the released code's (ScanNet).
+
+    Attributes:
+        eps: DBSCAN radius, metres.
+        min_samples: DBSCAN core size (self included).
+        min_points: a mask needs more than this many points to be kept (Replica: 8).
+        max_median: a mask's median of ``median_of`` must be below this (metres); None = no cut.
+        median_of: ``world_z`` (the released code; height on ScanNet) or ``depth`` (camera z).
+        min_fraction: pieces under this fraction of the largest piece are dropped.
+        fraction_scope: ``mask`` (each mask's own largest piece) or ``frame`` (the released bug).
+        noise_as_label: the released handling of DBSCAN noise: it counts as a piece when the
+            largest one is found (it sets the size cut, and is kept when it is the largest).
+        small_eps: DBSCAN radius of masks of at most ``SMALL_MASK_POINTS`` points (release 0.5).
+    """
+
+    eps: float = 0.1
+    min_samples: int = 5
+    min_points: int = 50
+    max_median: float | None = 2.5
+    median_of: str = "world_z"
+    min_fraction: float = 0.6
+    fraction_scope: str = "mask"
+    noise_as_label: bool = True
+    small_eps: float | None = None
+
+
+class NearestFramePoint(NamedTuple):
+    """Scene points attached to their nearest frame-cloud point of each frame.
+
+    Attributes:
+        frame: (E,) int64 batch position.
+        point: (E,) int64 index into the scene cloud P; entries in (frame, point) order.
+        source: (E,) int64 index into the frame cloud of the nearest point of that frame.
+    """
+
+    frame: Tensor
+    point: Tensor
+    source: Tensor
+
+
+def unproject_labels(labels: Tensor, depth: Tensor, K: Tensor, cam_to_world: Tensor) -> FrameCloud:
+    """Unprojects every pixel with valid depth, carrying the mask id under it (paper III-A).
+
+    A pixel (u, v) with depth d becomes ``T · K⁻¹ · (u·d, v·d, d)``, pixel centres at integers.
+
+    Args:
+        labels: (B, H, W) int mask label images, 0 = none, 1..M = mask.
+        depth: (B, H, W) float metres, 0 = invalid (raw, synthetic or supplemented).
+        K: (B, 3, 3) or (3, 3) intrinsics of ``depth``/``labels``.
+        cam_to_world: (B, 4, 4) camera-to-world, OpenCV axes.
+
+    Returns:
+        ``FrameCloud`` of the B frames' valid pixels, on ``depth``'s device and dtype.
+
+    Example:
+        >>> K = torch.tensor([[1.0, 0, 0], [0, 1.0, 0], [0, 0, 1]])
+        >>> c = unproject_labels(torch.tensor([[[0, 2]]]), torch.tensor([[[1.0, 2.0]]]), K, torch.eye(4)[None])
+        >>> c.xyz.tolist(), c.label.tolist()
+        ([[0.0, 0.0, 1.0], [2.0, 0.0, 2.0]], [0, 2])
+    """
+    _check_images(labels, depth)
+    world = unproject_depth(depth, K, cam_to_world)  # (B, H, W, 3)
+    frame, v, u = (depth > 0).nonzero(as_tuple=True)  # (P,) raster order per frame
+    w = depth.shape[2]
+    return FrameCloud(
+        world[frame, v, u], frame, v * w + u, depth[frame, v, u], labels[frame, v, u].long()
+    )
+
+
+def voxelize_frame_cloud(cloud: FrameCloud, voxel_size: float) -> FrameCloud:
+    """Keeps one point per (frame, voxel): the one of the lowest pixel index.
+
+    Voxels are ``floor(xyz / voxel_size)`` cells of the world grid (the released code's
+    ``Voxelize``, whose pick inside a voxel follows an unstable sort; ours is the first pixel).
+
+    Args:
+        cloud: ``FrameCloud`` (P points).
+        voxel_size: voxel edge, metres (released: 0.03).
+
+    Returns:
+        ``FrameCloud`` of the kept points, in their original order.
+
+    Example:
+        >>> t = torch.tensor
+        >>> c = FrameCloud(t([[0.01, 0, 0], [0.02, 0, 0], [0.05, 0, 0]]), t([0, 0, 0]), t([0, 1, 2]), t([1.0, 1, 1]), t([1, 2, 2]))
+        >>> voxelize_frame_cloud(c, 0.03).label.tolist()
+        [1, 2]
+    """
+    if not (isinstance(voxel_size, int | float) and voxel_size > 0 and math.isfinite(voxel_size)):
+        raise InputError(f"voxel_size must be a positive number of metres; got {voxel_size!r}")
+    n = cloud.num_points
+    if n == 0:
+        return cloud
+    cell = torch.floor(cloud.xyz.to(torch.float64) / voxel_size).long()  # (P, 3)
+    cell = torch.cat([cloud.frame[:, None], cell - cell.min(dim=0).values], dim=1)  # (P, 4)
+    extent = (cell.max(dim=0).values + 1).tolist()
+    if math.prod(extent) < 2**62:  # one int64 key per (frame, voxel): a flat unique is fast
+        key = ((cell[:, 0] * extent[1] + cell[:, 1]) * extent[2] + cell[:, 2]) * extent[3]
+        _, voxel = torch.unique(key + cell[:, 3], return_inverse=True)  # (P,)
+    else:
+        _, voxel = torch.unique(cell, dim=0, return_inverse=True)
+    pos = torch.arange(n, device=cloud.frame.device)
+    first, _ = scatter_min(pos, voxel, int(voxel.max()) + 1, fill=n)  # (V,) lowest index
+    return cloud.select(torch.sort(first).values)
+
+
+def smooth_frame_labels(cloud: FrameCloud, k: int = 20) -> Tensor:
+    """kNN majority smoothing of the labels inside each frame (the released code's semantics).
+
+    Each point looks at its k nearest other points of its frame (all of them when the frame has
+    fewer); unlabelled neighbours (0) are ignored; it takes the most frequent label among the
+    rest, ties to the lowest id, and keeps its own label when no neighbour is labelled. So an
+    unlabelled point amid labelled ones gets a label. Unlike ``ovmap.ops.postprocess.knn_smooth``,
+    the point itself does not vote and unlabelled neighbours do not count. Equidistant
+    neighbours at the k-th place are chosen by the KD-tree, as in the released code.
+
+    Args:
+        cloud: ``FrameCloud`` (P points).
+        k: neighbours (released: 20).
+
+    Returns:
+        (P,) int64 smoothed labels, on the cloud's device.
+
+    Example:
+        >>> t = torch.tensor
+        >>> xyz = t([[0.0, 0, 0], [0.1, 0, 0], [0.2, 0, 0], [0.3, 0, 0]])
+        >>> c = FrameCloud(xyz, t([0, 0, 0, 0]), t([0, 1, 2, 3]), t([1.0] * 4), t([1, 2, 0, 1]))
+        >>> smooth_frame_labels(c, k=2).tolist()
+        [2, 1, 1, 2]
+    """
+    if isinstance(k, bool) or not isinstance(k, int) or k < 1:
+        raise InputError(f"smoothing k must be an int >= 1; got {k!r}")
+    n = cloud.num_points
+    if n <= 1:
+        return cloud.label.clone()
+    xyz = cloud.xyz.detach().cpu().to(torch.float64).numpy()
+    frame = cloud.frame.cpu()
+    label = cloud.label.cpu()
+    spacing = 2.0 * float(np.ptp(xyz, axis=0).max()) + 1.0  # frames farther apart than any pair
+    coords = np.concatenate([xyz, frame.numpy()[:, None] * spacing], axis=1)  # (P, 4)
+    kq = min(k + 1, n)
+    _, nbr = cKDTree(coords).query(coords, k=kq)
+    nbr = torch.from_numpy(np.asarray(nbr, dtype=np.int64).reshape(n, kq))  # (P, kq) by distance
+    is_self = nbr == torch.arange(n)[:, None]
+    is_self[~is_self.any(dim=1), -1] = True  # a coincident twin came first: drop the farthest
+    nbr = nbr[~is_self].view(n, kq - 1)  # (P, k')
+    votes = label[nbr]  # (P, k')
+    ok = (votes > 0) & (frame[nbr] == frame[:, None])  # labelled neighbours of the same frame
+    big = int(label.max()) + 1
+    ordered = torch.sort(torch.where(ok, votes, big), dim=1).values  # ignored ones sort last
+    count = torch.searchsorted(ordered, ordered, right=True) - torch.searchsorted(
+        ordered, ordered
+    )  # (P, k') frequency of each entry's label in its row
+    count = torch.where(ordered == big, 0, count)
+    best = torch.gather(ordered, 1, torch.argmax(count, dim=1, keepdim=True)).squeeze(1)
+    out = torch.where(count.amax(dim=1) > 0, best, label)  # first maximum = lowest tied label
+    return out.to(cloud.label.device)
+
+
+def filter_frame_masks(
+    cloud: FrameCloud,
+    eps: float = 0.1,
+    min_samples: int = 5,
+    min_points: int = 50,
+    max_median: float | None = 2.5,
+    median_of: str = "world_z",
+    min_fraction: float = 0.6,
+    fraction_scope: str = "mask",
+    noise_as_label: bool = True,
+    small_eps: float | None = None,
+) -> Tensor:
+    """The released per-frame mask cleanup: size and height tests, then DBSCAN pieces.
+
+    Every mask of every frame (points with one (frame, label)) at once:
+
+    1. it is kept only when it has more than ``min_points`` points and the median of its
+       points' ``median_of`` (world z, or camera depth) is below ``max_median``;
+    2. DBSCAN (``dbscan_clusters``: scikit-learn's labelling, ``eps``, ``min_samples``) splits it
+       into pieces and noise;
+    3. pieces of at least ``min_fraction`` × the largest piece are kept, and so is the largest
+       piece itself (ties: scikit-learn's lowest label). With ``noise_as_label`` (the released
+       code) the noise counts as a piece here: it can set the size cut, and when it is at least
+       as large as every piece (the released ``argmax`` over labels starting at -1) the noise
+       points are kept too. ``fraction_scope="frame"`` reproduces the released code's bug of
+       taking the size cut of the frame's first clustered mask (lowest id) for all its masks.
+
+    Points of rejected masks, dropped pieces and dropped noise lose their label (0); kept
+    points keep their mask's label (pieces of one mask stay one mask).
+
+    Args:
+        cloud: ``FrameCloud`` (P points) after any voxelization and smoothing.
+        eps, min_samples, min_points, max_median, median_of, min_fraction, fraction_scope,
+            noise_as_label, small_eps: see ``MaskFilter``.
+
+    Returns:
+        (P,) int64 labels, 0 where the cleanup removed the label.
+
+    Example:
+        >>> t = torch.tensor
+        >>> xyz = torch.cat([torch.rand(60, 3) * 0.1, torch.rand(6, 3) * 0.1 + 1.0])
+        >>> c = FrameCloud(xyz, torch.zeros(66, dtype=torch.long), torch.arange(66), torch.ones(66), torch.ones(66, dtype=torch.long))
+        >>> filter_frame_masks(c).tolist() == [1] * 60 + [0] * 6  # the small far piece goes
+        True
+    """
+    _check_filter_args(eps, min_samples, min_points, max_median, median_of, min_fraction)
+    if fraction_scope not in FRACTION_SCOPES:
+        raise InputError(
+            f"fraction_scope must be one of {', '.join(FRACTION_SCOPES)}; got {fraction_scope!r}"
+        )
+    if small_eps is not None and not small_eps > 0:
+        raise InputError(f"small_eps must be > 0 metres or None; got {small_eps}")
+    label = cloud.label
+    device = label.device
+    labelled = (label > 0).nonzero().squeeze(1)  # (E,)
+    if labelled.numel() == 0:
+        return label.clone()
+    num_labels = int(label.max()) + 1
+    mask_key, mask_of = torch.unique(
+        cloud.frame[labelled] * num_labels + label[labelled], return_inverse=True
+    )  # (G,), (E,) masks in (frame, label) order
+    g = int(mask_key.shape[0])
+    size = scatter_count(mask_of, g)  # (G,)
+    keep_mask = size > min_points
+    if max_median is not None:
+        value = cloud.xyz[labelled, 2] if median_of == "world_z" else cloud.depth[labelled]
+        keep_mask &= _group_median(value.to(torch.float64), mask_of, g) < max_median
+
+    # DBSCAN inside the masks that passed; the instance of a point is its mask.
+    inst = torch.full_like(label, -1)
+    sel = keep_mask[mask_of]
+    inst[labelled[sel]] = mask_of[sel]
+    if small_eps is None:
+        piece = dbscan_clusters(cloud.xyz, inst, eps, min_samples)  # (P,)
+    else:
+        small = (inst >= 0) & (size <= SMALL_MASK_POINTS)[inst.clamp_min(0)]
+        piece = dbscan_clusters(cloud.xyz, torch.where(small, -1, inst), eps, min_samples)
+        extra = dbscan_clusters(cloud.xyz, torch.where(small, inst, -1), small_eps, min_samples)
+        offset = int(piece.max()) + 1
+        piece = torch.where(extra >= 0, extra + offset, piece)
+    in_piece = piece >= 0
+    num_pieces = int(piece.max()) + 1
+    piece_mask = torch.full((num_pieces,), -1, dtype=torch.int64, device=device)
+    piece_mask[piece[in_piece]] = inst[in_piece]  # (C,) every piece lies in one mask
+    piece_size = scatter_count(piece[in_piece], num_pieces)  # (C,)
+    noise_point = (inst >= 0) & ~in_piece
+    noise = scatter_count(inst[noise_point], g)  # (G,)
+
+    # Largest piece of each mask, ties to the lowest id (= scikit-learn's lowest label).
+    ids = torch.arange(num_pieces, device=device)
+    rank = piece_size * (num_pieces + 1) + (num_pieces - ids)  # size first, then lower id
+    best, _ = scatter_max(rank, piece_mask.clamp_min(0), g, fill=0)  # (G,)
+    largest = best // (num_pieces + 1)  # 0 where a mask has no piece
+    best_piece = torch.where(largest > 0, num_pieces - best % (num_pieces + 1), -1)
+    if noise_as_label:
+        top = torch.maximum(largest, noise)
+        noise_wins = (noise > 0) & (noise >= largest)
+    else:
+        top, noise_wins = largest, torch.zeros_like(keep_mask)
+    cut = min_fraction * top.to(torch.float64)  # (G,)
+    if fraction_scope == "frame":  # the size cut of each frame's first clustered mask
+        frame_of = mask_key // num_labels
+        num_frames = int(frame_of.max()) + 1
+        cand = keep_mask.nonzero().squeeze(1)
+        first, _ = scatter_min(cand, frame_of[cand], num_frames, fill=g)
+        cut = torch.where(keep_mask, cut[first[frame_of].clamp_max(g - 1)], cut)
+    keep_piece = piece_size.to(torch.float64) >= cut[piece_mask]
+    keep_piece |= (ids == best_piece[piece_mask]) & ~noise_wins[piece_mask]
+    kept = torch.zeros_like(in_piece)
+    kept[in_piece] = keep_piece[piece[in_piece]]
+    kept[noise_point] = noise_wins[inst[noise_point]]
+    return torch.where(kept, label, 0)
+
+
+def attach_to_scene(
+    points: Tensor,
+    cloud: FrameCloud,
+    K: Tensor,
+    cam_to_world: Tensor,
+    image_size: tuple[int, int],
+    radius: float = 0.03,
+) -> NearestFramePoint:
+    """For every frame, attaches each scene point to its nearest frame-cloud point within ``radius``.
+
+    Scene points are first culled to each frame's frustum widened by ``radius``
+    (``points_near_frustum``, one GEMM on the inputs' device), which keeps every point that has
+    a frame point within ``radius``; the nearest-neighbour search (scipy's cKDTree, float64) runs
+    on the CPU for all frames at once (the frame index is a 4th coordinate, spaced farther apart
+    than ``radius``) and its result comes back on the inputs' device. A point at exactly
+    ``radius`` attaches (the released code drops only distances > 0.03); equidistant nearest
+    points are chosen by the KD-tree.
+
+    Args:
+        points: (N, 3) float scene cloud P, metres.
+        cloud: ``FrameCloud`` of B frames.
+        K: (B, 3, 3) or (3, 3) intrinsics the cloud was unprojected with.
+        cam_to_world: (B, 4, 4) its poses.
+        image_size: (H, W) of the unprojected images.
+        radius: metres (released: 0.03).
+
+    Returns:
+        ``NearestFramePoint``.
+
+    Example:
+        >>> t = torch.tensor
+        >>> c = FrameCloud(t([[0.0, 0, 1]]), t([0]), t([4]), t([1.0]), t([1]))
+        >>> K = t([[1.0, 0, 1], [0, 1.0, 1], [0, 0, 1]])
+        >>> attach_to_scene(t([[0.0, 0, 1.02], [0.0, 0, 1.1]]), c, K, torch.eye(4)[None], (3, 3)).point.tolist()
+        [0]
+    """
+    if not radius > 0:
+        raise InputError(f"radius must be > 0 metres; got {radius}")
+    if points.ndim != 2 or points.shape[1] != 3:
+        raise InputError(f"points must be (N, 3); got {tuple(points.shape)}")
+    device = points.device
+    b = cam_to_world.shape[0]
+    empty = torch.zeros(0, dtype=torch.int64, device=device)
+    n = cloud.num_points
+    if n == 0 or points.shape[0] == 0:
+        return NearestFramePoint(empty, empty, empty)
+    depth = cloud.depth.to(points.dtype)
+    near, _ = scatter_min(depth, cloud.frame, b, fill=math.inf)
+    far, _ = scatter_max(depth, cloud.frame, b, fill=-math.inf)
+    has = torch.isfinite(near)  # (B,) frames with points
+    rng = torch.stack([torch.where(has, near, 0.0), torch.where(has, far, 0.0)], dim=1)
+    inside = points_near_frustum(points, K, cam_to_world, image_size, rng, radius + 1e-6)
+    qf, qp = (inside & has[:, None]).nonzero(as_tuple=True)  # (Q,) candidate (frame, point)
+    if qf.numel() == 0:
+        return NearestFramePoint(empty, empty, empty)
+    spacing = 2.0 * radius + 1.0
+    data = torch.cat(
+        [cloud.xyz.to(torch.float64), cloud.frame[:, None].to(torch.float64) * spacing], dim=1
+    )
+    query = torch.cat(
+        [points[qp].to(torch.float64), qf[:, None].to(torch.float64) * spacing], dim=1
+    )
+    dist, idx = cKDTree(data.detach().cpu().numpy()).query(
+        query.detach().cpu().numpy(), k=1, distance_upper_bound=radius * (1 + 1e-9)
+    )
+    found = torch.from_numpy((idx < n) & (dist <= radius)).to(device)
+    source = torch.from_numpy(np.minimum(idx, n - 1).astype(np.int64)).to(device)
+    return NearestFramePoint(qf[found], qp[found], source[found])
+
+
+def lift_masks_by_unprojection(
+    points: Tensor,
+    labels: Tensor,
+    depth: Tensor,
+    K: Tensor,
+    cam_to_world: Tensor,
+    radius: float = 0.03,
+    *,
+    voxel_size: float | None = None,
+    smooth_k: int = 0,
+    mask_filter: MaskFilter | None = None,
+    drop_unlabelled: bool = False,
+) -> LiftedMasks:
+    """Lifts 2D masks by unprojecting the pixels and attaching P's points to them (paper III-A).
+
+    Each frame's valid-depth pixels become world points carrying their mask id
+    (``unproject_labels``); optionally the released code's per-frame cleanup runs on them, each
+    step on its own: ``voxel_size`` (``voxelize_frame_cloud``), ``smooth_k``
+    (``smooth_frame_labels``), ``mask_filter`` (``filter_frame_masks``). Then every scene point
+    joins the mask of its nearest pixel point of each frame within ``radius``
+    (``attach_to_scene``). A nearest point without a mask attaches the scene point to no mask:
+    unlabelled pixels stay in the cloud (the paper's plain lift) unless ``drop_unlabelled``
+    removes them first (the released code, whose cleanup keeps only labelled points), so that
+    scene points near them may attach to a labelled pixel a little farther away.
+
+    Args:
+        points: (N, 3) float32 scene cloud P, metres.
+        labels: (B, H, W) int mask label images, 0 = none, 1..M = mask.
+        depth: (B, H, W) float32 metres, 0 = invalid (raw, synthetic or supplemented).
+        K: (B, 3, 3) or (3, 3) intrinsics of ``depth``/``labels``.
+        cam_to_world: (B, 4, 4) camera-to-world, OpenCV axes.
+        radius: metres between a scene point and its nearest pixel point (released: 0.03).
+        voxel_size: voxelize each frame's cloud (released: 0.03); None = off.
+        smooth_k: kNN label smoothing inside each frame (released: 20); 0 = off.
+        mask_filter: the released size/height/DBSCAN cleanup (``MaskFilter()``); None = off.
+        drop_unlabelled: remove unlabelled pixel points before attaching.
+
+    Returns:
+        ``LiftedMasks`` as ``lift_masks_by_projection`` gives them: pixel counts of the 2D masks,
+        point counts of P's points attached; masks that attach no point are left out.
+
+    Example:
+        >>> pts = torch.tensor([[0.0, 0.0, 1.01], [0.0, 0.0, 2.0]])  # the second is behind
+        >>> lab = torch.ones(1, 3, 3, dtype=torch.int32); d = torch.ones(1, 3, 3)
+        >>> K = torch.tensor([[1.0, 0, 1], [0, 1.0, 1], [0, 0, 1]])
+        >>> lift_masks_by_unprojection(pts, lab, d, K, torch.eye(4)[None]).point_idx.tolist()
+        [0]
+    """
+    _check_images(labels, depth)
+    if not radius > 0:
+        raise InputError(f"radius must be > 0 metres; got {radius}")
+    if isinstance(smooth_k, bool) or not isinstance(smooth_k, int) or smooth_k < 0:
+        raise InputError(f"smooth_k must be an int >= 0 (0 = off); got {smooth_k!r}")
+    cloud = unproject_labels(labels, depth, K, cam_to_world)
+    if voxel_size is not None:
+        cloud = voxelize_frame_cloud(cloud, voxel_size)
+    if smooth_k:
+        cloud = cloud._replace(label=smooth_frame_labels(cloud, smooth_k))
+    if mask_filter is not None:
+        cloud = cloud._replace(label=filter_frame_masks(cloud, **mask_filter._asdict()))
+    if drop_unlabelled:
+        cloud = cloud.select(cloud.label > 0)
+    near = attach_to_scene(points, cloud, K, cam_to_world, tuple(labels.shape[1:]), radius)
+    lab = cloud.label[near.source]
+    keep = lab > 0
+    return _pack(near.frame[keep], near.point[keep], lab[keep], labels)
+
+
+def _check_images(labels: Tensor, depth: Tensor) -> None:
+    if labels.ndim != 3 or depth.shape != labels.shape:
+        raise InputError(
+            f"labels and depth must both be (B, H, W); got {tuple(labels.shape)} and {tuple(depth.shape)}"
+        )
+    if labels.is_floating_point() or labels.dtype == torch.bool:
+        raise InputError(f"labels must be an integer image; got {labels.dtype}")
+    if labels.numel() and int(labels.min()) < 0:
+        raise InputError(f"labels must be >= 0 (0 = no mask); got {int(labels.min())}")
+
+
+def _check_filter_args(eps, min_samples, min_points, max_median, median_of, min_fraction) -> None:
+    if not eps > 0:
+        raise InputError(f"DBSCAN eps must be > 0 metres; got {eps}")
+    if isinstance(min_samples, bool) or not isinstance(min_samples, int) or min_samples < 1:
+        raise InputError(f"DBSCAN min_samples must be an int >= 1; got {min_samples!r}")
+    if isinstance(min_points, bool) or not isinstance(min_points, int) or min_points < 0:
+        raise InputError(f"min_points must be an int >= 0; got {min_points!r}")
+    if max_median is not None and not math.isfinite(max_median):
+        raise InputError(f"max_median must be a number of metres or None; got {max_median}")
+    if median_of not in MEDIAN_OF:
+        raise InputError(f"median_of must be one of {', '.join(MEDIAN_OF)}; got {median_of!r}")
+    if not 0 <= min_fraction <= 1:
+        raise InputError(f"min_fraction must be in [0, 1]; got {min_fraction}")
+
+
+def _group_median(value: Tensor, group: Tensor, num_groups: int) -> Tensor:
+    """(G,) median of ``value`` (E,) per group (numpy's: the mean of the two middle values)."""
+    order = torch.argsort(value, stable=True)
+    order = order[torch.argsort(group[order], stable=True)]  # by group, then value
+    ordered = value[order]
+    count = scatter_count(group, num_groups)
+    start = torch.cumsum(count, 0) - count
+    lo = (start + (count - 1).clamp_min(0) // 2).clamp_max(max(value.shape[0] - 1, 0))
+    hi = (start + count // 2).clamp_max(max(value.shape[0] - 1, 0))
+    return torch.where(count > 0, (ordered[lo] + ordered[hi]) / 2, math.nan)

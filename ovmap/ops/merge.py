@@ -14,7 +14,7 @@ gives identical results (a test keeps them equal).
 from __future__ import annotations
 
 from collections.abc import Sequence
-from typing import Any, NamedTuple
+from typing import NamedTuple
 
 import numba
 import numpy as np
@@ -150,83 +150,6 @@ def empty_groups(device: torch.device | str | None = None) -> Groups:
     """
     z = torch.zeros(0, dtype=torch.int64, device=device)
     return Groups(z, z, z, torch.zeros(0, device=device), z, z)
-
-
-def groups_from_lift(lift_result: Any) -> Groups:
-    """Turns a ``LiftResult`` (ovmap.stages.lift) into canonical ``Groups``, one vote per entry.
-
-    Group g is the lift's mask g (masks of all the batch's frames, numbered in (frame, label)
-    order); its score is the lift's mask score, ``best_frame`` its frame's scene index and
-    ``best_label`` its 2D mask id.
-
-    Args:
-        lift_result: anything with ``lifted`` (``LiftedMasks``), ``scores`` (G,) and
-            ``frame_index`` (G,) attributes.
-
-    Example:
-        >>> from ovmap.ops.lift import LiftedMasks
-        >>> from ovmap.stages.lift import LiftResult
-        >>> t = torch.tensor
-        >>> lm = LiftedMasks(t([5, 3, 4]), t([1, 0, 0]), t([0, 0]), t([1, 2]), t([9, 9]), t([2, 1]))
-        >>> g = groups_from_lift(LiftResult(lm, t([11.0, 10.0]), t([30, 30])))
-        >>> g.point_idx.tolist(), g.group_idx.tolist(), g.best_label.tolist()
-        ([3, 4, 5], [0, 0, 1], [1, 2])
-    """
-    lifted = lift_result.lifted
-    return make_groups(
-        lifted.point_idx,
-        lifted.mask_idx,
-        lift_result.scores,
-        lift_result.frame_index,
-        lifted.mask_label,
-    )
-
-
-def groups_per_frame(lift_result: Any, num_frames: int | None = None) -> list[Groups]:
-    """Splits a batch's ``LiftResult`` into one ``Groups`` per frame (the merge tree's leaves).
-
-    Args:
-        lift_result: as for ``groups_from_lift``; masks are grouped by ``lifted.mask_frame``
-            (the batch position, masks numbered in frame order).
-        num_frames: B, the batch size; frames without masks give empty groups, so the tree's
-            pairing follows the frame order. Defaults to the last frame that has a mask + 1.
-
-    Returns:
-        B canonical ``Groups``, group ids restarting at 0 in each.
-
-    Example:
-        >>> from ovmap.ops.lift import LiftedMasks
-        >>> from ovmap.stages.lift import LiftResult
-        >>> t = torch.tensor
-        >>> lm = LiftedMasks(t([5, 3, 4]), t([1, 0, 0]), t([0, 2]), t([1, 1]), t([9, 9]), t([2, 1]))
-        >>> [f.point_idx.tolist() for f in groups_per_frame(LiftResult(lm, t([1.0, 2.0]), t([0, 2])), 3)]
-        [[3, 4], [], [5]]
-    """
-    whole = groups_from_lift(lift_result)
-    frame = lift_result.lifted.mask_frame.long()
-    if frame.numel() > 1 and bool((frame[1:] < frame[:-1]).any()):
-        raise InputError("lifted masks must be numbered in frame order (mask_frame non-decreasing)")
-    if num_frames is None:
-        num_frames = int(frame.max()) + 1 if frame.numel() else 0
-    device = frame.device
-    cut = torch.searchsorted(frame, torch.arange(num_frames + 1, device=device))  # (B+1,)
-    ptr = _group_ptr(whole.group_idx, whole.num_groups)
-    cut_l, ptr_l = cut.tolist(), ptr.tolist()
-    out = []
-    for f in range(num_frames):
-        g0, g1 = cut_l[f], cut_l[f + 1]
-        e0, e1 = ptr_l[g0], ptr_l[g1]
-        out.append(
-            Groups(
-                whole.point_idx[e0:e1],
-                whole.group_idx[e0:e1] - g0,
-                whole.votes[e0:e1],
-                whole.score[g0:g1],
-                whole.best_frame[g0:g1],
-                whole.best_label[g0:g1],
-            )
-        )
-    return out
 
 
 def concat_groups(groups: Sequence[Groups]) -> Groups:

@@ -182,6 +182,84 @@ def split_disconnected(
     return out
 
 
+def dbscan_clusters(
+    points: Tensor, point_instance: Tensor, eps: float = 0.1, min_samples: int = 5
+) -> Tensor:
+    """DBSCAN inside every instance at once, labelled exactly as scikit-learn labels it.
+
+    Core points and the clusters they form are those of ``split_disconnected``; only the
+    border points and the numbering follow scikit-learn's ``DBSCAN`` (its depth-first
+    ``dbscan_inner``): clusters are found in the order of their lowest core point, and a
+    border point belongs to the first cluster that reaches it, i.e. of the clusters with a core
+    point within ``eps`` the one whose lowest core point comes first (``split_disconnected``
+    gives it to its nearest core point instead). So on one instance the labels equal
+    ``DBSCAN(eps, min_samples=min_samples).fit(points).labels_`` (up to distances rounding at
+    exactly ``eps``), and several instances are just as many independent runs.
+
+    Args:
+        points: (N, 3) float cloud, metres.
+        point_instance: (N,) int64 instance per point, -1 = none (left out, labelled -1).
+        eps: neighbourhood radius in metres (a neighbour at exactly ``eps`` counts).
+        min_samples: points within ``eps`` (self included) that make a core point.
+
+    Returns:
+        (N,) int64 cluster ids 0..C-1 ordered by (instance, lowest core point), -1 for noise
+        and unassigned points. Within one instance the ids rank like scikit-learn's labels.
+
+    Example:
+        >>> pts = torch.tensor([[0.0, 0, 0], [0.05, 0, 0], [0.1, 0, 0], [3.0, 0, 0]])
+        >>> dbscan_clusters(pts, torch.tensor([0, 0, 0, 0]), eps=0.06, min_samples=3).tolist()
+        [0, 0, 0, -1]
+    """
+    _check_cloud(points, point_instance)
+    if not eps > 0:
+        raise InputError(f"DBSCAN eps must be > 0 metres; got {eps}")
+    if isinstance(min_samples, bool) or not isinstance(min_samples, int) or min_samples < 1:
+        raise InputError(f"DBSCAN min_samples must be an int >= 1; got {min_samples!r}")
+    device = point_instance.device
+    out = torch.full_like(point_instance, -1)
+    sel = (point_instance >= 0).nonzero().squeeze(1).cpu()  # (n,) assigned points, ascending
+    n = int(sel.shape[0])
+    if n == 0:
+        return out
+    xyz = points.detach().cpu()[sel].to(torch.float64).numpy()  # (n, 3)
+    _, inst = torch.unique(point_instance.cpu()[sel], return_inverse=True)  # (n,) rank
+    spacing = 2.0 * eps + float(np.ptp(xyz, axis=0).max())
+    coords = np.concatenate([xyz, inst.numpy()[:, None] * spacing], axis=1)  # (n, 4)
+    pairs = torch.from_numpy(
+        cKDTree(coords).query_pairs(eps, output_type="ndarray").astype(np.int64)
+    ).reshape(-1, 2)  # (M, 2) same-instance pairs within eps
+    i, j = pairs[:, 0], pairs[:, 1]
+    core = scatter_count(pairs.reshape(-1), n) + 1 >= min_samples  # (n,)
+    if not bool(core.any()):
+        return out
+    cc = core[i] & core[j]
+    graph = coo_matrix(
+        (np.ones(int(cc.sum()), np.int8), (i[cc].numpy(), j[cc].numpy())), shape=(n, n)
+    )
+    _, comp = connected_components(graph, directed=False)
+    comp = torch.from_numpy(comp.astype(np.int64))  # (n,) component (singletons for non-core)
+    pos = torch.arange(n)
+    num_comp = int(comp.max()) + 1
+    seed, _ = scatter_min(pos[core], comp[core], num_comp, fill=n)  # lowest core of each cluster
+    seed_of = torch.where(core, seed[comp], n)  # (n,) own cluster's seed; n = none yet
+    # A border point takes the cluster whose seed comes first among its core neighbours.
+    b1, b2 = ~core[i] & core[j], core[i] & ~core[j]
+    border = torch.cat([i[b1], j[b2]])
+    anchor = torch.cat([j[b1], i[b2]])
+    if border.numel():
+        first, _ = scatter_min(seed[comp[anchor]], border, n, fill=n)
+        seed_of = torch.where(core, seed_of, first)
+    # Cluster ids ordered by (instance, seed): seeds are positions in ascending point order.
+    has = seed_of < n
+    seeds = torch.unique(seed_of[has])  # ascending
+    order = torch.argsort(inst[seeds] * n + seeds)
+    rank = torch.full((n + 1,), -1, dtype=torch.int64)
+    rank[seeds[order]] = torch.arange(seeds.shape[0])
+    out[sel.to(device)] = rank[seed_of].to(device)
+    return out
+
+
 def knn_smooth(points: Tensor, point_instance: Tensor, k: int = 20) -> Tensor:
     """One vectorised pass of kNN majority smoothing of the instance labels.
 

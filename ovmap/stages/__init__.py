@@ -1,7 +1,7 @@
 """Thin stage classes, one per paper step, built by Hydra from plain hyperparameters."""
 
 from ovmap.stages.depth import DepthStage
-from ovmap.stages.lift import LiftStage
+from ovmap.stages.lift import LiftStage, UnprojectLiftStage
 from ovmap.stages.merge import MergeStage
 from ovmap.stages.postprocess import PostprocessStage
 from ovmap.stages.superpoints import SuperpointStage
@@ -13,5 +13,6 @@ __all__ = [
     "MergeStage",
     "PostprocessStage",
     "SuperpointStage",
+    "UnprojectLiftStage",
     "VoteStage",
 ]

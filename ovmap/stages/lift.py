@@ -1,4 +1,10 @@
-"""The lift stage: a batch of frames' 2D masks → 3D masks on the scene cloud, with scores."""
+"""The lift stages: a batch of frames' 2D masks → 3D masks on the scene cloud, with scores.
+
+``LiftStage`` (``lift=projection``) projects the cloud into the frames; ``UnprojectLiftStage``
+(``lift=unproject``) unprojects the pixels (paper Sec. III-A) with the released code's per-frame
+cleanup as options. Both give a ``LiftResult``; ``groups_per_frame`` turns it into the merge
+tree's leaves.
+"""
 
 from __future__ import annotations
 
@@ -10,7 +16,17 @@ from torch import Tensor
 from ovmap.data.types import Frame, Masks2D
 from ovmap.errors import InputError
 from ovmap.ops.image import resample_labels
-from ovmap.ops.lift import LiftedMasks, keep_masks, lift_masks_by_projection, mask_scores
+from ovmap.ops.lift import (
+    FRACTION_SCOPES,
+    MEDIAN_OF,
+    LiftedMasks,
+    MaskFilter,
+    keep_masks,
+    lift_masks_by_projection,
+    lift_masks_by_unprojection,
+    mask_scores,
+)
+from ovmap.ops.merge import Groups, make_groups
 
 
 def labels_on_depth_grid(masks: Masks2D, frame: Frame) -> Tensor:
@@ -36,29 +52,17 @@ class LiftResult:
     frame_index: Tensor
 
 
-class LiftStage:
-    """Lifts each frame's masks onto P by projecting P into the frame (depth-consistency test).
+class _BatchLift:
+    """What both lift stages share: stacking a batch, the min-points cut and the scores."""
 
-    Args:
-        depth_tolerance: metres between a point's depth and the pixel's depth to attach (3 cm).
-        alpha: weight of the 2D pixel count in the mask score.
-        beta: weight of the 3D point count in the mask score.
-        min_points: masks attaching fewer points are dropped.
-    """
+    alpha: float
+    beta: float
+    min_points: int
 
-    def __init__(
-        self,
-        depth_tolerance: float = 0.03,
-        alpha: float = 1.0,
-        beta: float = 1.0,
-        min_points: int = 1,
-    ):
-        if depth_tolerance <= 0:
-            raise InputError(f"lift.depth_tolerance must be > 0 metres; got {depth_tolerance}")
-        self.depth_tolerance = depth_tolerance
-        self.alpha = alpha
-        self.beta = beta
-        self.min_points = min_points
+    def _lift(
+        self, points: Tensor, labels: Tensor, depth: Tensor, K: Tensor, c2w: Tensor
+    ) -> LiftedMasks:
+        raise NotImplementedError
 
     def __call__(
         self,
@@ -85,11 +89,235 @@ class LiftStage:
         labels = torch.stack([labels_on_depth_grid(m, f) for m, f in zip(masks, frames)])
         K = torch.stack([f.K for f in frames]).to(points.dtype)
         c2w = torch.stack([f.cam_to_world for f in frames]).to(points.dtype)
-        lifted = lift_masks_by_projection(
-            points, labels, depth.to(points.dtype), K, c2w, self.depth_tolerance
-        )
+        lifted = self._lift(points, labels, depth.to(points.dtype), K, c2w)
         if self.min_points > 1:
             lifted = keep_masks(lifted, lifted.point_count >= self.min_points)
         scores = mask_scores(lifted.pixel_count, lifted.point_count, self.alpha, self.beta)
         index = torch.tensor([f.index for f in frames], dtype=torch.int64, device=points.device)
         return LiftResult(lifted, scores, index[lifted.mask_frame])
+
+
+class LiftStage(_BatchLift):
+    """Lifts each frame's masks onto P by projecting P into the frame (depth-consistency test).
+
+    Args:
+        depth_tolerance: metres between a point's depth and the pixel's depth to attach (3 cm).
+        alpha: weight of the 2D pixel count in the mask score.
+        beta: weight of the 3D point count in the mask score.
+        min_points: masks attaching fewer points are dropped.
+    """
+
+    def __init__(
+        self,
+        depth_tolerance: float = 0.03,
+        alpha: float = 1.0,
+        beta: float = 1.0,
+        min_points: int = 1,
+    ):
+        if depth_tolerance <= 0:
+            raise InputError(f"lift.depth_tolerance must be > 0 metres; got {depth_tolerance}")
+        self.depth_tolerance = depth_tolerance
+        self.alpha = alpha
+        self.beta = beta
+        self.min_points = min_points
+
+    def _lift(self, points, labels, depth, K, c2w) -> LiftedMasks:
+        return lift_masks_by_projection(points, labels, depth, K, c2w, self.depth_tolerance)
+
+
+class UnprojectLiftStage(_BatchLift):
+    """Lifts each frame's masks by unprojecting its pixels and attaching P's points to them.
+
+    The paper's 3D mask generation (Sec. III-A): valid-depth pixels → K⁻¹ → pose → world
+    points carrying the mask id; each scene point takes the mask of its nearest pixel point
+    within ``radius`` (DESIGN: 1-NN, 3 cm). The defaults are that plain lift; the released
+    code's per-frame cleanup is there step by step (``conf/lift/unproject_released.yaml`` turns
+    all of it on): voxelization, kNN label smoothing, dropping unlabelled points and the
+    size/height/DBSCAN mask filter (``ovmap.ops.lift.filter_frame_masks``). The neighbour
+    searches run on the CPU (scipy KD-trees) on any device; their results come back to it.
+
+    Args:
+        radius: metres from a scene point to its nearest pixel point to attach (3 cm).
+        alpha: weight of the 2D pixel count in the mask score.
+        beta: weight of the 3D point count in the mask score.
+        min_points: masks attaching fewer points of P are dropped.
+        voxel_size: voxelize each frame's cloud, one point per voxel (released: 0.03); None = off.
+        smooth_k: kNN label smoothing in each frame's cloud, the point itself left out and
+            unlabelled neighbours ignored (released: 20); 0 = off.
+        drop_unlabelled: remove pixel points without a mask before attaching (the released
+            cleanup keeps only labelled points); False = they stay, and a scene point nearest
+            to one joins no mask (the paper's plain lift).
+        dbscan: run the released per-mask filter: masks need more than ``dbscan_min_points``
+            points and a median ``dbscan_median_of`` below ``dbscan_max_median_z``, then DBSCAN
+            pieces under ``dbscan_min_fraction`` × the largest are dropped.
+        dbscan_eps: DBSCAN radius, metres (0.1).
+        dbscan_min_samples: DBSCAN core size, the point itself included (5).
+        dbscan_min_points: a mask needs more than this many points (ScanNet 50, Replica 8).
+        dbscan_max_median_z: median cut in metres (2.5); None = no cut.
+        dbscan_median_of: ``world_z`` (the released code: height on ScanNet) or ``depth``
+            (camera depth, as DESIGN.md words it).
+        dbscan_min_fraction: pieces smaller than this fraction of the largest are dropped (0.6).
+        dbscan_fraction_scope: ``mask`` (each mask's largest piece) or ``frame`` (the released
+            bug: the cut of the frame's first clustered mask serves all its masks).
+        dbscan_noise_as_label: the released code's noise handling: noise counts as a piece when
+            the largest is found, and is kept when it is the largest.
+        dbscan_small_eps: DBSCAN radius of masks of at most 30 points (released: 0.5; only
+            reachable with ``dbscan_min_points`` < 30); None = ``dbscan_eps`` for all.
+    """
+
+    def __init__(
+        self,
+        radius: float = 0.03,
+        alpha: float = 1.0,
+        beta: float = 1.0,
+        min_points: int = 1,
+        voxel_size: float | None = None,
+        smooth_k: int = 0,
+        drop_unlabelled: bool = False,
+        dbscan: bool = False,
+        dbscan_eps: float = 0.1,
+        dbscan_min_samples: int = 5,
+        dbscan_min_points: int = 50,
+        dbscan_max_median_z: float | None = 2.5,
+        dbscan_median_of: str = "world_z",
+        dbscan_min_fraction: float = 0.6,
+        dbscan_fraction_scope: str = "mask",
+        dbscan_noise_as_label: bool = True,
+        dbscan_small_eps: float | None = None,
+    ):
+        if not radius > 0:
+            raise InputError(f"lift.radius must be > 0 metres; got {radius}")
+        if voxel_size is not None and not voxel_size > 0:
+            raise InputError(f"lift.voxel_size must be > 0 metres or null; got {voxel_size}")
+        if isinstance(smooth_k, bool) or not isinstance(smooth_k, int) or smooth_k < 0:
+            raise InputError(f"lift.smooth_k must be an int >= 0 (0 = off); got {smooth_k!r}")
+        if dbscan_median_of not in MEDIAN_OF:
+            raise InputError(
+                f"lift.dbscan_median_of must be one of {', '.join(MEDIAN_OF)}; "
+                f"got {dbscan_median_of!r}"
+            )
+        if dbscan_fraction_scope not in FRACTION_SCOPES:
+            raise InputError(
+                f"lift.dbscan_fraction_scope must be one of {', '.join(FRACTION_SCOPES)}; "
+                f"got {dbscan_fraction_scope!r}"
+            )
+        if not dbscan_eps > 0 or (dbscan_small_eps is not None and not dbscan_small_eps > 0):
+            raise InputError(
+                f"lift.dbscan_eps and dbscan_small_eps must be > 0 metres; "
+                f"got {dbscan_eps} and {dbscan_small_eps}"
+            )
+        if int(dbscan_min_samples) < 1 or int(dbscan_min_points) < 0:
+            raise InputError(
+                "lift.dbscan_min_samples must be >= 1 and dbscan_min_points >= 0; "
+                f"got {dbscan_min_samples} and {dbscan_min_points}"
+            )
+        if not 0 <= dbscan_min_fraction <= 1:
+            raise InputError(
+                f"lift.dbscan_min_fraction must be in [0, 1]; got {dbscan_min_fraction}"
+            )
+        self.radius = float(radius)
+        self.alpha = alpha
+        self.beta = beta
+        self.min_points = min_points
+        self.voxel_size = None if voxel_size is None else float(voxel_size)
+        self.smooth_k = smooth_k
+        self.drop_unlabelled = bool(drop_unlabelled)
+        self.mask_filter = (
+            MaskFilter(
+                eps=float(dbscan_eps),
+                min_samples=int(dbscan_min_samples),
+                min_points=int(dbscan_min_points),
+                max_median=None if dbscan_max_median_z is None else float(dbscan_max_median_z),
+                median_of=dbscan_median_of,
+                min_fraction=float(dbscan_min_fraction),
+                fraction_scope=dbscan_fraction_scope,
+                noise_as_label=bool(dbscan_noise_as_label),
+                small_eps=None if dbscan_small_eps is None else float(dbscan_small_eps),
+            )
+            if dbscan
+            else None
+        )
+
+    def _lift(self, points, labels, depth, K, c2w) -> LiftedMasks:
+        return lift_masks_by_unprojection(
+            points,
+            labels,
+            depth,
+            K,
+            c2w,
+            self.radius,
+            voxel_size=self.voxel_size,
+            smooth_k=self.smooth_k,
+            mask_filter=self.mask_filter,
+            drop_unlabelled=self.drop_unlabelled,
+        )
+
+
+def groups_from_lift(lift_result: LiftResult) -> Groups:
+    """Turns a ``LiftResult`` into canonical ``Groups`` (ovmap.ops.merge), one vote per entry.
+
+    Group g is the lift's mask g (masks of all the batch's frames, numbered in (frame, label)
+    order); its score is the lift's mask score, ``best_frame`` its frame's scene index and
+    ``best_label`` its 2D mask id.
+
+    Example:
+        >>> t = torch.tensor
+        >>> lm = LiftedMasks(t([5, 3, 4]), t([1, 0, 0]), t([0, 0]), t([1, 2]), t([9, 9]), t([2, 1]))
+        >>> g = groups_from_lift(LiftResult(lm, t([11.0, 10.0]), t([30, 30])))
+        >>> g.point_idx.tolist(), g.group_idx.tolist(), g.best_label.tolist()
+        ([3, 4, 5], [0, 0, 1], [1, 2])
+    """
+    lifted = lift_result.lifted
+    return make_groups(
+        lifted.point_idx,
+        lifted.mask_idx,
+        lift_result.scores,
+        lift_result.frame_index,
+        lifted.mask_label,
+    )
+
+
+def groups_per_frame(lift_result: LiftResult, num_frames: int | None = None) -> list[Groups]:
+    """Splits a batch's ``LiftResult`` into one ``Groups`` per frame (the merge tree's leaves).
+
+    Args:
+        lift_result: as for ``groups_from_lift``; masks are grouped by ``lifted.mask_frame``
+            (the batch position, masks numbered in frame order).
+        num_frames: B, the batch size; frames without masks give empty groups, so the tree's
+            pairing follows the frame order. Defaults to the last frame that has a mask + 1.
+
+    Returns:
+        B canonical ``Groups``, group ids restarting at 0 in each.
+
+    Example:
+        >>> t = torch.tensor
+        >>> lm = LiftedMasks(t([5, 3, 4]), t([1, 0, 0]), t([0, 2]), t([1, 1]), t([9, 9]), t([2, 1]))
+        >>> [f.point_idx.tolist() for f in groups_per_frame(LiftResult(lm, t([1.0, 2.0]), t([0, 2])), 3)]
+        [[3, 4], [], [5]]
+    """
+    whole = groups_from_lift(lift_result)
+    frame = lift_result.lifted.mask_frame.long()
+    if frame.numel() > 1 and bool((frame[1:] < frame[:-1]).any()):
+        raise InputError("lifted masks must be numbered in frame order (mask_frame non-decreasing)")
+    if num_frames is None:
+        num_frames = int(frame.max()) + 1 if frame.numel() else 0
+    device = frame.device
+    cut = torch.searchsorted(frame, torch.arange(num_frames + 1, device=device))  # (B+1,)
+    sizes = whole.sizes()  # (G,) entries of each group (canonical: one run per group)
+    ptr = torch.cat([torch.zeros(1, dtype=torch.int64, device=device), torch.cumsum(sizes, 0)])
+    cut_l, ptr_l = cut.tolist(), ptr.tolist()
+    out = []
+    for f in range(num_frames):
+        g0, g1 = cut_l[f], cut_l[f + 1]
+        e0, e1 = ptr_l[g0], ptr_l[g1]
+        out.append(
+            Groups(
+                whole.point_idx[e0:e1],
+                whole.group_idx[e0:e1] - g0,
+                whole.votes[e0:e1],
+                whole.score[g0:g1],
+                whole.best_frame[g0:g1],
+                whole.best_label[g0:g1],
+            )
+        )
+    return out

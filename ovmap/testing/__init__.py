@@ -8,6 +8,9 @@ PIPELINE_VARIANTS: list[list[str]] = [
     [],
     ["depth=raw"],
     ["depth=synthetic"],
+    ["depth.rule=fill_holes"],
+    ["lift=unproject"],
+    ["lift=unproject_released"],
     ["merge=sam3d"],
     ["superpoints=none"],
     ["superpoints=precomputed"],
@@ -15,8 +18,9 @@ PIPELINE_VARIANTS: list[list[str]] = [
     ["experiment=frame_baseline"],
 ]
 """Hydra overrides (on top of ``experiment=ovmap_paper``) covering every stage option that runs
-different code on a device: each depth mode, both merge rules, each superpoint source, kNN
-smoothing and the frame baseline."""
+different code on a device: each depth mode and supplement rule, both lifts (and the
+unprojection lift's released cleanup), both merge rules, each superpoint source, kNN smoothing
+and the frame baseline."""
 
 __all__ = [
     "PIPELINE_VARIANTS",

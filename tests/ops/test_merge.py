@@ -14,8 +14,6 @@ from ovmap.ops.merge import (
     concat_groups,
     empty_groups,
     greedy_match,
-    groups_from_lift,
-    groups_per_frame,
     make_groups,
     merge_frame_pair,
     merge_tree,
@@ -23,7 +21,7 @@ from ovmap.ops.merge import (
     overlap_ratio,
     refine_voxel,
 )
-from ovmap.stages.lift import LiftResult
+from ovmap.stages.lift import LiftResult, groups_from_lift, groups_per_frame
 from ovmap.stages.merge import MergeStage
 
 BACKENDS = ["numba", "torch"]

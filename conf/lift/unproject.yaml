@@ -1,0 +1,26 @@
+# Lift 2D masks as the paper does (Sec. III-A): unproject each frame's valid-depth pixels
+# (K^-1, pose) to world points carrying their mask id; every scene point joins the mask of its
+# nearest pixel point within `radius` (1-NN, 3 cm, as the released code attaches them).
+# Unlabelled pixels stay in the cloud: a scene point nearest to one joins no mask.
+# The released per-frame cleanup is off here; lift=unproject_released turns it on, or switch
+# any step alone: lift.voxel_size=0.03 lift.smooth_k=20 lift.drop_unlabelled=true lift.dbscan=true
+defaults:
+  - unproject_schema
+  - _self_
+radius: 0.03
+alpha: 1.0
+beta: 1.0
+min_points: 1
+voxel_size: null  # off; the released code: 0.03 (one point per voxel, the first pixel)
+smooth_k: 0  # off; the released code: 20 (the point itself left out, unlabelled neighbours ignored)
+drop_unlabelled: false  # the released cleanup keeps labelled points only
+dbscan: false  # the released per-mask filter (settings below; they only matter when true)
+dbscan_eps: 0.1
+dbscan_min_samples: 5
+dbscan_min_points: 50  # a mask needs more points than this (the released Replica branch: 8)
+dbscan_max_median_z: 2.5  # metres; null = no cut
+dbscan_median_of: world_z  # world_z (the released code: height on ScanNet) | depth (camera z)
+dbscan_min_fraction: 0.6  # pieces under this fraction of the mask's largest piece are dropped
+dbscan_fraction_scope: mask  # mask | frame (the released bug: the frame's first mask sets the cut)
+dbscan_noise_as_label: true  # the released code: noise can set the cut and is kept when largest
+dbscan_small_eps: null  # the released code: 0.5 for masks of <= 30 points (Replica branch only)

@@ -1,0 +1,27 @@
+# The unprojection lift with the released OV-MAP code's per-frame cleanup (ScanNet branch):
+# voxelize each frame's cloud at 3 cm, kNN-20 label smoothing, then per mask: > 50 points and
+# median world z < 2.5 m, DBSCAN (eps 0.1, min 5), pieces < 0.6 x the largest dropped (plus the
+# largest label kept even when it is noise), unlabelled points removed; scene points take their
+# nearest remaining point's mask within 3 cm. One departure stays: the size cut is computed per
+# mask (the release computes it once, from the frame's first mask: dbscan_fraction_scope=frame).
+# For the release's Replica branch: lift.smooth_k=0 lift.dbscan_min_points=8 lift.dbscan_small_eps=0.5
+defaults:
+  - unproject_schema
+  - _self_
+radius: 0.03
+alpha: 1.0
+beta: 1.0
+min_points: 1
+voxel_size: 0.03
+smooth_k: 20
+drop_unlabelled: true
+dbscan: true
+dbscan_eps: 0.1
+dbscan_min_samples: 5
+dbscan_min_points: 50
+dbscan_max_median_z: 2.5
+dbscan_median_of: world_z
+dbscan_min_fraction: 0.6
+dbscan_fraction_scope: mask
+dbscan_noise_as_label: true
+dbscan_small_eps: null
