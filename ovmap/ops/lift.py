@@ -117,7 +117,7 @@ def _pack(frame: Tensor, point: Tensor, lab: Tensor, labels: Tensor) -> LiftedMa
     b = labels.shape[0]
     num_labels = int(labels.max()) + 1 if labels.numel() else 1
     key = frame * num_labels + lab
-    mask_keys, mask_idx = torch.unique(key, return_inverse=True)  # (G,), (E,)
+    mask_keys, mask_idx = _compact(key, b * num_labels)  # (G,), (E,)
     mask_frame, mask_label = mask_keys // num_labels, mask_keys % num_labels
     offsets = torch.arange(b, device=labels.device).view(b, 1) * num_labels
     pixel_hist = torch.bincount(
@@ -333,7 +333,8 @@ def smooth_frame_labels(cloud: FrameCloud, k: int = 20) -> Tensor:
     spacing = 2.0 * float(np.ptp(xyz, axis=0).max()) + 1.0  # frames farther apart than any pair
     coords = np.concatenate([xyz, frame.numpy()[:, None] * spacing], axis=1)  # (P, 4)
     kq = min(k + 1, n)
-    _, nbr = cKDTree(coords).query(coords, k=kq)
+    tree = cKDTree(coords, balanced_tree=False, compact_nodes=False)  # builds ~2x faster
+    _, nbr = tree.query(coords, k=kq)
     nbr = torch.from_numpy(np.asarray(nbr, dtype=np.int64).reshape(n, kq))  # (P, kq) by distance
     is_self = nbr == torch.arange(n)[:, None]
     is_self[~is_self.any(dim=1), -1] = True  # a coincident twin came first: drop the farthest
@@ -409,8 +410,9 @@ def filter_frame_masks(
     if labelled.numel() == 0:
         return label.clone()
     num_labels = int(label.max()) + 1
-    mask_key, mask_of = torch.unique(
-        cloud.frame[labelled] * num_labels + label[labelled], return_inverse=True
+    num_frames = int(cloud.frame.max()) + 1
+    mask_key, mask_of = _compact(
+        cloud.frame[labelled] * num_labels + label[labelled], num_frames * num_labels
     )  # (G,), (E,) masks in (frame, label) order
     g = int(mask_key.shape[0])
     size = scatter_count(mask_of, g)  # (G,)
@@ -453,7 +455,6 @@ def filter_frame_masks(
     cut = min_fraction * top.to(torch.float64)  # (G,)
     if fraction_scope == "frame":  # the size cut of each frame's first clustered mask
         frame_of = mask_key // num_labels
-        num_frames = int(frame_of.max()) + 1
         cand = keep_mask.nonzero().squeeze(1)
         first, _ = scatter_min(cand, frame_of[cand], num_frames, fill=g)
         cut = torch.where(keep_mask, cut[first[frame_of].clamp_max(g - 1)], cut)
@@ -527,7 +528,8 @@ def attach_to_scene(
     query = torch.cat(
         [points[qp].to(torch.float64), qf[:, None].to(torch.float64) * spacing], dim=1
     )
-    dist, idx = cKDTree(data.detach().cpu().numpy()).query(
+    tree = cKDTree(data.detach().cpu().numpy(), balanced_tree=False, compact_nodes=False)
+    dist, idx = tree.query(
         query.detach().cpu().numpy(), k=1, distance_upper_bound=radius * (1 + 1e-9)
     )
     found = torch.from_numpy((idx < n) & (dist <= radius)).to(device)
@@ -601,6 +603,14 @@ def lift_masks_by_unprojection(
     lab = cloud.label[near.source]
     keep = lab > 0
     return _pack(near.frame[keep], near.point[keep], lab[keep], labels)
+
+
+def _compact(key: Tensor, size: int) -> tuple[Tensor, Tensor]:
+    """``torch.unique(key, return_inverse=True)`` for int64 keys in ``[0, size)``, by counting
+    (much faster than sorting on the CPU when ``size`` is not far above ``len(key)``)."""
+    present = torch.bincount(key, minlength=size) > 0  # (size,)
+    rank = torch.cumsum(present, 0) - 1
+    return present.nonzero().squeeze(1), rank[key]
 
 
 def _check_images(labels: Tensor, depth: Tensor) -> None:
