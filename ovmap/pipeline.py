@@ -132,9 +132,7 @@ class FrameBaselinePipeline:
         )
         score_of = torch.cat(mask_scores).cpu() if mask_scores else torch.zeros(0)
         label_of = (
-            torch.cat(mask_labels).cpu().long()
-            if mask_labels
-            else torch.zeros(0, dtype=torch.int64)
+            torch.cat(mask_labels).cpu().long() if mask_labels else torch.zeros(0, dtype=torch.int64)
         )
         point_instance, kept = relabel_instances(best_mask.cpu(), offset, self.min_points)
         return InstanceMap(
