@@ -12,12 +12,11 @@ from torch import Tensor
 from ovmap.data.types import Frame, Masks2D, Scene
 from ovmap.errors import InputError
 from ovmap.map import InstanceMap
-from ovmap.ops.merge import groups_per_frame
 from ovmap.ops.postprocess import relabel_instances
 from ovmap.ops.scatter import scatter_max
 from ovmap.segment2d.base import Segmenter
 from ovmap.stages.depth import DepthStage
-from ovmap.stages.lift import LiftStage, labels_on_depth_grid
+from ovmap.stages.lift import LiftStage, groups_per_frame, labels_on_depth_grid
 from ovmap.stages.merge import MergeStage
 from ovmap.stages.postprocess import PostprocessStage
 from ovmap.stages.sam3d import SAM3DMergeStage

@@ -130,6 +130,7 @@ def register_configs() -> None:
         PostprocessStage,
         SAM3DMergeStage,
         SuperpointStage,
+        UnprojectLiftStage,
         VoteStage,
     )
 
@@ -150,6 +151,7 @@ def register_configs() -> None:
     cs.store(group="pipeline", name="sam3d_schema", node=schema_of(SAM3DPipeline))
     cs.store(group="depth", name="depth_schema", node=schema_of(DepthStage))
     cs.store(group="lift", name="projection_schema", node=schema_of(LiftStage))
+    cs.store(group="lift", name="unproject_schema", node=schema_of(UnprojectLiftStage))
     cs.store(group="merge", name="merge_schema", node=schema_of(MergeStage))
     cs.store(group="merge", name="sam3d_schema", node=schema_of(SAM3DMergeStage))
     cs.store(group="superpoints", name="superpoints_schema", node=schema_of(SuperpointStage))

@@ -1,7 +1,7 @@
 """Thin stage classes, one per paper step, built by Hydra from plain hyperparameters."""
 
 from ovmap.stages.depth import DepthStage
-from ovmap.stages.lift import LiftStage
+from ovmap.stages.lift import LiftStage, UnprojectLiftStage
 from ovmap.stages.merge import MergeStage
 from ovmap.stages.postprocess import PostprocessStage
 from ovmap.stages.sam3d import SAM3DMergeStage
@@ -15,5 +15,6 @@ __all__ = [
     "PostprocessStage",
     "SAM3DMergeStage",
     "SuperpointStage",
+    "UnprojectLiftStage",
     "VoteStage",
 ]

@@ -9,6 +9,9 @@ PIPELINE_VARIANTS: list[list[str]] = [
     ["depth=raw"],
     ["depth=synthetic"],
     ["merge.rule=min_ratio", "merge.threshold=0.5", "merge.compare=ge"],
+    ["depth.rule=fill_holes"],
+    ["lift=unproject"],
+    ["lift=unproject_released"],
     ["experiment=baseline_sam3d"],
     ["experiment=baseline_sam3d_ensemble"],
     ["superpoints=none"],
@@ -17,7 +20,8 @@ PIPELINE_VARIANTS: list[list[str]] = [
     ["experiment=frame_baseline"],
 ]
 """Hydra overrides (on top of ``experiment=ovmap_paper``) covering every stage option that runs
-different code on a device: each depth mode, both merge rules, each superpoint source, kNN
+different code on a device: each depth mode and supplement rule, both lifts (and the
+unprojection lift's released cleanup), each merge ratio, each superpoint source, kNN
 smoothing, the frame baseline and SAM3D as released (with and without its ensemble)."""
 
 __all__ = [

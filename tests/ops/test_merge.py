@@ -18,14 +18,12 @@ from ovmap.ops.lift import LiftedMasks
 from ovmap.ops.matching import greedy_match
 from ovmap.ops.merge import (
     TreeMerger,
-    groups_from_lift,
-    groups_per_frame,
     merge_frame_pair,
     merge_tree,
     refine_voxel,
 )
 from ovmap.ops.overlap import overlap_counts, overlap_ratio
-from ovmap.stages.lift import LiftResult
+from ovmap.stages.lift import LiftResult, groups_from_lift, groups_per_frame
 from ovmap.stages.merge import MergeStage
 
 BACKENDS = ["numba", "torch"]
