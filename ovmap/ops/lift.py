@@ -20,7 +20,7 @@ from torch import Tensor
 
 from ovmap.errors import InputError
 from ovmap.ops.camera import points_near_frustum, project_to_cameras, unproject_depth
-from ovmap.ops.postprocess import dbscan_clusters
+from ovmap.ops.postprocess import dbscan_clusters, knn_others, vote_labelled
 from ovmap.ops.scatter import scatter_count, scatter_max, scatter_min
 
 MEDIAN_OF = ("world_z", "depth")
@@ -332,23 +332,11 @@ def smooth_frame_labels(cloud: FrameCloud, k: int = 20) -> Tensor:
     label = cloud.label.cpu()
     spacing = 2.0 * float(np.ptp(xyz, axis=0).max()) + 1.0  # frames farther apart than any pair
     coords = np.concatenate([xyz, frame.numpy()[:, None] * spacing], axis=1)  # (P, 4)
-    kq = min(k + 1, n)
-    tree = cKDTree(coords, balanced_tree=False, compact_nodes=False)  # builds ~2x faster
-    _, nbr = tree.query(coords, k=kq)
-    nbr = torch.from_numpy(np.asarray(nbr, dtype=np.int64).reshape(n, kq))  # (P, kq) by distance
-    is_self = nbr == torch.arange(n)[:, None]
-    is_self[~is_self.any(dim=1), -1] = True  # a coincident twin came first: drop the farthest
-    nbr = nbr[~is_self].view(n, kq - 1)  # (P, k')
+    # unbalanced trees build ~2x faster
+    nbr = knn_others(coords, k, balanced_tree=False, compact_nodes=False)  # (P, k')
     votes = label[nbr]  # (P, k')
     ok = (votes > 0) & (frame[nbr] == frame[:, None])  # labelled neighbours of the same frame
-    big = int(label.max()) + 1
-    ordered = torch.sort(torch.where(ok, votes, big), dim=1).values  # ignored ones sort last
-    count = torch.searchsorted(ordered, ordered, right=True) - torch.searchsorted(
-        ordered, ordered
-    )  # (P, k') frequency of each entry's label in its row
-    count = torch.where(ordered == big, 0, count)
-    best = torch.gather(ordered, 1, torch.argmax(count, dim=1, keepdim=True)).squeeze(1)
-    out = torch.where(count.amax(dim=1) > 0, best, label)  # first maximum = lowest tied label
+    out = vote_labelled(votes, ok, label)
     return out.to(cloud.label.device)
 
 

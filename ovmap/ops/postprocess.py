@@ -328,23 +328,61 @@ def _knn_smooth_released(points: Tensor, point_instance: Tensor, k: int) -> Tens
     if n <= 1 or k < 1:
         return point_instance.clone()
     xyz = points.detach().cpu().to(torch.float64).numpy()
-    _, nbr = cKDTree(xyz).query(xyz, k=k + 1, workers=-1)  # (N, k+1) by distance, self first
-    nbr = torch.from_numpy(nbr.astype(np.int64)).reshape(n, k + 1)
-    # Leave the point itself out (it is first unless coincident points tie with it).
+    labels = point_instance.cpu()
+    nbr = knn_others(xyz, k)  # (N, k)
+    votes = labels[nbr]
+    return vote_labelled(votes, votes >= 0, labels).to(point_instance.device)
+
+
+def knn_others(coords: np.ndarray, k: int, **tree_kw) -> Tensor:
+    """(N, min(k, N-1)) int64 indices of each point's k nearest *other* points, by distance.
+
+    The point itself is left out (it comes first unless a coincident point ties with it; then
+    the farthest of the k + 1 is dropped instead), as the released code's
+    ``nearest_neighbor_smoothing`` does with ``neighbors[1:]``.
+
+    Args:
+        coords: (N, D) float64 coordinates (a 4th coordinate can keep frames apart).
+        k: neighbours wanted.
+        tree_kw: passed to scipy's ``cKDTree``.
+
+    Example:
+        >>> knn_others(np.array([[0.0], [1.0], [3.0]]), 1).tolist()
+        [[1], [0], [1]]
+    """
+    n = int(coords.shape[0])
+    kq = min(k + 1, n)
+    _, nbr = cKDTree(coords, **tree_kw).query(coords, k=kq)
+    nbr = torch.from_numpy(np.asarray(nbr, dtype=np.int64).reshape(n, kq))  # (N, kq)
     is_self = nbr == torch.arange(n)[:, None]
-    drop = torch.where(is_self.any(1), is_self.float().argmax(1), torch.full((n,), k))
-    keep = torch.ones_like(nbr, dtype=torch.bool)
-    keep[torch.arange(n), drop] = False
-    nbr = nbr[keep].reshape(n, k)
-    labels = point_instance.cpu()[nbr]  # (N, k)
-    ordered = torch.sort(labels, dim=1).values
-    count = torch.searchsorted(ordered, ordered, right=True) - torch.searchsorted(ordered, ordered)
-    count = torch.where(ordered >= 0, count, 0)  # unassigned neighbours do not vote
-    arg = torch.argmax(count, dim=1, keepdim=True)  # first max = lowest label among ties
-    best = torch.gather(ordered, 1, arg).squeeze(1)
-    none = torch.gather(count, 1, arg).squeeze(1) == 0
-    out = torch.where(none, point_instance.cpu(), best)
-    return out.to(point_instance.device)
+    is_self[~is_self.any(dim=1), -1] = True  # a coincident twin came first: drop the farthest
+    return nbr[~is_self].view(n, kq - 1)
+
+
+def vote_labelled(votes: Tensor, valid: Tensor, own: Tensor) -> Tensor:
+    """The most frequent valid vote of each row, ties to the lowest label; ``own`` where a row
+    has no valid vote (the released code's ``np.bincount(valid).argmax()``).
+
+    Args:
+        votes: (N, k) int64 labels of each point's neighbours.
+        valid: (N, k) bool which of them vote.
+        own: (N,) int64 each point's current label.
+
+    Example:
+        >>> v = torch.tensor([[3, 1, 3, 1], [-1, -1, 2, 5]])
+        >>> vote_labelled(v, v >= 0, torch.tensor([7, 7])).tolist()
+        [1, 2]
+    """
+    if votes.shape[1] == 0:
+        return own.clone()
+    big = int(votes.max()) + 1
+    ordered = torch.sort(torch.where(valid, votes, big), dim=1).values  # ignored ones sort last
+    count = torch.searchsorted(ordered, ordered, right=True) - torch.searchsorted(
+        ordered, ordered
+    )  # (N, k) frequency of each entry's label in its row
+    count = torch.where(ordered == big, 0, count)
+    best = torch.gather(ordered, 1, torch.argmax(count, dim=1, keepdim=True)).squeeze(1)
+    return torch.where(count.amax(dim=1) > 0, best, own)  # first maximum = lowest tied label
 
 
 def _first_index(label: Tensor) -> tuple[Tensor, Tensor]:
