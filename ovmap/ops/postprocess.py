@@ -10,7 +10,7 @@ import numpy as np
 import torch
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
-from scipy.spatial import cKDTree
+from scipy.spatial import KDTree, cKDTree
 from torch import Tensor
 
 from ovmap.errors import InputError
@@ -329,22 +329,26 @@ def _knn_smooth_released(points: Tensor, point_instance: Tensor, k: int) -> Tens
         return point_instance.clone()
     xyz = points.detach().cpu().to(torch.float64).numpy()
     labels = point_instance.cpu()
-    nbr = knn_others(xyz, k)  # (N, k)
+    nbr = knn_others(xyz, k, tree_cls=KDTree)  # (N, k), the release's tree and tie order
     votes = labels[nbr]
     return vote_labelled(votes, votes >= 0, labels).to(point_instance.device)
 
 
-def knn_others(coords: np.ndarray, k: int, **tree_kw) -> Tensor:
+def knn_others(coords: np.ndarray, k: int, tree_cls: type = cKDTree, **tree_kw) -> Tensor:
     """(N, min(k, N-1)) int64 indices of each point's k nearest *other* points, by distance.
 
-    The point itself is left out (it comes first unless a coincident point ties with it; then
-    the farthest of the k + 1 is dropped instead), as the released code's
-    ``nearest_neighbor_smoothing`` does with ``neighbors[1:]``.
+    The tree's first neighbour is left out, as the released code's
+    ``nearest_neighbor_smoothing`` does with ``neighbors[1:]``: that is the point itself, except
+    where coincident points tie at distance 0 and the tree lists a twin first; then the twin is
+    left out and the point votes for itself. Which of equidistant points come first is the
+    tree's choice, and ``scipy.spatial.KDTree`` (the release's) and ``cKDTree`` choose
+    differently on the same data: pass ``tree_cls=KDTree`` for the release's lists.
 
     Args:
         coords: (N, D) float64 coordinates (a 4th coordinate can keep frames apart).
         k: neighbours wanted.
-        tree_kw: passed to scipy's ``cKDTree``.
+        tree_cls: scipy's ``cKDTree`` (default) or ``KDTree`` (the release's tie order).
+        tree_kw: passed to the tree.
 
     Example:
         >>> knn_others(np.array([[0.0], [1.0], [3.0]]), 1).tolist()
@@ -352,11 +356,9 @@ def knn_others(coords: np.ndarray, k: int, **tree_kw) -> Tensor:
     """
     n = int(coords.shape[0])
     kq = min(k + 1, n)
-    _, nbr = cKDTree(coords, **tree_kw).query(coords, k=kq)
+    _, nbr = tree_cls(coords, **tree_kw).query(coords, k=kq)
     nbr = torch.from_numpy(np.asarray(nbr, dtype=np.int64).reshape(n, kq))  # (N, kq)
-    is_self = nbr == torch.arange(n)[:, None]
-    is_self[~is_self.any(dim=1), -1] = True  # a coincident twin came first: drop the farthest
-    return nbr[~is_self].view(n, kq - 1)
+    return nbr[:, 1:]  # the release's neighbors[1:], even when a twin came before the point
 
 
 def vote_labelled(votes: Tensor, valid: Tensor, own: Tensor) -> Tensor:

@@ -1,5 +1,6 @@
 """Post-processing: DBSCAN splitting and kNN smoothing against naive loops; removal; the stage."""
 
+import numpy as np
 import pytest
 import torch
 
@@ -182,6 +183,36 @@ def test_knn_smooth_released_matches_naive(seed, k):
     labels = torch.randint(-1, 4, (60,), generator=g)
     got = knn_smooth(points, labels, k=k, rule="released")
     assert got.tolist() == _naive_released_smoothing(points, labels, k).tolist()
+
+
+def _released_loop(points, labels, k):
+    """Transcription of the released ``nearest_neighbor_smoothing`` (scipy KDTree, literally
+    ``neighbors[1:]``, ``np.bincount(valid).argmax()``)."""
+    from scipy.spatial import KDTree
+
+    xyz, lab = points.double().numpy(), labels.numpy()
+    _, ind = KDTree(xyz).query(xyz, k=min(k + 1, len(lab)))
+    out = lab.copy()
+    for i, nbrs in enumerate(ind):
+        nl = lab[nbrs[1:]]
+        valid = nl[nl >= 0]
+        if len(valid):
+            out[i] = np.bincount(valid).argmax()
+    return out, ind
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_knn_smooth_released_drops_the_first_neighbour_like_the_release(seed):
+    # Coincident points (meshes with unshared vertices; the synthetic scenes have ~2 % of them):
+    # the release drops the KD-tree's first neighbour, which is then sometimes a twin, not the
+    # point itself (consistency with a transcription of the release's loop).
+    g = torch.Generator().manual_seed(seed)
+    base = torch.rand(80, 3, generator=g, dtype=torch.float64).float()
+    points = torch.cat([base, base[:30], base[:10]])  # twins and triplets
+    labels = torch.randint(-1, 5, (points.shape[0],), generator=g)
+    want, ind = _released_loop(points, labels, 6)
+    assert (ind[:, 0] != np.arange(len(ind))).any()  # the tie case is exercised
+    assert knn_smooth(points, labels, k=6, rule="released").tolist() == want.tolist()
 
 
 def test_knn_rule_is_checked_and_reaches_the_stage():
