@@ -4,7 +4,8 @@
 #   depth     supplemented, synthetic depth only where raw depth is 0 (np.where(raw == 0, syn, raw));
 #   lift      each frame's valid pixels unprojected, voxelized at 3 cm, kNN-20 label smoothing,
 #             per-mask size / height / DBSCAN filter, scene points 1-NN within 3 cm;
-#   merge     the OR tree with OR >= 0.2 (the build script's "lo2");
+#   merge     the OR tree with OR >= 0.2 (the build script's "lo2"), over the frames that keep
+#             some mask (a frame whose filtered cloud is empty leaves the pairing);
 #   vote      dominant group per ScanNet Segmentator superpoint (kThresh 0.05, segMinVerts 20);
 #   post      kNN-80 smoothing that ignores unlabelled neighbours and leaves the point out, then
 #             instances < 50 points removed (no DBSCAN split at the end).
@@ -23,6 +24,7 @@ merge:
   rule: ovmap
   threshold: 0.2
   compare: ge
+  skip_empty_frames: true
 postprocess:
   dbscan_eps: null
   knn_smoothing_k: 80

@@ -10,3 +10,4 @@ rule: ovmap
 threshold: 0.3  # the released evaluation setting; its build script used 0.2 (with compare: ge)
 compare: gt
 refine_voxel: null
+skip_empty_frames: false  # true = frames without groups leave the pairing (the released code)

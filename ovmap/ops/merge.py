@@ -218,6 +218,10 @@ class TreeMerger:
 
     Args:
         threshold, rule, backend, compare: see ``merge_frame_pair``.
+        skip_empty: frames without groups are left out of the tree, so the pairing runs over
+            the frames that have some (the released code drops a frame whose filtered cloud is
+            empty before its tree); False = they are empty leaves and the pairing follows the
+            frame order.
 
     Example:
         >>> t, one = torch.tensor, torch.ones(1)
@@ -234,13 +238,16 @@ class TreeMerger:
         rule: str = "ovmap",
         backend: str | None = None,
         compare: str = "gt",
+        skip_empty: bool = False,
     ):
         self.threshold = check_merge_args(rule, threshold, compare)
         self.rule = rule
         self.backend = backend
         self.compare = compare
+        self.skip_empty = bool(skip_empty)
         self.num_frames = 0
         self._stack: list[tuple[int, Groups]] = []
+        self._skipped: Groups | None = None  # the answer when every frame was skipped
 
     def _merge(self, left: Groups, right: Groups) -> Groups:
         return merge_frame_pair(left, right, self.threshold, self.rule, self.backend, self.compare)
@@ -253,17 +260,22 @@ class TreeMerger:
     def push(self, groups: Groups) -> None:
         """Adds the next frame's canonical groups (frames in order, empty groups allowed)."""
         check_groups(groups, f"frame {self.num_frames}")
+        self.num_frames += 1
+        if self.skip_empty and groups.num_groups == 0:
+            self._skipped = groups
+            return
         node, level = groups, 0
         while self._stack and self._stack[-1][0] == level:
             _, left = self._stack.pop()
             node = self._merge(left, node)
             level += 1
         self._stack.append((level, node))
-        self.num_frames += 1
 
     def current(self) -> Groups:
         """``merge_tree`` of the frames pushed so far, leaving the stream open (an online map)."""
         if not self._stack:
+            if self._skipped is not None:
+                return self._skipped
             raise InputError("TreeMerger: no frame was pushed")
         carry = None
         for _, node in reversed(self._stack):  # lowest level first
@@ -274,6 +286,7 @@ class TreeMerger:
         """Merges what is held into the scene's groups (same as ``merge_tree``) and resets."""
         out = self.current()
         self._stack = []
+        self._skipped = None
         self.num_frames = 0
         return out
 

@@ -29,6 +29,9 @@ class MergeStage:
             voxel, e.g. 0.0075); None = off.
         compare: ``gt`` ratio > threshold (the paper's eq. 3) or ``ge`` ratio >= threshold
             (the released code).
+        skip_empty_frames: frames that lift no group are left out of the tree, so the pairing
+            runs over the frames that have some (the released code, which drops a frame whose
+            filtered cloud is empty); False = they stay as empty leaves (pairing by frame order).
     """
 
     def __init__(
@@ -37,17 +40,21 @@ class MergeStage:
         threshold: float | None = None,
         refine_voxel: float | None = None,
         compare: str = "gt",
+        skip_empty_frames: bool = False,
     ):
         self.threshold = check_merge_args(rule, threshold, compare)
         self.rule = rule
         self.compare = compare
+        self.skip_empty_frames = bool(skip_empty_frames)
         if refine_voxel is not None and not refine_voxel > 0:
             raise InputError(f"merge.refine_voxel must be > 0 metres or None; got {refine_voxel}")
         self.refine_voxel = refine_voxel
 
     def start(self) -> TreeMerger:
         """A streaming merger (push one frame's groups at a time, then ``finish()``)."""
-        return TreeMerger(self.threshold, self.rule, compare=self.compare)
+        return TreeMerger(
+            self.threshold, self.rule, compare=self.compare, skip_empty=self.skip_empty_frames
+        )
 
     def refine(self, groups: Groups, points: Tensor | None) -> Groups:
         """The voxel refinement of merged groups (identity when ``refine_voxel`` is None)."""
@@ -64,6 +71,8 @@ class MergeStage:
             frames: T canonical ``Groups``, one per frame.
             points: (N, 3) scene cloud, needed only with ``refine_voxel``.
         """
+        if self.skip_empty_frames and any(f.num_groups for f in frames):
+            frames = [f for f in frames if f.num_groups]
         return self.refine(
             merge_tree(frames, self.threshold, self.rule, compare=self.compare), points
         )

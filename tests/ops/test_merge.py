@@ -491,3 +491,51 @@ def test_merge_on_cuda_equals_cpu():
     got = merge_tree(cuda)
     assert got.point_idx.is_cuda
     _assert_same(to(got, "cpu"), merge_tree(frames))
+
+
+# ----------------------------------------------------------------------------- empty frames
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_skip_empty_frames_pairs_only_the_frames_with_groups(seed):
+    # The released code drops a frame whose filtered cloud is empty before its tree, so the
+    # pairing runs over the remaining frames (consistency with merge_tree on those frames).
+    frames = _frames(seed, 9)
+    frames[1] = frames[4] = empty_groups()
+    kept = [f for f in frames if f.num_groups]
+    want = merge_tree(kept, 0.2, compare="ge")
+    stream = TreeMerger(0.2, compare="ge", skip_empty=True)
+    for f in frames:
+        stream.push(f)
+    _assert_same(stream.finish(), want)
+    _assert_same(MergeStage(threshold=0.2, compare="ge", skip_empty_frames=True)(frames), want)
+    # without the switch the empty frames are leaves and the pairing follows the frame order
+    stream = TreeMerger(0.2, compare="ge")
+    for f in frames:
+        stream.push(f)
+    _assert_same(stream.finish(), merge_tree(frames, 0.2, compare="ge"))
+
+
+def test_skip_empty_frames_changes_the_pairing():
+    # frames A, -, B, C with A = B + C: the release pairs (A, B) -> AB, then (AB, C) -> one
+    # group; with an empty leaf the pairs are (A, -) and (B, C), then A takes B one-to-one and
+    # C stays apart.
+    one = torch.ones(1)
+
+    def g(pts, s):
+        return make_groups(torch.tensor(pts), torch.zeros(len(pts), dtype=torch.long), one * s,
+                           torch.tensor([s]), torch.tensor([1]))  # fmt: skip
+
+    a, b, c = g(list(range(10)), 0), g([0, 1, 2, 3, 4], 2), g([5, 6, 7, 8, 9], 3)
+    frames = [a, empty_groups(), b, c]
+    assert MergeStage(threshold=0.3, compare="ge", skip_empty_frames=True)(frames).num_groups == 1
+    assert MergeStage(threshold=0.3, compare="ge")(frames).num_groups == 2
+
+
+def test_skip_empty_frames_with_every_frame_empty():
+    stream = TreeMerger(skip_empty=True)
+    stream.push(empty_groups())
+    stream.push(empty_groups())
+    assert stream.finish().num_groups == 0
+    with pytest.raises(InputError, match="no frame"):
+        stream.finish()
