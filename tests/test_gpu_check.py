@@ -9,6 +9,8 @@ from pathlib import Path
 import pytest
 import torch
 
+from ovmap.testing import PIPELINE_VARIANTS
+
 ROOT = Path(__file__).resolve().parents[1]
 SCRIPT = ROOT / "scripts" / "gpu_check.py"
 
@@ -27,7 +29,7 @@ def test_gpu_check_script_passes_on_fake_cuda(tmp_path):
     report = json.loads((tmp_path / "gpu_check.json").read_text())
     assert report["ok"] and report["gpu"] == "fake_cuda"
     rows = {r["variant"]: r for r in report["pipeline"]}
-    assert len(rows) == 8 and all(r["same_instances"] for r in rows.values())
+    assert len(rows) == len(PIPELINE_VARIANTS) and all(r["same_instances"] for r in rows.values())
     assert rows["ovmap_paper"]["cuda_ap"]["ap50"] > 0.3
     assert "all checks passed" in proc.stdout
 
