@@ -63,6 +63,19 @@ CONFIGS: dict[str, tuple[list[str], str]] = {
         ["experiment=ovmap_paper", "lift=projection"],
         "our lift: P projected, depth test 3 cm (= ovmap_paper)",
     ),
+    "lift_unproject_released": (
+        ["experiment=ovmap_paper", "lift=unproject_released"],
+        "the paper's lift with the released per-frame cleanup",
+    ),
+    "reference_paper_post": (
+        [
+            "experiment=ovmap_reference",
+            "postprocess.dbscan_eps=0.1",
+            "postprocess.knn_smoothing_k=0",
+            "postprocess.knn_rule=majority",
+        ],
+        "ovmap_reference with the paper pipeline's post-processing (DBSCAN split, no kNN-80)",
+    ),
     "depth_fill_holes": (
         ["experiment=ovmap_paper", "depth.rule=fill_holes"],
         "the released depth rule: synthetic only where raw is 0",
