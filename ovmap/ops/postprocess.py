@@ -132,17 +132,10 @@ def split_disconnected(
         raise InputError(f"min_fraction must be in (0, 1] or None; got {min_fraction}")
     device = point_instance.device
     out = torch.full_like(point_instance, -1)
-    sel = (point_instance >= 0).nonzero().squeeze(1).cpu()  # (n,) assigned points
+    sel, xyz, inst, pairs = _same_instance_pairs(points, point_instance, eps)
     n = int(sel.shape[0])
     if n == 0:
         return out
-    xyz = points.detach().cpu()[sel].to(torch.float64).numpy()  # (n, 3)
-    _, inst = torch.unique(point_instance.cpu()[sel], return_inverse=True)  # (n,) rank
-    spacing = 2.0 * eps + float(np.ptp(xyz, axis=0).max())
-    coords = np.concatenate([xyz, inst.numpy()[:, None] * spacing], axis=1)  # (n, 4)
-    pairs = torch.from_numpy(
-        cKDTree(coords).query_pairs(eps, output_type="ndarray").astype(np.int64)
-    ).reshape(-1, 2)  # (M, 2), same-instance pairs with |pi - pj| <= eps
     i, j = pairs[:, 0], pairs[:, 1]
     core = scatter_count(pairs.reshape(-1), n) + 1 >= min_samples  # (n,)
 
@@ -218,17 +211,10 @@ def dbscan_clusters(
         raise InputError(f"DBSCAN min_samples must be an int >= 1; got {min_samples!r}")
     device = point_instance.device
     out = torch.full_like(point_instance, -1)
-    sel = (point_instance >= 0).nonzero().squeeze(1).cpu()  # (n,) assigned points, ascending
+    sel, _, inst, pairs = _same_instance_pairs(points, point_instance, eps)
     n = int(sel.shape[0])
     if n == 0:
         return out
-    xyz = points.detach().cpu()[sel].to(torch.float64).numpy()  # (n, 3)
-    _, inst = torch.unique(point_instance.cpu()[sel], return_inverse=True)  # (n,) rank
-    spacing = 2.0 * eps + float(np.ptp(xyz, axis=0).max())
-    coords = np.concatenate([xyz, inst.numpy()[:, None] * spacing], axis=1)  # (n, 4)
-    pairs = torch.from_numpy(
-        cKDTree(coords).query_pairs(eps, output_type="ndarray").astype(np.int64)
-    ).reshape(-1, 2)  # (M, 2) same-instance pairs within eps
     i, j = pairs[:, 0], pairs[:, 1]
     core = scatter_count(pairs.reshape(-1), n) + 1 >= min_samples  # (n,)
     if not bool(core.any()):
@@ -385,6 +371,30 @@ def vote_labelled(votes: Tensor, valid: Tensor, own: Tensor) -> Tensor:
     count = torch.where(ordered == big, 0, count)
     best = torch.gather(ordered, 1, torch.argmax(count, dim=1, keepdim=True)).squeeze(1)
     return torch.where(count.amax(dim=1) > 0, best, own)  # first maximum = lowest tied label
+
+
+def _same_instance_pairs(
+    points: Tensor, point_instance: Tensor, eps: float
+) -> tuple[Tensor, np.ndarray, Tensor, Tensor]:
+    """The one radius search both DBSCANs start from, over every instance at once.
+
+    Returns ``sel`` (n,) the assigned points (ascending), ``xyz`` (n, 3) float64 their
+    coordinates, ``inst`` (n,) their instance rank and ``pairs`` (M, 2) int64 the same-instance
+    pairs within ``eps`` (positions in ``sel``). The instance rank is a 4th coordinate spaced
+    further apart than ``eps``, so only same-instance pairs are found, at their 3D distances.
+    """
+    sel = (point_instance >= 0).nonzero().squeeze(1).cpu()  # (n,) assigned points, ascending
+    if sel.numel() == 0:
+        empty = torch.zeros((0, 2), dtype=torch.int64)
+        return sel, np.zeros((0, 3)), sel, empty
+    xyz = points.detach().cpu()[sel].to(torch.float64).numpy()  # (n, 3)
+    _, inst = torch.unique(point_instance.cpu()[sel], return_inverse=True)  # (n,) rank
+    spacing = 2.0 * eps + float(np.ptp(xyz, axis=0).max())
+    coords = np.concatenate([xyz, inst.numpy()[:, None] * spacing], axis=1)  # (n, 4)
+    pairs = torch.from_numpy(
+        cKDTree(coords).query_pairs(eps, output_type="ndarray").astype(np.int64)
+    ).reshape(-1, 2)  # (M, 2) same-instance pairs with |pi - pj| <= eps
+    return sel, xyz, inst, pairs
 
 
 def _first_index(label: Tensor) -> tuple[Tensor, Tensor]:
