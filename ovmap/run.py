@@ -2,34 +2,39 @@
 
 from __future__ import annotations
 
-import hashlib
 import itertools
-import json
 import logging
 import sys
 import time
+import warnings
 from collections.abc import Iterator
+from dataclasses import dataclass
 from pathlib import Path
 
 import hydra
 import torch
 from hydra.core.hydra_config import HydraConfig
+from hydra.errors import InstantiationException
 from hydra.utils import instantiate
 from omegaconf import DictConfig, OmegaConf
 
 from eval import EvalScene, evaluate, get_benchmark
+from eval.errors import EvalInputError
 from eval.io import write_ids_txt
 from ovmap.config import CONF_DIR, register_configs
 from ovmap.data.base import Dataset
+from ovmap.data.checks import check_cameras
 from ovmap.errors import InputError, OvmapError
 from ovmap.export import export_benchmark, export_ply
 from ovmap.map import InstanceMap
 from ovmap.ops.geometry import vertex_normals
 from ovmap.query import text_encoder_for
+from ovmap.run_folder import RunFolder, SceneOutputs, config_key, listed_masks
+from ovmap.segment2d.base import Segmenter
 from ovmap.segment2d.cache import CachingSegmenter
 from ovmap.semantic import semantic_labels
 from ovmap.utils.cli import fail
-from ovmap.utils.io import write_json_atomic, write_text_atomic
+from ovmap.utils.progress import progress
 from ovmap.viz import save_instance_picture
 
 log = logging.getLogger("ovmap")
@@ -58,27 +63,6 @@ def eval_scene_of(
     )
 
 
-_IO_KEYS = (
-    "save_maps",
-    "pictures",
-    "export_benchmark",
-    "export_ply",
-    "force",
-    "shard",
-    "num_shards",
-    "cache_dir",
-    "benchmark_dir",
-    "hydra",
-)
-
-
-def config_key(cfg: DictConfig) -> str:
-    """A hash of everything in the config that changes a scene's instance map (not I/O flags)."""
-    resolved = OmegaConf.to_container(cfg, resolve=True)
-    core = {k: v for k, v in resolved.items() if k not in _IO_KEYS}
-    return hashlib.sha1(json.dumps(core, sort_keys=True, default=str).encode()).hexdigest()[:16]
-
-
 def shard_scenes(names: list[str], shard: int, num_shards: int) -> list[str]:
     """Scene names of one shard (``names[shard::num_shards]``), for multirun jobs over a split.
 
@@ -93,44 +77,104 @@ def shard_scenes(names: list[str], shard: int, num_shards: int) -> list[str]:
     return names[shard::num_shards]
 
 
-def _complete_map(path: Path, key: str, bench: Path | None) -> InstanceMap | None:
-    """The saved map of a finished scene when it was made by this config, else None."""
-    if not path.is_file() or (bench is not None and not bench.is_file()):
+def _load_trusted(rf: RunFolder, name: str, key: str, kinds: list[str], map_path: Path):
+    """The saved map of a scene whose outputs this config finished, else None (with why)."""
+    ok, why = rf.trusted(name, key, kinds)
+    if not ok:
+        if rf.manifest_path(name).is_file() or map_path.is_file():
+            log.info("%s: saved outputs not trusted (%s); recomputing", name, why)
         return None
     try:
-        imap = InstanceMap.load(path)
+        return InstanceMap.load(map_path)
     except InputError as exc:
-        log.warning("ignoring unreadable saved map (%s); recomputing", exc)
+        log.warning("%s: unreadable saved map (%s); recomputing", name, exc)
         return None
-    if imap.provenance.get("config_key") != key:
-        log.info("%s: saved map was made by another config; recomputing", path.name)
-        return None
-    return imap
 
 
-def _map_scenes(cfg: DictConfig, dataset: Dataset, out: Path, timings: dict) -> Iterator[EvalScene]:
-    segmenter = instantiate(cfg.segmenter)
+def _write_outputs(
+    cfg: DictConfig, imap: InstanceMap, scene, out: Path, bench_dir: Path, label_ids
+) -> SceneOutputs:
+    """Writes a scene's benchmark files, PLY, picture and map (each atomically)."""
+    name = imap.scene_name
+    outputs = SceneOutputs(name)
+    if cfg.export_benchmark:
+        outputs.kinds["benchmark"] = listing = export_benchmark(
+            imap, bench_dir, label_ids=label_ids, uniform_scores=cfg.eval.uniform_scores
+        )
+        outputs.masks = listed_masks(listing)
+        if scene.gt is not None:  # so `ovmap-eval --pred-dir B --gt-dir B/gt` scores it
+            gt_txt = bench_dir / "gt" / f"{name}.txt"
+            write_ids_txt(gt_txt, scene.gt.instance_ids.numpy())
+            outputs.kinds["gt"] = gt_txt
+    if cfg.export_ply:
+        outputs.kinds["ply"] = export_ply(imap, out / "ply" / f"{name}.ply", faces=scene.faces)
+    if cfg.pictures:
+        gt = scene.gt.instance_ids if scene.gt is not None else None
+        normals = vertex_normals(scene.points, scene.faces) if scene.faces is not None else None
+        picture = out / "pictures" / f"{name}.png"
+        save_instance_picture(
+            picture, imap.points, imap.point_instance, gt, title=name, normals=normals
+        )
+        outputs.kinds["picture"] = picture
+    if cfg.save_maps:
+        outputs.kinds["map"] = imap.save(out / "maps" / f"{name}.npz")
+    return outputs
+
+
+def _wanted_kinds(cfg: DictConfig) -> list[str]:
+    flags = {"map": True, "benchmark": cfg.export_benchmark, "ply": cfg.export_ply}
+    return [k for k, on in (flags | {"picture": cfg.pictures}).items() if on]
+
+
+@dataclass
+class _Job:
+    """What ``run`` builds from the config before it touches the run folder."""
+
+    dataset: Dataset
+    segmenter: Segmenter
+    pipeline: object
+    embedder: object | None
+    names: list[str]
+
+
+def _build_job(cfg: DictConfig) -> _Job:
+    dataset: Dataset = build(cfg.dataset, "dataset")
+    names = shard_scenes(dataset.scene_names(), int(cfg.shard), int(cfg.num_shards))
+    segmenter = build(cfg.segmenter, "segmenter")
     if cfg.cache_dir and segmenter.cacheable:
         segmenter = CachingSegmenter(segmenter, cfg.cache_dir)
-    pipeline = instantiate(cfg.pipeline)
-    embedder = instantiate(cfg.embed) if cfg.embed and "_target_" in cfg.embed else None
+    pipeline = build(cfg.pipeline, "pipeline")
+    embedder = build(cfg.embed, "embed") if cfg.embed and "_target_" in cfg.embed else None
+    return _Job(dataset, segmenter, pipeline, embedder, names)
+
+
+def _map_scenes(cfg: DictConfig, job: _Job, rf: RunFolder, timings: dict) -> Iterator[EvalScene]:
+    out, bench_dir = rf.root, rf.bench_dir
+    dataset, segmenter, pipeline, embedder, names = (
+        job.dataset,
+        job.segmenter,
+        job.pipeline,
+        job.embedder,
+        job.names,
+    )
     semantic = cfg.eval.benchmark != "class_agnostic"
     text_encoder = embedder.encoder if embedder is not None else None
     resolved = OmegaConf.to_container(cfg, resolve=True)
     key = config_key(cfg)
-    bench_dir = Path(cfg.benchmark_dir) if cfg.benchmark_dir else out / "benchmark"
-    names = shard_scenes(dataset.scene_names(), int(cfg.shard), int(cfg.num_shards))
-    for i, name in enumerate(names, 1):
+    kinds = _wanted_kinds(cfg)
+    for i, name in enumerate(progress(names, desc="scenes", unit="scene"), 1):
         log.info("scene %d/%d: %s", i, len(names), name)
         t0 = time.perf_counter()
         scene = dataset.load_scene(name)
+        check_cameras(scene.frames, f"scene {name}")
         map_path = out / "maps" / f"{name}.npz"
-        bench_txt = bench_dir / f"{name}.txt" if cfg.export_benchmark else None
-        imap = None if cfg.force or not cfg.save_maps else _complete_map(map_path, key, bench_txt)
+        resumable = cfg.save_maps and not cfg.force
+        imap = _load_trusted(rf, name, key, kinds, map_path) if resumable else None
         skipped = imap is not None
         if skipped:
             log.info("%s: outputs complete, skipped (force=true recomputes)", name)
         else:
+            rf.forget(name)  # manifest first: a killed run leaves nothing that looks complete
             imap = pipeline.run(scene, segmenter)
             imap.config = resolved
             imap.provenance["config_key"] = key
@@ -146,34 +190,25 @@ def _map_scenes(cfg: DictConfig, dataset: Dataset, out: Path, timings: dict) -> 
                 imap, cfg.eval.benchmark, text_encoder, template=cfg.eval.template
             )
         if not skipped:
-            # The map is written last: its presence marks the scene's outputs complete.
-            if cfg.export_benchmark:
-                export_benchmark(
-                    imap, bench_dir, label_ids=label_ids, uniform_scores=cfg.eval.uniform_scores
-                )
-                if scene.gt is not None:  # so `ovmap-eval --pred-dir B --gt-dir B/gt` scores it
-                    write_ids_txt(bench_dir / "gt" / f"{name}.txt", scene.gt.instance_ids.numpy())
-            if cfg.export_ply:
-                export_ply(imap, out / "ply" / f"{name}.ply", faces=scene.faces)
-            if cfg.pictures:
-                gt = scene.gt.instance_ids if scene.gt is not None else None
-                normals = (
-                    vertex_normals(scene.points, scene.faces) if scene.faces is not None else None
-                )
-                save_instance_picture(
-                    out / "pictures" / f"{name}.png",
-                    imap.points,
-                    imap.point_instance,
-                    gt,
-                    title=name,
-                    normals=normals,
-                )
-            if cfg.save_maps:
-                imap.save(map_path)
+            outputs = _write_outputs(cfg, imap, scene, out, bench_dir, label_ids)
+            rf.record(outputs, key)  # written last: the scene's outputs are complete
         timings[name] = round(time.perf_counter() - t0, 3)
         log.info("%s: %d instances in %.1f s", name, imap.num_instances, timings[name])
         if scene.gt is not None:
             yield eval_scene_of(imap, scene.gt.instance_ids, cfg.eval.uniform_scores, label_ids)
+
+
+def build(node: DictConfig, what: str):
+    """Instantiates a config node; an ovmap error raised while Hydra builds it comes out as
+    itself (not wrapped in Hydra's ``InstantiationException``)."""
+    try:
+        return instantiate(node)
+    except InstantiationException as exc:
+        cause = exc.__cause__
+        if isinstance(cause, OvmapError):
+            raise cause from None
+        target = node.get("_target_", "?") if isinstance(node, DictConfig) else "?"
+        raise InputError(f"cannot build the {what} ({target}): {cause or exc}") from None
 
 
 def run(cfg: DictConfig, out_dir: str | Path | None = None) -> float:
@@ -185,20 +220,23 @@ def run(cfg: DictConfig, out_dir: str | Path | None = None) -> float:
     """
     torch.manual_seed(int(cfg.seed))
     out = Path(out_dir) if out_dir is not None else Path(HydraConfig.get().runtime.output_dir)
-    write_text_atomic(out / "config.yaml", OmegaConf.to_yaml(cfg, resolve=True))
-    dataset: Dataset = instantiate(cfg.dataset)
+    bench_dir = Path(cfg.benchmark_dir) if cfg.benchmark_dir else out / "benchmark"
     benchmark = get_benchmark(cfg.eval.benchmark, base=cfg.eval.base)
+    job = _build_job(cfg)  # every config error comes before the run folder is touched
+    rf = RunFolder(out, bench_dir)
+    rf.start(cfg, force=bool(cfg.force))
     timings: dict[str, float] = {}
-    scored = _map_scenes(cfg, dataset, out, timings)
+    scored = _map_scenes(cfg, job, rf, timings)
     first = next(scored, None)  # maps scene by scene; evaluation streams behind it
+    run_info = {"config_key": config_key(cfg), "scenes": job.names}
     if first is None:  # the generator ran every scene and none had ground truth
         log.warning("no scene of this dataset has ground truth: maps written, nothing scored")
-        write_json_atomic(out / "metrics.json", {"benchmark": None, "scene_seconds": timings})
+        rf.finish({"benchmark": None, **run_info, "scene_seconds": timings})
         print(f"run folder: {out}")
         return float("nan")
     result = evaluate(itertools.chain([first], scored), benchmark)
-    metrics = {**result.to_dict(), "scene_seconds": timings}
-    write_json_atomic(out / "metrics.json", metrics)
+    metrics = {**result.to_dict(), **run_info, "scene_seconds": timings}
+    rf.finish(metrics)
     print(result.table())
     print(f"run folder: {out}")
     ap = metrics.get("ap")
@@ -208,13 +246,22 @@ def run(cfg: DictConfig, out_dir: str | Path | None = None) -> float:
 register_configs()
 
 
+def _log_warning(message, category, filename, lineno, file=None, line=None) -> None:
+    """Shows a Python warning as one log line (no source path)."""
+    name = "" if category is UserWarning else f"{category.__name__}: "
+    log.warning("%s%s", name, message)
+
+
 @hydra.main(version_base="1.3", config_path=str(CONF_DIR), config_name="config")
 def _hydra_main(cfg: DictConfig) -> float:
-    try:
-        return run(cfg)
-    except OvmapError as exc:  # a user's input is wrong: say so plainly, no traceback
-        log.error("%s", exc)
-        sys.exit(fail("ovmap", str(exc)))
+    with warnings.catch_warnings():
+        warnings.showwarning = _log_warning
+        try:
+            return run(cfg)
+        except (OvmapError, EvalInputError) as exc:  # a user's input is wrong: no traceback
+            sys.exit(fail("ovmap", str(exc)))
+        except OSError as exc:  # a disk or permission problem, with its path
+            sys.exit(fail("ovmap", f"{exc.filename or ''}: {exc.strerror or exc}".lstrip(": ")))
 
 
 def main() -> None:

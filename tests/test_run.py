@@ -85,8 +85,10 @@ def test_depth_ablation_sweep_runs_as_hydra_multirun(tmp_path, scripts):
 
 
 @pytest.mark.slow
-def test_resume_skips_complete_scenes_unless_config_changes(tmp_path, caplog):
+def test_resume_skips_complete_scenes_and_refuses_another_config(tmp_path, caplog):
     import logging
+
+    from ovmap.errors import InputError
 
     def cfg(*extra):
         with initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):
@@ -98,10 +100,14 @@ def test_resume_skips_complete_scenes_unless_config_changes(tmp_path, caplog):
         assert run(cfg(), out) == ap
     assert "outputs complete, skipped" in caplog.text
     caplog.clear()
-    with caplog.at_level(logging.INFO):
+    with pytest.raises(InputError, match=r"another config \(merge\.threshold: 0\.3 → 0\.5") as exc:
         run(cfg("merge.threshold=0.5"), out)
+    assert str(out) in str(exc.value) and "force=true" in str(exc.value)
+    assert (out / "metrics.json").is_file()  # the refused run touched nothing
+    with caplog.at_level(logging.INFO):
+        run(cfg("merge.threshold=0.5", "force=true"), out)
         run(cfg("force=true"), out)
-    assert "skipped" not in caplog.text and "made by another config" in caplog.text
+    assert "skipped" not in caplog.text
 
 
 def test_shards_partition_the_split():

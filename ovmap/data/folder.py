@@ -24,6 +24,7 @@ import torch
 from torch import Tensor
 
 from ovmap.data.base import Dataset
+from ovmap.data.checks import check_image_size, check_intrinsics
 from ovmap.data.imageio import (
     MeshData,
     image_size,
@@ -96,6 +97,22 @@ def read_intrinsics(folder: str | Path) -> tuple[Tensor, Tensor | None, Path]:
             raise InputError(f"intrinsics must be 3×3 (9 numbers); got {values.size}", path=txt)
         return torch.from_numpy(K.astype(np.float32)), None, txt
     raise InputError("no intrinsics.txt or intrinsics.json", path=folder)
+
+
+def _declared_size(path: Path) -> tuple[int, int] | None:
+    """(H, W) an ``intrinsics.json`` declares with optional ``"width"`` / ``"height"``."""
+    if path.suffix != ".json":
+        return None
+    obj = json.loads(path.read_text())
+    if not isinstance(obj, dict) or ("width" not in obj and "height" not in obj):
+        return None
+    try:
+        h, w = int(obj["height"]), int(obj["width"])
+    except (KeyError, TypeError, ValueError):
+        raise InputError(
+            '"width" and "height" go together, as integers (the depth image size)', path=path
+        ) from None
+    return h, w
 
 
 class FolderFrameSource(FrameSource):
@@ -376,13 +393,25 @@ class FolderDataset(Dataset):
                         path=folder / sub / f"{stem}{ext}",
                     )
         stems = sorted(colors, key=natural_key)[:: self.frame_stride][: self.max_frames]
-        K, rgb_K, _ = read_intrinsics(folder)
+        K, rgb_K, k_path = read_intrinsics(folder)
         depth_size = image_size(depths[stems[0]], "depth image")
         color_size = image_size(colors[stems[0]], "colour image")
+        declared = _declared_size(k_path)
+        if declared is not None:
+            check_image_size(
+                depth_size,
+                declared,
+                depths[stems[0]],
+                "depth image",
+                f"{k_path.name} (width × height)",
+            )
+        check_intrinsics(K, depth_size, k_path, "depth intrinsics")
         if color_size != depth_size and rgb_K is None:
             rgb_K = scale_intrinsics(K, depth_size, color_size)
         elif color_size == depth_size and rgb_K is not None and torch.equal(rgb_K, K):
             rgb_K = None
+        if rgb_K is not None:
+            check_intrinsics(rgb_K, color_size, k_path, "colour intrinsics")
         pose_t = torch.stack([read_pose_txt(poses[s]) for s in stems])
         return FolderFrameSource(
             stems,

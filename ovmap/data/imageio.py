@@ -14,6 +14,7 @@ import torch
 from PIL import Image, UnidentifiedImageError
 from torch import Tensor
 
+from ovmap.data.checks import check_pose
 from ovmap.data.plyio import read_ply, write_ply
 from ovmap.errors import InputError
 from ovmap.utils.io import atomic_path, write_text_atomic
@@ -126,10 +127,7 @@ def _numbers(line: str, path: Path, lineno: int) -> np.ndarray:
 def _check_pose(pose: np.ndarray, path: Path, where: str) -> np.ndarray:
     if not np.isfinite(pose).all():
         raise InputError(f"{where}: pose holds non-finite values (an invalid pose)", path=path)
-    if not np.allclose(pose[3], [0, 0, 0, 1], atol=1e-6):
-        raise InputError(
-            f"{where}: last row of a 4×4 pose must be 0 0 0 1; got {pose[3].tolist()}", path=path
-        )
+    check_pose(pose, path, where)
     return pose
 
 

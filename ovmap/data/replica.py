@@ -18,6 +18,7 @@ from pathlib import Path
 from torch import Tensor
 
 from ovmap.data.base import Dataset
+from ovmap.data.checks import check_intrinsics
 from ovmap.data.imageio import (
     image_size,
     intrinsics_matrix,
@@ -148,6 +149,9 @@ class ReplicaDataset(Dataset):
         self.max_frames = None if max_frames is None else int(max_frames)
         self.size = (int(height), int(width))
         self.K = intrinsics_matrix(fx, fy, cx, cy)
+        check_intrinsics(
+            self.K, self.size, None, "intrinsics dataset.fx/fy/cx/cy (against dataset.width/height)"
+        )
         self.depth_scale = float(depth_scale)
         self.gt_dir = Path(gt_dir) if gt_dir is not None else None
         if scenes is None:

@@ -20,7 +20,6 @@ from __future__ import annotations
 import json
 import logging
 import math
-import warnings
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -31,6 +30,8 @@ from torch import Tensor
 
 from eval.classes import scannet200_classes
 from ovmap.data.base import Dataset
+from ovmap.data.checks import check_image_size, check_intrinsics, check_pose
+from ovmap.data.imageio import image_size
 from ovmap.data.labels import LABEL_MAP_NAME, read_label_map, write_label_map
 from ovmap.data.plyio import read_ply, write_ply
 from ovmap.data.segs import read_segs_json, write_segs_json
@@ -94,24 +95,55 @@ def read_scene_info(path: Path) -> dict[str, str]:
     return info
 
 
-def _intrinsics(scene_dir: Path, which: str, info: dict[str, str]) -> Tensor:
-    """(3, 3) float32 intrinsics of ``which`` (``color`` / ``depth``): the intrinsic/ file, else
-    ``fx_<which>`` … in ``<scene>.txt``."""
+def _intrinsics(scene_dir: Path, which: str, info: dict[str, str]) -> tuple[Tensor, Path]:
+    """(3, 3) float32 intrinsics of ``which`` (``color`` / ``depth``) and the file they came
+    from: the intrinsic/ file, else ``fx_<which>`` … in ``<scene>.txt``."""
     path = scene_dir / "intrinsic" / f"intrinsic_{which}.txt"
     keys = [f"{k}_{which}" for k in ("fx", "fy", "mx", "my")]
     if not path.exists() and all(k in info for k in keys):
+        path = scene_dir / f"{scene_dir.name}.txt"
         try:
             fx, fy, cx, cy = (float(info[k]) for k in keys)
         except ValueError:
-            raise InputError(
-                f"non-numeric {which} intrinsics", path=scene_dir / f"{scene_dir.name}.txt"
-            ) from None
+            raise InputError(f"non-numeric {which} intrinsics", path=path) from None
         k = np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1]], dtype=np.float64)
     else:
         k = read_matrix(path, f"{which} intrinsics", (16, 9))[:3, :3]
-    if not np.isfinite(k).all():
-        raise InputError(f"{which} intrinsics must be finite", path=path)
-    return torch.from_numpy(k.astype(np.float32))
+    check_intrinsics(k, None, path, f"{which} intrinsics")
+    return torch.from_numpy(k.astype(np.float32)), path
+
+
+def _declared_size(info: dict[str, str], which: str, info_path: Path) -> tuple[int, int] | None:
+    """(H, W) that ``<scene>.txt`` declares for ``which`` images, or None when it does not."""
+    keys = (f"{which}Height", f"{which}Width")
+    if not all(k in info for k in keys):
+        return None
+    try:
+        h, w = (int(float(info[k])) for k in keys)
+    except ValueError:
+        raise InputError(f"non-numeric {keys[1]} / {keys[0]}", path=info_path) from None
+    if h < 1 or w < 1:
+        raise InputError(f"{keys[1]} × {keys[0]} must be >= 1; got {w}×{h}", path=info_path)
+    return h, w
+
+
+def _image_geometry(
+    scene_dir: Path, first: str, info: dict[str, str], which: str, folder: str, suffix: str
+) -> tuple[Tensor, tuple[int, int]]:
+    """The intrinsics of ``which`` images and their (H, W), checked against each other and
+    against ``<scene>.txt``, from the first frame's image header."""
+    K, k_path = _intrinsics(scene_dir, which, info)
+    image = scene_dir / folder / f"{first}{suffix}"
+    what = "depth image" if which == "depth" else "colour image"
+    size = image_size(image, what)
+    info_path = scene_dir / f"{scene_dir.name}.txt"
+    declared = _declared_size(info, which, info_path)
+    if declared is not None:
+        check_image_size(
+            size, declared, image, what, f"{info_path.name} ({which}Width × {which}Height)"
+        )
+    check_intrinsics(K, size, k_path, f"{which} intrinsics")
+    return K, size
 
 
 def _frame_key(stem: str) -> tuple:
@@ -155,6 +187,8 @@ class ScanNetFrameSource(FrameSource):
         depth_K: (3, 3) float32 intrinsics of the depth images.
         color_K: (3, 3) float32 intrinsics of the colour images.
         depth_scale: depth png units per metre (ScanNet: 1000, millimetres).
+        depth_size, color_size: (H, W) every depth / colour image must have (the first frame's,
+            checked against the intrinsics); None = not checked.
     """
 
     def __init__(
@@ -165,8 +199,11 @@ class ScanNetFrameSource(FrameSource):
         depth_K: Tensor,
         color_K: Tensor,
         depth_scale: float = 1000.0,
+        depth_size: tuple[int, int] | None = None,
+        color_size: tuple[int, int] | None = None,
     ):
         self.scene_dir = Path(scene_dir)
+        self.depth_size, self.color_size = depth_size, color_size
         self.frame_ids = list(frame_ids)
         self._poses = poses
         self.depth_K = depth_K
@@ -203,8 +240,21 @@ class ScanNetFrameSource(FrameSource):
 
     def load(self, i: int) -> Frame:
         stem = self.frame_ids[i]
-        rgb = self._read_color(self.scene_dir / "color" / f"{stem}.jpg")
-        depth = self._read_depth(self.scene_dir / "depth" / f"{stem}.png")
+        color_path = self.scene_dir / "color" / f"{stem}.jpg"
+        depth_path = self.scene_dir / "depth" / f"{stem}.png"
+        rgb = self._read_color(color_path)
+        depth = self._read_depth(depth_path)
+        first = self.frame_ids[0]
+        for path, got, want, what in (
+            (color_path, rgb.shape[:2], self.color_size, "colour"),
+            (depth_path, depth.shape, self.depth_size, "depth"),
+        ):
+            if want is not None and tuple(got) != tuple(want):
+                raise InputError(
+                    f"{what} image is {got[1]}×{got[0]} (W×H) but the scene's first {what} "
+                    f"image ({first}) is {want[1]}×{want[0]}; every frame must share one size",
+                    path=path,
+                )
         same = rgb.shape[:2] == depth.shape and torch.equal(self.color_K, self.depth_K)
         return Frame(
             rgb=torch.from_numpy(rgb),
@@ -329,21 +379,29 @@ class ScanNetDataset(Dataset):
         finite = np.isfinite(poses).all(axis=(1, 2))  # (T,)
         skipped = int((~finite).sum())
         if skipped:
-            warnings.warn(
-                f"{scene_dir / 'pose'}: skipped {skipped} of {len(ids)} frames whose pose "
-                "has inf/NaN (untracked frames)",
-                stacklevel=3,
+            logger.warning(
+                "%s: skipped %d of %d frames whose pose has inf/NaN (untracked frames)",
+                scene_dir / "pose",
+                skipped,
+                len(ids),
             )
         keep = np.flatnonzero(finite)[: self.max_frames]
         if keep.size == 0:
             raise InputError("no frame with a finite pose", path=scene_dir / "pose")
+        for i in keep:
+            check_pose(poses[i], scene_dir / "pose" / f"{ids[i]}.txt")
+        first = ids[keep[0]]
+        depth_K, depth_size = _image_geometry(scene_dir, first, info, "depth", "depth", ".png")
+        color_K, color_size = _image_geometry(scene_dir, first, info, "color", "color", ".jpg")
         source = ScanNetFrameSource(
             scene_dir,
             [ids[i] for i in keep],
             torch.from_numpy(poses[keep].astype(np.float32)),
-            _intrinsics(scene_dir, "depth", info),
-            _intrinsics(scene_dir, "color", info),
+            depth_K,
+            color_K,
             self.depth_scale,
+            depth_size=depth_size,
+            color_size=color_size,
         )
         return source, skipped
 

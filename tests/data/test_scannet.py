@@ -141,13 +141,15 @@ def test_color_and_depth_resolutions(tmp_path):
     assert torch.equal(frame.color_K, src.frames[0].rgb_K)
 
 
-def test_inf_poses_skipped_with_one_warning(small_root):
+def test_inf_poses_skipped_with_one_warning(small_root, caplog):
     pose_dir = _scene_dir(small_root) / "pose"
     for t in (1, 2):
         (pose_dir / f"{t}.txt").write_text("\n".join(["-inf -inf -inf -inf"] * 4))
-    with pytest.warns(UserWarning, match="skipped 2 of 4 frames") as record:
+    with caplog.at_level(logging.WARNING):
         scene = ScanNetDataset(str(small_root), frame_stride=1).load_scene("scene0000_00")
-    assert len(record) == 1
+    record = [r for r in caplog.records if r.levelno >= logging.WARNING]
+    assert len(record) == 1 and "skipped 2 of 4 frames" in record[0].getMessage()
+    assert str(pose_dir) in record[0].getMessage()
     assert [f.name for f in scene.frames] == ["0", "3"]
     assert scene.meta["skipped_frames"] == 2
 
