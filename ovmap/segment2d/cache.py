@@ -4,6 +4,8 @@ Sweeps over later stages (merge threshold, depth mode) then segment each frame o
 writes ``<cache_dir>/<scene>/<key>/<frame>.png`` (+ ``.json`` scores), later runs read them.
 Each frame's files are written atomically (scores first, PNG last), so a frame counts as cached
 exactly when its PNG exists, and a killed run leaves nothing a later run would trust.
+A miss returns exactly what a later hit reads back (trailing ids without pixels dropped, as the
+file format stores them), so a first run and a resumed one give identical maps.
 """
 
 from __future__ import annotations
@@ -14,7 +16,7 @@ from pathlib import Path
 from ovmap.data.types import Frame, Masks2D, Scene
 from ovmap.errors import InputError
 from ovmap.segment2d.base import Segmenter
-from ovmap.segment2d.precomputed import read_masks2d, write_masks2d
+from ovmap.segment2d.precomputed import read_masks2d, trim_unpainted_ids, write_masks2d
 from ovmap.utils.io import write_text_atomic
 
 
@@ -50,7 +52,7 @@ class CachingSegmenter(Segmenter):
             self.hits += 1
             return read_masks2d(self._folder, frame.name)
         self.misses += 1
-        masks = self.inner(frame)
+        masks = trim_unpainted_ids(self.inner(frame))  # what write_masks2d stores
         write_masks2d(self._folder, frame.name, masks)
         return masks
 

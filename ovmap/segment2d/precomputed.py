@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import logging
 import math
 from pathlib import Path
 
@@ -23,6 +24,8 @@ _LAYOUT = (
 )
 _MAX_ID = 65535  # a 16-bit PNG holds ids up to this
 
+logger = logging.getLogger(__name__)
+
 
 class PrecomputedSegmenter(Segmenter):
     """Reads each frame's masks from ``<root>/<scene>/<folder>/<frame.name>.png``.
@@ -30,9 +33,10 @@ class PrecomputedSegmenter(Segmenter):
     The PNG is a single-channel label image (16-bit ``I;16``, 32-bit ``I`` or 8-bit ``L``),
     0 = no mask, 1..M = masks, painted like OV-MAP's CropFormer export (where masks overlap the
     higher score wins). An optional ``<frame.name>.json`` ``{"scores": [...]}`` gives mask i+1
-    score ``scores[i]``; without it every mask scores 1.0 and M is the largest id in the image.
-    Masks scoring below ``min_score`` are dropped, and ids are renumbered 1..M' by descending
-    score (stable: ties keep file order); every pixel keeps its mask.
+    score ``scores[i]``; without it every mask scores 1.0 and M is the largest id in the image
+    (logged once per scene, as a warning naming the mask folder). Masks scoring below
+    ``min_score`` are dropped, and ids are renumbered 1..M' by descending score (stable: ties
+    keep file order); every pixel keeps its mask.
 
     Args:
         root: folder holding one sub-folder per scene; None = the scene's own folder,
@@ -44,6 +48,10 @@ class PrecomputedSegmenter(Segmenter):
             ``max_border_ratio`` of their pixels within ``border_frac`` of the image edges are
             dropped (it uses 0.02 and 0.7 on every frame's masks); 0 = off.
         max_border_ratio: see ``border_frac``.
+
+    Attributes:
+        frames_without_scores: frames of the current scene read so far whose mask image has
+            no score file (reset by ``prepare``; the warning is logged at the first).
     """
 
     name = "precomputed"
@@ -72,6 +80,7 @@ class PrecomputedSegmenter(Segmenter):
         self.border_frac = float(border_frac)
         self.max_border_ratio = float(max_border_ratio)
         self._mask_dir: Path | None = None
+        self.frames_without_scores = 0
 
     def mask_dir(self, scene: Scene) -> Path:
         """The folder holding ``scene``'s mask files (not checked)."""
@@ -96,11 +105,22 @@ class PrecomputedSegmenter(Segmenter):
                 path=path,
             )
         self._mask_dir = path
+        self.frames_without_scores = 0  # the warning below is once per scene
 
     def __call__(self, frame: Frame) -> Masks2D:
         if self._mask_dir is None:
             raise InputError("PrecomputedSegmenter.prepare(scene) must be called before frames")
         masks = read_masks2d(self._mask_dir, frame.name)
+        if not (self._mask_dir / f"{frame.name}.json").is_file():
+            self.frames_without_scores += 1
+            if self.frames_without_scores == 1:
+                logger.warning(
+                    "%s: %s.png has no %s.json score file; its masks (and those of any other "
+                    "frame without one) score 1.0",
+                    self._mask_dir,
+                    frame.name,
+                    frame.name,
+                )
         height, width = (int(s) for s in frame.rgb.shape[:2])
         got_h, got_w = masks.labels.shape
         if (got_h, got_w) != (height, width):
@@ -146,12 +166,21 @@ def read_masks2d(folder: str | Path, frame_name: str) -> Masks2D:
     """Reads ``<folder>/<frame_name>.png`` (+ optional ``.json`` scores) as written by
     ``write_masks2d`` or OV-MAP's CropFormer export; ids keep the file's numbering.
 
+    A score file must hold exactly one score per id up to the image's largest id M (a longer
+    one is taken for another frame's), each a finite number in [0, 1]. Without a score file
+    every mask scores 1.0.
+
+    Args:
+        folder: the scene's mask folder.
+        frame_name: the frame's file stem.
+
     Returns:
         ``Masks2D`` with labels (H, W) int32 0..M and scores (M,) float32.
 
     Raises:
         InputError: naming the file, for a missing PNG, a colour or multi-channel PNG, negative
-            ids, malformed JSON, or more ids in the image than scores in the JSON.
+            ids, malformed JSON, a score that is not a finite number in [0, 1], or a score
+            count other than the image's largest id.
     """
     folder = Path(folder)
     png, scores_path = folder / f"{frame_name}.png", folder / f"{frame_name}.json"
@@ -179,10 +208,18 @@ def read_masks2d(folder: str | Path, frame_name: str) -> Masks2D:
     top = int(labels.max()) if labels.size else 0
     if scores_path.is_file():
         scores = _read_scores(scores_path)
-        if top > scores.shape[0]:
+        count = int(scores.shape[0])
+        if top > count:
             raise InputError(
-                f"the mask image uses ids up to {top} but its score file has only "
-                f"{scores.shape[0]} scores",
+                f"the mask image {png.name} uses ids up to {top} but its score file has only "
+                f"{count} scores",
+                path=scores_path,
+            )
+        if count > top:
+            extra = f"score {count} has" if count == top + 1 else f"scores {top + 1}..{count} have"
+            raise InputError(
+                f"the score file has {count} scores but the mask image {png.name} uses ids only "
+                f"up to {top}: {extra} no mask (a score file of another frame?)",
                 path=scores_path,
             )
     else:
@@ -191,41 +228,90 @@ def read_masks2d(folder: str | Path, frame_name: str) -> Masks2D:
 
 
 def _read_scores(path: Path) -> torch.Tensor:
-    """(M,) float32 scores of a ``{"scores": [...]}`` file."""
+    """(M,) float32 scores of a ``{"scores": [...]}`` file, each a finite number in [0, 1].
+
+    Raises:
+        InputError: naming ``path``, for unreadable JSON, another layout, or the first score
+            that is not a number in [0, 1] (JSON's ``NaN`` / ``Infinity`` tokens included).
+    """
     try:
-        data = json.loads(path.read_text())
+        # Python's json accepts NaN / Infinity tokens; they become floats and fail the range check.
+        data = json.loads(path.read_text(), parse_constant=float)
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
         raise InputError(
             f'not a readable JSON score file ({exc}); expected {{"scores": [...]}}', path=path
         ) from exc
     scores = data.get("scores") if isinstance(data, dict) else None
-    ok = isinstance(scores, list) and all(
-        isinstance(s, int | float) and not isinstance(s, bool) and math.isfinite(s) for s in scores
-    )
-    if not ok:
+    if not isinstance(scores, list):
         raise InputError(
-            'score file must hold {"scores": [...]} with one finite number per mask id',
+            'score file must hold {"scores": [...]} with one number in [0, 1] per mask id',
             path=path,
         )
+    for i, s in enumerate(scores):
+        if isinstance(s, bool) or not isinstance(s, int | float):
+            raise InputError(
+                f"scores must be numbers in [0, 1]; scores[{i}] (mask id {i + 1}) is {s!r}",
+                path=path,
+            )
+        if not (math.isfinite(s) and 0.0 <= s <= 1.0):
+            raise InputError(
+                f"scores must be finite numbers in [0, 1]; scores[{i}] (mask id {i + 1}) is {s!r}",
+                path=path,
+            )
     return torch.tensor(scores, dtype=torch.float32).reshape(-1)
+
+
+def trim_unpainted_ids(masks: Masks2D) -> Masks2D:
+    """``masks`` without the trailing ids that cover no pixel (scores cut to the largest id).
+
+    ``Masks2D`` may hold more scores than its largest painted id (a low-scored mask painted
+    over entirely by others); such trailing ids carry nothing, and the score file format has
+    no room for them. Ids inside 1..max keep their scores, with or without pixels.
+
+    Example:
+        >>> m = Masks2D(torch.tensor([[1, 0]], dtype=torch.int32), torch.tensor([0.75, 0.5]))
+        >>> trim_unpainted_ids(m).scores.tolist()
+        [0.75]
+    """
+    top = int(masks.labels.max()) if masks.labels.numel() else 0
+    if top == masks.num_masks:
+        return masks
+    return Masks2D(labels=masks.labels, scores=masks.scores[:top].contiguous())
 
 
 def write_masks2d(folder: str | Path, frame_name: str, masks: Masks2D) -> Path:
     """Writes ``masks`` as ``<folder>/<frame_name>.png`` (16-bit labels) and ``.json`` (scores),
     each atomically, the JSON first so a PNG is never seen without its scores.
 
+    Scores are stored only up to the largest id present in the label image: trailing ids with
+    no pixel carry nothing (``trim_unpainted_ids``), and ``read_masks2d`` refuses a score file
+    longer than its image's ids. Reading the files back gives ``trim_unpainted_ids(masks)``.
+
     Args:
         folder: the scene's mask folder (created when missing).
         frame_name: the frame's file stem.
-        masks: labels (H, W) int32 0..M (M <= 65535) and scores (M,) float32.
+        masks: labels (H, W) int32 0..M (M <= 65535) and scores (M,) float32; the stored
+            scores (ids 1..M) must be finite and in [0, 1].
 
     Returns:
         The PNG's path.
+
+    Raises:
+        InputError: for ids above 65535 or a stored score outside [0, 1] (files the reader
+            would refuse are never written).
     """
     if not isinstance(masks, Masks2D):
         raise InputError(f"write_masks2d expects Masks2D; got {type(masks).__name__}")
+    masks = trim_unpainted_ids(masks)
     if masks.num_masks > _MAX_ID:
         raise InputError(f"a 16-bit mask PNG holds at most {_MAX_ID} masks; got {masks.num_masks}")
+    bad = ~((masks.scores >= 0) & (masks.scores <= 1))  # (M,) NaN fails both comparisons
+    if bool(bad.any()):
+        i = int(torch.nonzero(bad)[0])
+        raise InputError(
+            f"scores must be finite numbers in [0, 1] to be written; scores[{i}] (mask id "
+            f"{i + 1}) of frame {frame_name} is {float(masks.scores[i])}"
+        )
     folder = Path(folder)
     write_json_atomic(folder / f"{frame_name}.json", {"scores": masks.scores.cpu().tolist()})
     png = folder / f"{frame_name}.png"

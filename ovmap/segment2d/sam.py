@@ -55,6 +55,10 @@ def masks_from_records(
 ) -> Masks2D:
     """Turns SAM's mask records into filtered ``Masks2D`` (ids by descending score).
 
+    SAM's ``predicted_iou`` is a regression output that can exceed 1; after filtering and
+    ordering, scores are clamped into [0, 1], the range a mask score file holds (so the masks
+    round-trip through ``cache_dir``).
+
     Args:
         records: dicts with ``segmentation`` (H, W) bool and ``predicted_iou`` (the score).
         image_size: (H, W) of the image (used when there are no records).
@@ -75,7 +79,8 @@ def masks_from_records(
         raise InputError(f"SAM masks are {tuple(binary.shape[1:])}, the image is {(h, w)}")
     scores = torch.tensor([float(r["predicted_iou"]) for r in records], dtype=torch.float32)
     painted = Masks2D.from_binary(binary, scores)
-    return sort_by_score(filter_masks(painted, min_score, border_frac, max_border_ratio))
+    kept = sort_by_score(filter_masks(painted, min_score, border_frac, max_border_ratio))
+    return Masks2D(kept.labels, kept.scores.clamp(0.0, 1.0))
 
 
 class SamSegmenter(Segmenter):

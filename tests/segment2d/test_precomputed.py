@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import logging
 
 import numpy as np
 import pytest
@@ -215,3 +216,100 @@ def test_border_rule_of_the_released_code(tmp_path):
     out = on(frame)
     assert out.num_masks == 1 and bool((out.labels[20:30, 20:30] == 1).all())
     assert on.cache_key() != off.cache_key()
+
+
+def test_more_scores_than_ids_names_the_score_file_and_the_numbers(tmp_path):
+    seg, folder = prepared(tmp_path)
+    write_masks2d(folder, "000010", Masks2D(make_labels(), torch.ones(3)))
+    (folder / "000010.json").write_text(json.dumps({"scores": [0.9] * 7}))
+    seg.prepare(make_scene())
+    with pytest.raises(InputError) as info:
+        seg(make_frame())
+    message = str(info.value)
+    assert str(folder / "000010.json") in message
+    assert "7 scores but the mask image 000010.png uses ids only up to 3" in message
+    assert "scores 4..7 have no mask" in message
+    (folder / "000010.json").write_text(json.dumps({"scores": [0.9] * 4}))
+    with pytest.raises(InputError, match=r"000010\.json: .*score 4 has no mask"):
+        read_masks2d(folder, "000010")
+
+
+def test_as_many_scores_as_ids_is_fine_and_integers_count_as_scores(tmp_path):
+    _, folder = prepared(tmp_path)
+    write_masks2d(folder, "000010", Masks2D(make_labels(), torch.ones(3)))
+    (folder / "000010.json").write_text('{"scores": [0, 1, 0.5]}')
+    assert read_masks2d(folder, "000010").scores.tolist() == [0.0, 1.0, 0.5]
+
+
+@pytest.mark.parametrize(
+    ("text", "where"),
+    [
+        ('{"scores": [0.5, -0.25, 0.5]}', r"scores\[1\] \(mask id 2\) is -0\.25"),
+        ('{"scores": [0.5, 0.5, 1.5]}', r"scores\[2\] \(mask id 3\) is 1\.5"),
+        ('{"scores": [NaN, 0.5, 0.5]}', r"scores\[0\] \(mask id 1\) is nan"),
+        ('{"scores": [0.5, Infinity, 0.5]}', r"scores\[1\] \(mask id 2\) is inf"),
+        ('{"scores": [0.5, 0.5, -Infinity]}', r"scores\[2\] \(mask id 3\) is -inf"),
+        ('{"scores": [0.5, true, 0.5]}', r"scores\[1\] \(mask id 2\) is True"),
+        ('{"scores": [0.5, 0.5, 1e400]}', r"scores\[2\] \(mask id 3\) is inf"),
+    ],
+)
+def test_score_outside_zero_one_names_the_file_and_the_first_bad_score(tmp_path, text, where):
+    seg, folder = prepared(tmp_path)
+    write_masks2d(folder, "000010", Masks2D(make_labels(), torch.ones(3)))
+    (folder / "000010.json").write_text(text)
+    seg.prepare(make_scene())
+    with pytest.raises(InputError, match=r"numbers in \[0, 1\]; " + where) as info:
+        seg(make_frame())
+    assert str(folder / "000010.json") in str(info.value)
+
+
+def test_writer_drops_trailing_ids_without_pixels_and_the_reader_accepts_it(tmp_path):
+    binary = torch.zeros(3, H, W, dtype=torch.bool)
+    binary[0, :3] = True
+    binary[1, 3:] = True
+    binary[2, :2] = True  # inside mask 0 and lower-scored: painted over, no pixel left
+    masks = Masks2D.from_binary(binary, torch.tensor([0.875, 0.75, 0.5]))
+    assert masks.num_masks == 3 and int(masks.labels.max()) == 2
+    write_masks2d(tmp_path, "000010", masks)
+    assert json.loads((tmp_path / "000010.json").read_text()) == {"scores": [0.875, 0.75]}
+    back = read_masks2d(tmp_path, "000010")
+    assert torch.equal(back.labels, masks.labels) and back.scores.tolist() == [0.875, 0.75]
+
+
+def test_writer_keeps_inner_ids_without_pixels(tmp_path):
+    labels = make_labels()
+    labels[labels == 2] = 0  # id 2 has no pixel but id 3 does: its score stays
+    write_masks2d(tmp_path, "000010", Masks2D(labels, torch.tensor([0.5, 0.25, 0.75])))
+    assert read_masks2d(tmp_path, "000010").scores.tolist() == [0.5, 0.25, 0.75]
+
+
+def test_writer_refuses_scores_the_reader_would_refuse(tmp_path):
+    labels = make_labels()
+    for bad in (1.25, -0.5, float("nan"), float("inf")):
+        with pytest.raises(InputError, match=r"scores\[1\] \(mask id 2\) of frame 000010"):
+            write_masks2d(tmp_path, "000010", Masks2D(labels, torch.tensor([0.5, bad, 0.5])))
+    assert list(tmp_path.iterdir()) == []  # nothing written
+    # A bad score of an id with no pixel is not stored, so it does not matter.
+    write_masks2d(tmp_path, "000010", Masks2D(labels, torch.tensor([0.5, 0.5, 0.5, 7.0])))
+    assert read_masks2d(tmp_path, "000010").num_masks == 3
+
+
+def test_frames_without_score_files_warn_once_per_scene(tmp_path, caplog):
+    seg, folder = prepared(tmp_path)
+    for name in ("000010", "000020"):
+        Image.fromarray(make_labels().numpy().astype(np.uint8), mode="L").save(
+            folder / f"{name}.png"
+        )
+    write_masks2d(folder, "000030", Masks2D(make_labels(), torch.ones(3)))  # has its JSON
+    logger = "ovmap.segment2d.precomputed"
+    with caplog.at_level(logging.WARNING, logger=logger):
+        for _ in range(2):  # two scenes (the same one prepared twice)
+            seg.prepare(make_scene())
+            for name in ("000030", "000010", "000020"):
+                assert seg(make_frame(name)).scores.tolist() == [1.0, 1.0, 1.0]
+            assert seg.frames_without_scores == 2
+    records = [r for r in caplog.records if r.name == logger]
+    assert len(records) == 2 and all(r.levelno == logging.WARNING for r in records)
+    message = records[0].getMessage()
+    assert message.startswith(f"{folder}: 000010.png has no 000010.json score file")
+    assert "score 1.0" in message

@@ -75,3 +75,13 @@ def test_random_weight_model_runs_on_a_small_image():
 def test_random_weight_model_runs_on_cuda():
     masks = _tiny_sam("cuda")(_random_frame())
     assert masks.labels.shape == (48, 64) and masks.labels.device.type == "cpu"
+
+
+def test_predicted_iou_above_one_is_clamped_after_ordering():
+    h, w = 20, 20
+    a, b = np.zeros((h, w), bool), np.zeros((h, w), bool)
+    a[5:10, 5:10] = True
+    b[12:18, 12:18] = True
+    m = masks_from_records([_rec(a, 1.01), _rec(b, 1.03)], (h, w), border_frac=0.0)
+    assert m.scores.tolist() == [1.0, 1.0]
+    assert bool((m.labels[12:18, 12:18] == 1).all())  # 1.03 > 1.01 still decides the order
