@@ -24,7 +24,8 @@ class PredictionEntry(NamedTuple):
     """One line of a prediction list.
 
     Attributes:
-        mask_path: the mask file, resolved against the list's folder.
+        mask_path: the mask file: the list's folder joined with the path as written (checked to
+            resolve inside the prediction folder).
         label_id: predicted class id.
         score: confidence.
     """
@@ -41,11 +42,14 @@ class SceneFiles(NamedTuple):
         name: scene name (the GT file's stem).
         gt_path: ``<gt_dir>/<name>.txt``.
         pred_path: ``<pred_dir>/<name>.txt``, or None when the scene has no prediction list.
+        pred_root: the prediction folder every mask path must resolve inside; None = the
+            prediction list's own folder.
     """
 
     name: str
     gt_path: Path
     pred_path: Path | None
+    pred_root: Path | None = None
 
 
 def atomic_write_bytes(path: str | Path, data: bytes) -> None:
@@ -158,7 +162,28 @@ def _mask_bytes(mask: np.ndarray) -> bytes:
     return buf.tobytes()
 
 
-def _parse_prediction_line(line: str, lineno: int, path: Path) -> PredictionEntry:
+def _resolve(path: Path, what: str, where: Path) -> Path:
+    """``path.resolve()`` (``..`` and symlinks followed), a loop reported as bad input."""
+    try:
+        return path.resolve()
+    except (OSError, RuntimeError) as error:  # RuntimeError: a symlink loop (Python < 3.13)
+        raise EvalInputError(f"{what} {path} cannot be resolved ({error})", path=where) from None
+
+
+def _check_inside(path: Path, root: Path, what: str, folder: str) -> None:
+    """Raises unless ``path`` resolves inside ``root`` (already resolved).
+
+    Raises:
+        EvalInputError: naming ``path`` and where it resolves.
+    """
+    resolved = _resolve(path, what, path)
+    if not resolved.is_relative_to(root):
+        raise EvalInputError(
+            f"{what} resolves to {resolved}, outside the {folder} {root}", path=path
+        )
+
+
+def _parse_prediction_line(line: str, lineno: int, path: Path, root: Path) -> PredictionEntry:
     parts = line.split()
     where = f"line {lineno}"
     if len(parts) != 3:
@@ -179,29 +204,44 @@ def _parse_prediction_line(line: str, lineno: int, path: Path) -> PredictionEntr
     if not np.isfinite(confidence):
         raise EvalInputError(f"{where}: score must be finite; got {score!r}", path=path)
     mask_path = path.parent / mask
+    resolved = _resolve(mask_path, f"{where}: mask path", path)
+    if not resolved.is_relative_to(root):
+        raise EvalInputError(
+            f"{where}: mask path {mask!r} resolves to {resolved}, outside the prediction folder "
+            f"{root}",
+            path=path,
+        )
     if not mask_path.is_file():
         raise EvalInputError(f"{where}: mask file {mask_path} does not exist", path=path)
     return PredictionEntry(mask_path, label_id, confidence)
 
 
-def read_prediction_list(path: str | Path) -> list[PredictionEntry]:
+def read_prediction_list(path: str | Path, root: str | Path | None = None) -> list[PredictionEntry]:
     """Reads a prediction ``<scene>.txt``: lines ``pred_mask/<file>.txt <label_id> <score>``.
 
-    Mask paths are relative to the list's folder. Blank lines are skipped.
+    Mask paths are relative to the list's folder and must resolve (``..`` and symlinks
+    followed) inside ``root``, so a list never makes the evaluation read a file elsewhere.
+    Blank lines are skipped.
+
+    Args:
+        path: the prediction list.
+        root: the prediction folder the mask files must lie in; None = the list's own folder.
 
     Returns:
         The predictions in file order.
 
     Raises:
-        EvalInputError: naming the file and line of a malformed line or a missing mask file.
+        EvalInputError: naming the file and line of a malformed line, a mask path resolving
+            outside ``root``, or a missing mask file.
     """
     path = Path(path)
+    root = _resolve(path.parent if root is None else Path(root), "prediction folder", path)
     try:
         text = _read_bytes(path, "prediction file").decode()
     except UnicodeDecodeError:
         raise EvalInputError("prediction file is not text", path=path) from None
     return [
-        _parse_prediction_line(line, lineno, path)
+        _parse_prediction_line(line, lineno, path, root)
         for lineno, line in enumerate(text.splitlines(), start=1)
         if line.strip()
     ]
@@ -256,15 +296,25 @@ def write_predictions(
 
 
 def load_scene_from_files(
-    gt_path: str | Path, pred_txt_path: str | Path | None, name: str
+    gt_path: str | Path,
+    pred_txt_path: str | Path | None,
+    name: str,
+    pred_root: str | Path | None = None,
 ) -> EvalScene:
     """Loads one scene from its GT file and prediction list (None = no predictions).
+
+    Args:
+        gt_path: the scene's GT ids file.
+        pred_txt_path: its prediction list, or None.
+        name: the scene's name.
+        pred_root: the folder the list's mask files must lie in (see
+            :func:`read_prediction_list`); None = the list's own folder.
 
     Raises:
         EvalInputError: naming the offending file.
     """
     gt_ids = read_ids_txt(gt_path)
-    entries = [] if pred_txt_path is None else read_prediction_list(pred_txt_path)
+    entries = [] if pred_txt_path is None else read_prediction_list(pred_txt_path, pred_root)
     masks = np.zeros((len(entries), gt_ids.shape[0]), dtype=bool)  # (P, N)
     for i, entry in enumerate(entries):
         masks[i] = read_mask_txt(entry.mask_path, gt_ids.shape[0])
@@ -288,20 +338,32 @@ def find_scene_files(gt_dir: str | Path, pred_dir: str | Path) -> list[SceneFile
     prediction list, which count as scenes without predictions, and about prediction lists
     without GT, which are ignored.
 
+    Nothing outside the two folders is read: each GT file and prediction list must resolve
+    (symlinks followed) inside its folder, and each scene's ``pred_root`` is ``pred_dir``, so
+    its mask paths must resolve inside it too. The folders themselves may be symlinks.
+
     Raises:
-        EvalInputError: when a folder is missing or the GT folder has no ``*.txt``.
+        EvalInputError: when a folder is missing, the GT folder has no ``*.txt``, or a GT file
+            or prediction list (a symlink) resolves outside its folder.
     """
     gt_dir, pred_dir = Path(gt_dir), Path(pred_dir)
     for folder, what in ((gt_dir, "GT folder"), (pred_dir, "prediction folder")):
         if not folder.is_dir():
             raise EvalInputError(f"{what} does not exist", path=folder)
-    gt_paths = sorted(p for p in gt_dir.glob("*.txt") if p.is_file())
+    gt_root = _resolve(gt_dir, "GT folder", gt_dir)
+    pred_root = _resolve(pred_dir, "prediction folder", pred_dir)
+    candidates = sorted(p for p in gt_dir.glob("*.txt") if p.is_symlink() or p.is_file())
+    for p in candidates:
+        _check_inside(p, gt_root, "GT file", "GT folder")
+    gt_paths = [p for p in candidates if p.is_file()]
     if not gt_paths:
         raise EvalInputError("GT folder has no <scene>.txt files", path=gt_dir)
-    files = [
-        SceneFiles(p.stem, p, pred if (pred := pred_dir / p.name).is_file() else None)
-        for p in gt_paths
-    ]
+    files = []
+    for p in gt_paths:
+        pred = pred_dir / p.name
+        if pred.is_symlink() or pred.is_file():
+            _check_inside(pred, pred_root, "prediction list", "prediction folder")
+        files.append(SceneFiles(p.stem, p, pred if pred.is_file() else None, pred_dir))
     missing = [f.name for f in files if f.pred_path is None]
     if missing:
         warnings.warn(
@@ -325,4 +387,4 @@ def find_scene_files(gt_dir: str | Path, pred_dir: str | Path) -> list[SceneFile
 def iter_scenes(files: Iterable[SceneFiles]) -> Iterator[EvalScene]:
     """Loads the scenes one at a time, for :func:`eval.evaluate` to stream."""
     for f in files:
-        yield load_scene_from_files(f.gt_path, f.pred_path, f.name)
+        yield load_scene_from_files(f.gt_path, f.pred_path, f.name, f.pred_root)

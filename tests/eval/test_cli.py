@@ -126,3 +126,97 @@ def test_eval_imports_neither_ovmap_nor_torch():
         [sys.executable, "-c", code], cwd=REPO, capture_output=True, text=True, check=True
     )
     assert proc.stdout.strip() == "[]"
+
+
+def _fail(gt_dir, pred_dir, capsys) -> str:
+    """Runs the command expecting bad input; returns its one error line."""
+    assert main(_args(gt_dir, pred_dir, "--benchmark", "scannet200")) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("ovmap-eval: error: ") and err.count("\n") == 1
+    assert "Traceback" not in err
+    return err
+
+
+def _outside_mask(tmp_path: Path) -> Path:
+    """A mask file valid for the scenes of ``_write_dataset`` (550 vertices), outside pred/."""
+    path = tmp_path / "outside" / "mask.txt"
+    path.parent.mkdir()
+    path.write_text("1\n" * 550)
+    return path
+
+
+@pytest.mark.parametrize("written", ["../outside/mask.txt", "pred_mask/../../outside/mask.txt"])
+def test_mask_path_escaping_the_prediction_folder_exits_2(tmp_path, capsys, written):
+    gt_dir, pred_dir = _write_dataset(tmp_path)
+    outside = _outside_mask(tmp_path)  # a real, valid mask: it must not be used
+    list_path = pred_dir / "scene0000_00.txt"
+    lines = list_path.read_text().splitlines()
+    list_path.write_text(f"{lines[0]}\n{written} 4 0.8\n")
+    err = _fail(gt_dir, pred_dir, capsys)
+    assert (
+        f"{list_path}: line 2: mask path {written!r} resolves to {outside.resolve()}, outside "
+        f"the prediction folder {pred_dir.resolve()}"
+    ) in err
+
+
+def test_etc_passwd_is_never_opened(tmp_path, capsys, monkeypatch):
+    gt_dir, pred_dir = _write_dataset(tmp_path)
+    written = "../../../../etc/passwd"
+    (pred_dir / "scene0000_00.txt").write_text(f"{written} 2 0.9\n")
+    opened = []
+    real_read_bytes = Path.read_bytes
+    monkeypatch.setattr(Path, "read_bytes", lambda p: opened.append(p) or real_read_bytes(p))
+    err = _fail(gt_dir, pred_dir, capsys)
+    assert f"line 1: mask path {written!r} resolves to {(pred_dir / written).resolve()}" in err
+    assert "outside the prediction folder" in err
+    assert opened and all(p.resolve().is_relative_to(tmp_path.resolve()) for p in opened)
+
+
+def test_symlinked_mask_pointing_outside_exits_2(tmp_path, capsys):
+    gt_dir, pred_dir = _write_dataset(tmp_path)
+    outside = _outside_mask(tmp_path)
+    mask = pred_dir / "pred_mask" / "scene0001_00_000.txt"
+    mask.unlink()
+    mask.symlink_to(outside)
+    err = _fail(gt_dir, pred_dir, capsys)
+    assert "scene0001_00.txt: line 1: mask path 'pred_mask/scene0001_00_000.txt' resolves " in err
+    assert f"to {outside.resolve()}, outside the prediction folder" in err
+
+
+def test_symlinked_gt_file_pointing_outside_exits_2(tmp_path, capsys):
+    gt_dir, pred_dir = _write_dataset(tmp_path)
+    elsewhere = tmp_path / "elsewhere"
+    elsewhere.mkdir()
+    gt_file = gt_dir / "scene0001_00.txt"
+    gt_file.rename(elsewhere / "scene0001_00.txt")
+    gt_file.symlink_to(elsewhere / "scene0001_00.txt")
+    err = _fail(gt_dir, pred_dir, capsys)
+    assert (
+        f"{gt_file}: GT file resolves to {(elsewhere / 'scene0001_00.txt').resolve()}, outside "
+        f"the GT folder {gt_dir.resolve()}"
+    ) in err
+
+
+def test_symlinked_prediction_list_pointing_outside_exits_2(tmp_path, capsys):
+    gt_dir, pred_dir = _write_dataset(tmp_path)
+    list_path = pred_dir / "scene0000_00.txt"
+    moved = tmp_path / "scene0000_00.txt"
+    list_path.rename(moved)
+    list_path.symlink_to(moved)
+    err = _fail(gt_dir, pred_dir, capsys)
+    assert f"{list_path}: prediction list resolves to {moved.resolve()}, outside the " in err
+
+
+def test_symlinked_folders_and_links_inside_them_are_allowed(tmp_path, capsys):
+    gt_dir, pred_dir = _write_dataset(tmp_path)
+    gt_link, pred_link = tmp_path / "gt_link", tmp_path / "pred_link"
+    gt_link.symlink_to(gt_dir, target_is_directory=True)
+    pred_link.symlink_to(pred_dir, target_is_directory=True)
+    mask = pred_dir / "pred_mask" / "scene0000_00_000.txt"  # a link to a copy, still inside
+    copy = pred_dir / "pred_mask" / "copy.txt"
+    mask.rename(copy)
+    mask.symlink_to(copy)
+    out = tmp_path / "metrics.json"
+    code = main(_args(gt_link, pred_link, "--benchmark", "scannet200", "--out", str(out)))
+    assert code == 0 and capsys.readouterr().err == ""
+    assert json.loads(out.read_text())["ap"] == 1.0

@@ -216,3 +216,57 @@ def test_find_scene_files_errors(tmp_path):
         find_scene_files(tmp_path / "gt", tmp_path / "nope")
     with pytest.raises(EvalInputError, match=r"GT folder has no <scene>\.txt files"):
         find_scene_files(tmp_path / "gt", tmp_path)
+
+
+def test_mask_paths_must_stay_inside_the_prediction_root(tmp_path):
+    pred = tmp_path / "pred"
+    (pred / "pred_mask").mkdir(parents=True)
+    (pred / "pred_mask" / "a.txt").write_text("1\n")
+    (pred / "sub").mkdir()
+    listed = pred / "sub" / "s.txt"
+    listed.write_text("../pred_mask/a.txt 3 0.5\n")
+    # root None = the list's own folder: pred/pred_mask lies outside pred/sub.
+    with pytest.raises(EvalInputError) as info:
+        read_prediction_list(listed)
+    assert str(info.value) == (
+        f"{listed}: line 1: mask path '../pred_mask/a.txt' resolves to "
+        f"{(pred / 'pred_mask' / 'a.txt').resolve()}, outside the prediction folder "
+        f"{(pred / 'sub').resolve()}"
+    )
+    entries = read_prediction_list(listed, root=pred)
+    assert [e.mask_path for e in entries] == [pred / "sub" / "../pred_mask/a.txt"]
+    write_ids_txt(tmp_path / "gt.txt", np.array([1001]))
+    scene = load_scene_from_files(tmp_path / "gt.txt", listed, "s", pred_root=pred)
+    assert scene.pred_masks.tolist() == [[True]]
+    with pytest.raises(EvalInputError, match="outside the prediction folder"):
+        load_scene_from_files(tmp_path / "gt.txt", listed, "s")
+
+
+def test_mask_path_outside_is_refused_before_it_is_looked_for(tmp_path):
+    (tmp_path / "pred").mkdir()
+    listed = tmp_path / "pred" / "s.txt"
+    listed.write_text("../missing.txt 3 0.5\n")
+    with pytest.raises(EvalInputError, match=r"line 1: mask path '\.\./missing\.txt' resolves"):
+        read_prediction_list(listed)
+
+
+def test_symlink_loop_is_bad_input(tmp_path):
+    (tmp_path / "loop.txt").symlink_to(tmp_path / "loop.txt")
+    (tmp_path / "s.txt").write_text("loop.txt 3 0.5\n")
+    with pytest.raises(EvalInputError, match=r"s\.txt: line 1: mask path .*cannot be resolved"):
+        read_prediction_list(tmp_path / "s.txt")
+
+
+def test_find_scene_files_threads_the_prediction_folder(tmp_path):
+    gt_dir, pred_dir = tmp_path / "gt", tmp_path / "pred"
+    gt_dir.mkdir()
+    pred_dir.mkdir()
+    write_ids_txt(gt_dir / "a.txt", np.array([0]))
+    (pred_dir / "a.txt").write_text("")
+    (files,) = find_scene_files(gt_dir, pred_dir)
+    assert files.pred_root == pred_dir
+    outside = tmp_path / "b.txt"
+    write_ids_txt(outside, np.array([0]))
+    (gt_dir / "b.txt").symlink_to(outside)
+    with pytest.raises(EvalInputError, match=r"b\.txt: GT file resolves to .*outside the GT"):
+        find_scene_files(gt_dir, pred_dir)
