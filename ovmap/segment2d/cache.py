@@ -20,6 +20,9 @@ from ovmap.segment2d.precomputed import read_masks2d, trim_unpainted_ids, write_
 from ovmap.utils.io import write_text_atomic
 
 
+_FORMAT = "masks2d-v2"
+
+
 class CachingSegmenter(Segmenter):
     """Wraps a segmenter; its masks are cached per scene under a hash of its ``cache_key()``.
 
@@ -32,7 +35,9 @@ class CachingSegmenter(Segmenter):
         self.inner = inner
         self.cache_dir = Path(cache_dir)
         self.name = f"cached-{inner.name}"
-        self.key = hashlib.sha1(inner.cache_key().encode()).hexdigest()[:12]
+        # The format tag keeps caches written before score files were strict (trailing scores of
+        # unpainted ids, SAM scores above 1) out of use: they are re-segmented, not rejected.
+        self.key = hashlib.sha1(f"{_FORMAT}|{inner.cache_key()}".encode()).hexdigest()[:12]
         self._folder: Path | None = None
         self.hits = 0
         self.misses = 0
