@@ -6,7 +6,7 @@ from __future__ import annotations
 import contextlib
 import json
 import os
-import tempfile
+import uuid
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -38,21 +38,20 @@ def atomic_path(path: str | Path) -> Iterator[Path]:
     """Yields a temporary path beside ``path``; on success it replaces ``path`` in one step.
 
     The temporary file keeps ``path``'s suffix so writers that look at it (numpy, PIL) behave.
+    It is created with mode ``0o666`` less the process umask, as ``open()`` would create
+    ``path`` itself (0644 under umask 022), not 0600 as ``tempfile.mkstemp`` would.
     On an exception the temporary file is removed and ``path`` is left as it was.
     """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(
-        prefix=f".{path.name}.", suffix=f".tmp{path.suffix}", dir=path.parent
-    )
-    os.close(fd)
-    tmp_path = Path(tmp)
+    unique = f"{os.getpid()}.{uuid.uuid4().hex[:8]}"
+    tmp_path = path.with_name(f".{path.name}.{unique}.tmp{path.suffix}")
+    os.close(os.open(tmp_path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666))
     try:
         yield tmp_path
         os.replace(tmp_path, path)
     finally:
-        if tmp_path.exists():
-            tmp_path.unlink()
+        tmp_path.unlink(missing_ok=True)
 
 
 def write_text_atomic(path: str | Path, text: str) -> None:
