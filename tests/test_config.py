@@ -1,5 +1,6 @@
 """Every config option composes against its schema and instantiates; typos fail at compose time."""
 
+import shutil
 from pathlib import Path
 
 import pytest
@@ -100,3 +101,37 @@ def test_every_sweep_composes_as_a_multirun(sweep):
         for value in str(values).split(","):  # every swept value composes and instantiates
             one = _compose(["experiment=ovmap_paper", f"{key}={value}"])
             instantiate(one.pipeline)
+
+
+def test_a_typo_in_an_option_yaml_fails_at_compose(tmp_path):
+    # The option YAML's defaults list, not only schema_of, puts the schema under it.
+    conf = tmp_path / "conf"
+    shutil.copytree(CONF_DIR, conf)
+    ovmap_yaml = conf / "merge" / "ovmap.yaml"
+    ovmap_yaml.write_text(ovmap_yaml.read_text() + "treshold: 0.5\n")
+    with initialize_config_dir(config_dir=str(conf), version_base="1.3"):
+        with pytest.raises(ConfigCompositionException, match="'treshold' not in 'MergeStageConf'"):
+            compose(config_name="config")
+
+
+def test_schemas_are_no_group_options():
+    with pytest.raises(ConfigCompositionException, match="merge_schema"):
+        _compose(["merge=merge_schema"])
+
+
+def _help_groups(help_text: str) -> dict[str, list[str]]:
+    """``group: a, b`` lines of the ``== Configuration groups ==`` section of ``--help``."""
+    section = help_text.split("== Configuration groups ==")[1].split("== Config ==")[0]
+    groups = {}
+    for line in section.splitlines():
+        if ": " in line and not line.startswith("Compose"):
+            group, options = line.split(": ", 1)
+            groups[group] = options.split(", ")
+    return groups
+
+
+def test_help_lists_each_groups_real_options_only(scripts):
+    out = scripts.run("ovmap", "--help", timeout=120).stdout
+    assert "_schema" not in out
+    groups = sorted(p.name for p in Path(CONF_DIR).iterdir() if p.is_dir())
+    assert _help_groups(out) == {g: _options(g) for g in groups}

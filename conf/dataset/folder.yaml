@@ -1,6 +1,6 @@
 # Your own posed RGB-D frames (docs/own-rgbd.md); a TSDF mesh is fused and cached when none is given.
 defaults:
-  - folder_schema
+  - /dataset_folder_schema@_here_
   - _self_
 root: ???
 scenes: null

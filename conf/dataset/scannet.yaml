@@ -1,7 +1,7 @@
 # ScanNet v2: <root>/scans/<scene>/ (mesh, segs, aggregation, SensReader export) +
 # <root>/scannetv2-labels.combined.tsv and scannetv2_{train,val,test}.txt.
 defaults:
-  - scannet_schema
+  - /dataset_scannet_schema@_here_
   - _self_
 root: ${oc.env:SCANNET_ROOT,data/scannet}
 scenes: null  # or [scene0011_00, ...]; exclusive with split

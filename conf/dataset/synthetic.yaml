@@ -2,7 +2,7 @@
 # mesh with per-vertex GT, lazily rendered RGB-D frames with switchable sensor artefacts.
 # Presets: tiny (tests), default (demo), scannet (≈150k vertices, ≈300 frames at 640×480).
 defaults:
-  - synthetic_schema
+  - /dataset_synthetic_schema@_here_
   - _self_
 preset: default
 seeds: [0]

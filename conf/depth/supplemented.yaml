@@ -5,7 +5,7 @@
 #                    raw is 0, raw depth kept where the cloud has no point.
 # The rule is applied after the synthetic-depth cache, so both rules share cached renders.
 defaults:
-  - depth_schema
+  - /depth_schema@_here_
   - _self_
 mode: supplemented
 rule: paper

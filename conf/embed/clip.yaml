@@ -8,7 +8,7 @@
 #       embed.sam.checkpoint=/weights/sam_vit_h_4b8939.pth
 # Weights are read from local checkpoints or the local cache only; nothing is downloaded.
 defaults:
-  - clip_schema
+  - /embed_clip_schema@_here_
   - _self_
 encoder:
   _target_: ovmap.embed.clip.load_open_clip

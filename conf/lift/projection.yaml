@@ -1,6 +1,6 @@
 # Lift 2D masks onto the scene cloud by projecting it into each frame (depth-consistency test).
 defaults:
-  - projection_schema
+  - /lift_projection_schema@_here_
   - _self_
 depth_tolerance: 0.03
 alpha: 1.0

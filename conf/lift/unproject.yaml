@@ -5,7 +5,7 @@
 # The released per-frame cleanup is off here; lift=unproject_released turns it on, or switch
 # any step alone: lift.voxel_size=0.03 lift.smooth_k=20 lift.drop_unlabelled=true lift.dbscan=true
 defaults:
-  - unproject_schema
+  - /lift_unproject_schema@_here_
   - _self_
 radius: 0.03
 alpha: 1.0

@@ -6,7 +6,7 @@
 # mask (the release computes it once, from the frame's first mask: dbscan_fraction_scope=frame).
 # For the release's Replica branch: lift.smooth_k=0 lift.dbscan_min_points=8 lift.dbscan_small_eps=0.5
 defaults:
-  - unproject_schema
+  - /lift_unproject_schema@_here_
   - _self_
 radius: 0.03
 alpha: 1.0

@@ -4,7 +4,7 @@
 # rule: ovmap (the paper's OR) | min_ratio (SAM3D's |a∩b| / min on this same tree — NOT SAM3D's
 # algorithm, that is merge=sam3d) | iou (the released code's third criterion) | none.
 defaults:
-  - merge_schema
+  - /merge_schema@_here_
   - _self_
 rule: ovmap
 threshold: 0.3  # the released evaluation setting; its build script used 0.2 (with compare: ge)

@@ -8,7 +8,7 @@
 # (pcd_ensemble) is off, as in the released main script. OV-MAP's tree with SAM3D's min-ratio
 # overlap is merge=ovmap with merge.rule=min_ratio, not this.
 defaults:
-  - sam3d_schema
+  - /merge_sam3d_schema@_here_
   - _self_
 voxel_size: 0.05  # metres, frame and merged clouds
 match_radius: 1.5  # in voxels (7.5 cm)

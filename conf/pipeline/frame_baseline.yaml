@@ -1,7 +1,7 @@
 # Trivial baseline: every frame's masks lifted without merging; each point keeps its
 # highest-scoring mask. The floor the OV-MAP pipeline must beat.
 defaults:
-  - frame_baseline_schema
+  - /pipeline_frame_baseline_schema@_here_
   - _self_
 lift: ${lift}
 batch_size: 8

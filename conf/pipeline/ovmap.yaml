@@ -1,6 +1,6 @@
 # The OV-MAP pipeline: depth → lift → tree merge → superpoint voting → post-processing.
 defaults:
-  - ovmap_schema
+  - /pipeline_ovmap_schema@_here_
   - _self_
 depth: ${depth}
 lift: ${lift}

@@ -2,7 +2,7 @@
 # the scene points (→ optional superpoint ensemble). Needs merge=sam3d; see
 # experiment=baseline_sam3d.
 defaults:
-  - sam3d_schema
+  - /pipeline_sam3d_schema@_here_
   - _self_
 depth: ${depth}
 merge: ${merge}

@@ -1,6 +1,6 @@
 # Split spatially disconnected instances (DBSCAN), drop tiny ones, optional kNN smoothing.
 defaults:
-  - postprocess_schema
+  - /postprocess_schema@_here_
   - _self_
 dbscan_eps: 0.1
 dbscan_min_samples: 5

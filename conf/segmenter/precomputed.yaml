@@ -2,7 +2,7 @@
 # <root>/<scene>/<folder>/<frame stem>.png, a 16-bit label image (0 = no mask, 1..M), plus an
 # optional <frame stem>.json {"scores": [...]}; root: null = the scene's folder (scene.meta.root).
 defaults:
-  - precomputed_schema
+  - /segmenter_precomputed_schema@_here_
   - _self_
 root: null
 folder: masks2d

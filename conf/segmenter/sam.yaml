@@ -2,7 +2,7 @@
 # masks scoring < 0.7 dropped, masks with > 70 % of their area in a 2 % image border dropped.
 # Needs a local checkpoint (nothing is downloaded), e.g. segmenter.checkpoint=/weights/sam_vit_h_4b8939.pth
 defaults:
-  - sam_schema
+  - /segmenter_sam_schema@_here_
   - _self_
 model_type: vit_h
 checkpoint: null

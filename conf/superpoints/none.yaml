@@ -1,5 +1,5 @@
 # No superpoints: every point votes for itself (ablation).
 defaults:
-  - superpoints_schema
+  - /superpoints_schema@_here_
   - _self_
 method: none

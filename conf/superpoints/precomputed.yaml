@@ -1,5 +1,5 @@
 # The scene's own segments (ScanNet *.segs.json, loaded by the dataset into scene.superpoints).
 defaults:
-  - superpoints_schema
+  - /superpoints_schema@_here_
   - _self_
 method: precomputed

@@ -1,8 +1,14 @@
 """Hydra structured-config schemas: a typo'd key or a wrong type fails when the config is composed.
 
-Each option YAML under ``conf/<group>/`` starts with ``defaults: [<option>_schema, _self_]``; the
-schema is a dataclass built from the target class's constructor signature (names, types and
-defaults), so the signature stays the one source of truth.
+Each option YAML under ``conf/<group>/`` starts with
+``defaults: [/<group>_<name>_schema@_here_, _self_]`` (``/depth_schema@_here_`` where the schema is
+named after its group): the schema is a dataclass built from the target class's constructor
+signature (names, types and defaults), so the signature stays the one source of truth.
+
+The schemas are stored at the root of the ConfigStore rather than inside the groups, so they are
+not options of any group: ``ovmap --help`` lists only the real options and ``merge=merge_schema``
+is not a valid choice. The leading ``/`` makes the path absolute; ``@_here_`` merges the schema
+into the option's own package.
 """
 
 from __future__ import annotations
@@ -114,7 +120,11 @@ class EvalConf:
 
 @cache
 def register_configs() -> None:
-    """Stores every schema in Hydra's ConfigStore (idempotent)."""
+    """Stores every schema at the root of Hydra's ConfigStore (idempotent).
+
+    The root holds no config group, so ``--help`` lists none of them; each option YAML names its
+    schema in its defaults list as ``/<name>@_here_``.
+    """
     from ovmap.data.folder import FolderDataset
     from ovmap.data.replica import ReplicaDataset
     from ovmap.data.scannet import ScanNetDataset
@@ -136,26 +146,25 @@ def register_configs() -> None:
 
     cs = ConfigStore.instance()
     cs.store(
-        group="dataset",
-        name="synthetic_schema",
+        name="dataset_synthetic_schema",
         node=schema_of(SyntheticDataset, field_schemas={"artefacts": SensorArtefacts}),
     )
-    cs.store(group="dataset", name="scannet_schema", node=schema_of(ScanNetDataset))
-    cs.store(group="dataset", name="replica_schema", node=schema_of(ReplicaDataset))
-    cs.store(group="dataset", name="folder_schema", node=schema_of(FolderDataset))
-    cs.store(group="segmenter", name="simulated_schema", node=schema_of(SimulatedSegmenter))
-    cs.store(group="segmenter", name="precomputed_schema", node=schema_of(PrecomputedSegmenter))
-    cs.store(group="segmenter", name="sam_schema", node=schema_of(SamSegmenter))
-    cs.store(group="pipeline", name="frame_baseline_schema", node=schema_of(FrameBaselinePipeline))
-    cs.store(group="pipeline", name="ovmap_schema", node=schema_of(OVMapPipeline))
-    cs.store(group="pipeline", name="sam3d_schema", node=schema_of(SAM3DPipeline))
-    cs.store(group="depth", name="depth_schema", node=schema_of(DepthStage))
-    cs.store(group="lift", name="projection_schema", node=schema_of(LiftStage))
-    cs.store(group="lift", name="unproject_schema", node=schema_of(UnprojectLiftStage))
-    cs.store(group="merge", name="merge_schema", node=schema_of(MergeStage))
-    cs.store(group="merge", name="sam3d_schema", node=schema_of(SAM3DMergeStage))
-    cs.store(group="superpoints", name="superpoints_schema", node=schema_of(SuperpointStage))
-    cs.store(group="vote", name="vote_schema", node=schema_of(VoteStage))
-    cs.store(group="postprocess", name="postprocess_schema", node=schema_of(PostprocessStage))
-    cs.store(group="eval", name="eval_schema", node=EvalConf)
-    cs.store(group="embed", name="clip_schema", node=schema_of(EmbedStage))
+    cs.store(name="dataset_scannet_schema", node=schema_of(ScanNetDataset))
+    cs.store(name="dataset_replica_schema", node=schema_of(ReplicaDataset))
+    cs.store(name="dataset_folder_schema", node=schema_of(FolderDataset))
+    cs.store(name="segmenter_simulated_schema", node=schema_of(SimulatedSegmenter))
+    cs.store(name="segmenter_precomputed_schema", node=schema_of(PrecomputedSegmenter))
+    cs.store(name="segmenter_sam_schema", node=schema_of(SamSegmenter))
+    cs.store(name="pipeline_frame_baseline_schema", node=schema_of(FrameBaselinePipeline))
+    cs.store(name="pipeline_ovmap_schema", node=schema_of(OVMapPipeline))
+    cs.store(name="pipeline_sam3d_schema", node=schema_of(SAM3DPipeline))
+    cs.store(name="depth_schema", node=schema_of(DepthStage))
+    cs.store(name="lift_projection_schema", node=schema_of(LiftStage))
+    cs.store(name="lift_unproject_schema", node=schema_of(UnprojectLiftStage))
+    cs.store(name="merge_schema", node=schema_of(MergeStage))
+    cs.store(name="merge_sam3d_schema", node=schema_of(SAM3DMergeStage))
+    cs.store(name="superpoints_schema", node=schema_of(SuperpointStage))
+    cs.store(name="vote_schema", node=schema_of(VoteStage))
+    cs.store(name="postprocess_schema", node=schema_of(PostprocessStage))
+    cs.store(name="eval_schema", node=EvalConf)
+    cs.store(name="embed_clip_schema", node=schema_of(EmbedStage))
