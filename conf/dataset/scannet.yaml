@@ -4,7 +4,7 @@ defaults:
   - /dataset_scannet_schema@_here_
   - _self_
 root: ${oc.env:SCANNET_ROOT,data/scannet}
-scenes: null  # or [scene0011_00, ...]; exclusive with split
+scenes: null  # or [scene0011_00, ...]; given, it wins over split
 split: val
 frame_stride: 10  # OV-MAP: every 10th frame
 max_frames: null

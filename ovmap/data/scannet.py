@@ -237,7 +237,9 @@ class ScanNetDataset(Dataset):
     Args:
         root: the dataset root holding ``scans/`` (and ``scannetv2-labels.combined.tsv``,
             ``scannetv2_<split>.txt``).
-        scenes: scene ids to load, in run order; exclusive with ``split``.
+        scenes: scene ids to load, in run order; takes precedence over ``split`` (the split is
+            then ignored, with one info line, so ``dataset.scenes=[...]`` works on top of the
+            config's default split).
         split: ``train``, ``val`` or ``test``: the scenes listed in ``<root>/scannetv2_<split>.txt``.
             Neither given: every scene folder under ``<root>/scans/``.
         frame_stride: keep every ``frame_stride``-th of the sorted frame ids (OV-MAP: 10).
@@ -246,8 +248,7 @@ class ScanNetDataset(Dataset):
         depth_scale: depth png units per metre (ScanNet: 1000, millimetres).
 
     Raises:
-        InputError: both ``scenes`` and ``split``, an unknown split, a missing split file, or a
-            scene id not found under the root (the message lists some that exist).
+        InputError: an unknown split, a missing split file, or a scene id not found under the root (the message lists some that exist).
     """
 
     name = "scannet"
@@ -272,7 +273,8 @@ class ScanNetDataset(Dataset):
         self.depth_scale = float(depth_scale)
         self.load_gt = bool(load_gt)
         if scenes is not None and split is not None:
-            raise InputError("give either scenes or split, not both")
+            logger.info("ScanNet: scenes given, so split %r is ignored", split)
+            split = None
         if isinstance(scenes, str):
             scenes = [scenes]
         if scenes is not None:

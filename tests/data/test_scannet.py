@@ -10,8 +10,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from hydra import compose, initialize_config_dir
+from hydra.utils import instantiate
 from PIL import Image
 
+from ovmap.config import CONF_DIR, register_configs
 from ovmap.data.labels import LABEL_MAP_NAME, read_label_map, write_label_map
 from ovmap.data.plyio import read_ply, write_ply
 from ovmap.data.scannet import ScanNetDataset, write_scannet_scene
@@ -164,11 +167,37 @@ def test_split_files_and_scene_listing(tmp_path):
         ScanNetDataset(str(tmp_path), split="train")
     with pytest.raises(InputError, match="split must be one of"):
         ScanNetDataset(str(tmp_path), split="validation")
-    with pytest.raises(InputError, match="either scenes or split"):
-        ScanNetDataset(str(tmp_path), scenes=["scene0000_00"], split="val")
     with pytest.raises(InputError, match=r"scene0999_00.*scene0000_00, scene0001_00") as exc:
         ScanNetDataset(str(tmp_path), scenes=["scene0999_00"])
     assert str(tmp_path) in str(exc.value)
+
+
+def test_scenes_win_over_split(tmp_path, caplog):
+    for name in ("scene0000_00", "scene0001_00"):
+        write_scannet_scene(_small_scene(name, frames=1), tmp_path)
+    (tmp_path / "scannetv2_val.txt").write_text("scene0001_00\n")
+    with caplog.at_level(logging.INFO, logger="ovmap.data.scannet"):
+        ds = ScanNetDataset(str(tmp_path), scenes=["scene0000_00"], split="val")
+    assert ds.scene_names() == ["scene0000_00"]
+    ignored = [r for r in caplog.records if "split 'val' is ignored" in r.getMessage()]
+    assert len(ignored) == 1 and ignored[0].levelno == logging.INFO
+    # The split is not read: a root without split files takes scenes=[...] with the default split.
+    (tmp_path / "scannetv2_val.txt").unlink()
+    assert ScanNetDataset(str(tmp_path), scenes=["scene0001_00"], split="val").scene_names() == [
+        "scene0001_00"
+    ]
+
+
+def test_scenes_override_wins_over_the_configs_default_split(small_root):
+    # `ovmap dataset=scannet dataset.scenes=[...]`: conf/dataset/scannet.yaml sets split: val.
+    register_configs()
+    with initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):
+        cfg = compose(
+            "config",
+            ["dataset=scannet", f"dataset.root={small_root}", "dataset.scenes=[scene0000_00]"],
+        )
+    assert cfg.dataset.split == "val"
+    assert instantiate(cfg.dataset).scene_names() == ["scene0000_00"]
 
 
 def test_label_mapping_drops_non_scannet200(small_root):
