@@ -23,6 +23,7 @@ from ovmap.stages.sam3d import SAM3DMergeStage
 from ovmap.stages.superpoints import SuperpointStage
 from ovmap.stages.vote import VoteStage
 from ovmap.utils.device import resolve_device
+from ovmap.utils.progress import bar_enabled, progress
 
 log = logging.getLogger(__name__)
 
@@ -39,6 +40,7 @@ def iter_frame_batches(
     Each frame is segmented where its source loaded it (the CPU; a segmenter with a model puts
     it on its own device), then frame and masks move to ``device`` (None = left where they are).
     Frames without any valid depth are skipped with one warning that counts them at the end.
+    On a terminal (stderr a TTY) a bar over the frames replaces the ``log_every`` lines.
     """
     n = len(scene.frames)
     if n == 0:
@@ -48,7 +50,8 @@ def iter_frame_batches(
     frames: list[Frame] = []
     masks: list[Masks2D] = []
     start = time.perf_counter()
-    for i in range(n):
+    bar = bar_enabled()  # a bar on a terminal, else the log_every lines
+    for i in progress(range(n), desc=scene.name, unit="frame", enabled=bar, leave=False):
         frame = scene.frames[i]
         if not bool((frame.depth > 0).any()):
             skipped.append(frame.name)
@@ -59,7 +62,7 @@ def iter_frame_batches(
         if len(frames) == batch_size or (i == n - 1 and frames):
             yield frames, masks
             frames, masks = [], []
-        if log_every and ((i + 1) % log_every == 0 or i == n - 1):
+        if log_every and not bar and ((i + 1) % log_every == 0 or i == n - 1):
             log.info("%s: %d/%d frames (%.1f s)", scene.name, i + 1, n, time.perf_counter() - start)
     if skipped:
         log.warning(
@@ -83,7 +86,7 @@ class FrameBaselinePipeline:
         lift: the lift stage.
         batch_size: frames lifted together.
         min_points: instances with fewer points are dropped.
-        log_every: progress line every this many frames (0 = none).
+        log_every: progress line every this many frames (0 = none); on a terminal, a bar instead.
         device: where the lift runs: ``cpu``, ``cuda``, ``cuda:<i>`` or ``auto``.
     """
 
@@ -183,7 +186,7 @@ class OVMapPipeline:
         vote: dominant-group voting inside each superpoint (eq. 4).
         postprocess: DBSCAN split, small-instance removal, optional kNN smoothing.
         batch_size: frames lifted together.
-        log_every: progress line every this many frames (0 = none).
+        log_every: progress line every this many frames (0 = none); on a terminal, a bar instead.
         device: where every stage runs: ``cpu``, ``cuda``, ``cuda:<i>`` or ``auto`` (CUDA when
             available). The map comes back on the CPU either way.
     """
@@ -290,7 +293,7 @@ class SAM3DPipeline:
         merge: SAM3D's merge (``merge=sam3d``, a ``SAM3DMergeStage``).
         superpoints: superpoints of the ensemble (computed only when ``merge.ensemble``).
         batch_size: frames unprojected and voxelized together.
-        log_every: progress line every this many frames (0 = none).
+        log_every: progress line every this many frames (0 = none); on a terminal, a bar instead.
         device: where it runs: ``cpu``, ``cuda``, ``cuda:<i>`` or ``auto``; nearest-neighbour
             searches run on the CPU either way (``ovmap.ops.sam3d.nearest_neighbors``). The
             map comes back on the CPU.

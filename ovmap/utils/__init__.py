@@ -1,1 +1,1 @@
-"""Small helpers shared across ovmap (atomic file writes, logging)."""
+"""Small helpers shared across ovmap (atomic file writes, logging, progress bars)."""
