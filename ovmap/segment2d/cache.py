@@ -19,7 +19,6 @@ from ovmap.segment2d.base import Segmenter
 from ovmap.segment2d.precomputed import read_masks2d, trim_unpainted_ids, write_masks2d
 from ovmap.utils.io import write_text_atomic
 
-
 _FORMAT = "masks2d-v2"
 
 
