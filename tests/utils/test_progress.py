@@ -77,4 +77,6 @@ def test_frame_loop_on_a_terminal_draws_a_bar_instead(tiny_scene, caplog, capsys
     assert seen == n
     assert _frames_lines(caplog) == []
     err = capsys.readouterr().err
-    assert tiny_scene.name in err and f"{n}/{n}" in err and "frame" in err
+    # tqdm redraws at most every 0.1 s and an inner bar is cleared when done, so under load the
+    # last state drawn may be short of n/n: check the bar, not its final count.
+    assert tiny_scene.name in err and f"0/{n}" in err and "frame" in err
