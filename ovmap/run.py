@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import itertools
 import logging
 import sys
@@ -17,6 +18,7 @@ from hydra.core.hydra_config import HydraConfig
 from hydra.errors import InstantiationException
 from hydra.utils import instantiate
 from omegaconf import DictConfig, OmegaConf
+from tqdm.contrib.logging import logging_redirect_tqdm
 
 from eval import EvalScene, evaluate, get_benchmark
 from eval.errors import EvalInputError
@@ -34,7 +36,7 @@ from ovmap.segment2d.base import Segmenter
 from ovmap.segment2d.cache import CachingSegmenter
 from ovmap.semantic import semantic_labels
 from ovmap.utils.cli import fail
-from ovmap.utils.progress import progress
+from ovmap.utils.progress import bar_enabled, progress
 from ovmap.viz import save_instance_picture
 
 log = logging.getLogger("ovmap")
@@ -254,7 +256,9 @@ def _log_warning(message, category, filename, lineno, file=None, line=None) -> N
 
 @hydra.main(version_base="1.3", config_path=str(CONF_DIR), config_name="config")
 def _hydra_main(cfg: DictConfig) -> float:
-    with warnings.catch_warnings():
+    # On a terminal, log lines are written above the progress bars instead of through them.
+    redirect = logging_redirect_tqdm() if bar_enabled() else contextlib.nullcontext()
+    with warnings.catch_warnings(), redirect:
         warnings.showwarning = _log_warning
         try:
             return run(cfg)
