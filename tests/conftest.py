@@ -5,7 +5,9 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
+from collections import Counter
 from pathlib import Path
+from typing import ClassVar
 
 import pytest
 
@@ -44,3 +46,46 @@ class ConsoleScripts:
 @pytest.fixture
 def scripts() -> ConsoleScripts:
     return ConsoleScripts()
+
+
+class BadInputMatrix:
+    """Outcome categories of the bad-input matrix rows (tests/test_bad_inputs.py) this session."""
+
+    LABELS: ClassVar[dict[str, str]] = {
+        "clear": "clear error",
+        "skip": "documented skip",
+        "other": "other (ok runs)",
+    }
+
+    def __init__(self):
+        self.ran: set[str] = set()
+        self.categories: dict[str, str] = {}
+
+    def attempted(self, row_id: str) -> None:
+        self.ran.add(row_id)
+
+    def passed(self, row_id: str, category: str) -> None:
+        self.categories[row_id] = category
+
+    def summary(self) -> str:
+        counts = Counter(self.categories.values())
+        parts = ", ".join(f"{counts[k]} {label}" for k, label in self.LABELS.items())
+        line = f"bad-input matrix: {parts} — {len(self.categories)} rows"
+        failed = len(self.ran) - len(self.categories)
+        return line + (f" ({failed} of {len(self.ran)} rows run did not pass)" if failed else "")
+
+
+_MATRIX = pytest.StashKey[BadInputMatrix]()
+
+
+@pytest.fixture(scope="session")
+def bad_input_matrix(request) -> BadInputMatrix:
+    """Where each matrix row records its category once all its assertions passed."""
+    return request.config.stash.setdefault(_MATRIX, BadInputMatrix())
+
+
+def pytest_terminal_summary(terminalreporter, exitstatus, config):
+    matrix = config.stash.get(_MATRIX, None)
+    if matrix is not None and matrix.ran:
+        terminalreporter.write_sep("-", "bad-input matrix")
+        terminalreporter.write_line(matrix.summary())
