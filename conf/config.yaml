@@ -38,3 +38,7 @@ hydra:
     subdir: ${hydra.job.num}
   job:
     chdir: false
+  job_logging:  # log lines (and warnings) go to stderr; stdout keeps the AP table
+    handlers:
+      console:
+        stream: ext://sys.stderr

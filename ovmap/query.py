@@ -9,6 +9,7 @@ returned; neither are instances without points (they have no place in the scene)
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
+from pathlib import Path
 from typing import TYPE_CHECKING, NamedTuple, Protocol
 
 import torch
@@ -84,12 +85,14 @@ def encode_texts(text_encoder: TextEncoder, texts: Sequence[str], channels: int)
     return torch.nn.functional.normalize(out, dim=1)
 
 
-def require_features(imap: InstanceMap) -> Tensor:
-    """The map's (K, C) features; an ``InputError`` saying to run ``embed=clip`` when absent."""
+def require_features(imap: InstanceMap, path: str | Path | None = None) -> Tensor:
+    """The map's (K, C) features; an ``InputError`` (naming the map's file ``path`` when given)
+    saying to run ``embed=clip`` when absent."""
     if imap.features is None:
         raise InputError(
             f"instance map {imap.scene_name} has no instance features; "
-            "make it with embed=clip to query it by text"
+            "make it with embed=clip to query it by text",
+            path=path,
         )
     return imap.features
 

@@ -140,7 +140,7 @@ def main(argv: list[str] | None = None, encoder: TextEncoder | None = None) -> i
     out = args.out if args.out is not None else args.map.with_suffix(".query.png")
     try:
         imap = InstanceMap.load(args.map)
-        require_features(imap)
+        require_features(imap, args.map)
         if encoder is None:
             overrides = {
                 "model": args.model,

@@ -5,6 +5,7 @@ from __future__ import annotations
 import contextlib
 import itertools
 import logging
+import os
 import sys
 import time
 import warnings
@@ -15,9 +16,10 @@ from pathlib import Path
 import hydra
 import torch
 from hydra.core.hydra_config import HydraConfig
-from hydra.errors import InstantiationException
+from hydra.errors import CompactHydraException, InstantiationException
 from hydra.utils import instantiate
 from omegaconf import DictConfig, OmegaConf
+from omegaconf.errors import OmegaConfBaseException
 from tqdm.contrib.logging import logging_redirect_tqdm
 
 from eval import EvalScene, evaluate, get_benchmark
@@ -265,7 +267,54 @@ def _hydra_main(cfg: DictConfig) -> float:
         except (OvmapError, EvalInputError) as exc:  # a user's input is wrong: no traceback
             sys.exit(fail("ovmap", str(exc)))
         except OSError as exc:  # a disk or permission problem, with its path
-            sys.exit(fail("ovmap", f"{exc.filename or ''}: {exc.strerror or exc}".lstrip(": ")))
+            sys.exit(fail("ovmap", _os_message(exc)))
+
+
+_OS_HINTS = {
+    FileExistsError: " (a file stands where ovmap must make a folder)",
+    NotADirectoryError: " (a file stands where ovmap expects a folder)",
+}
+
+
+def _os_message(exc: OSError) -> str:
+    """``<path>: <what the OS said>`` (+ a hint for a file in the way of a folder)."""
+    if not exc.filename:
+        return str(exc)
+    return f"{exc.filename}: {exc.strerror}{_OS_HINTS.get(type(exc), '')}"
+
+
+def _report_hydra_errors() -> None:
+    """Hydra's own errors (composing the config: an unknown option, a typo'd key, a wrong type;
+    making the run folder) come out as ``ovmap: error: ...`` with exit status 2, like ours.
+
+    Hydra reports them through ``hydra._internal.utils.run_and_report`` (a private function,
+    hence the guard: without it Hydra's own report stays); ``HYDRA_FULL_ERROR=1`` still shows
+    the traceback, and any other exception keeps Hydra's report (a bug, not bad input).
+    """
+    from hydra._internal import utils as hydra_utils
+
+    original = getattr(hydra_utils, "run_and_report", None)
+    if original is None or getattr(original, "ovmap_wrapped", False):
+        return
+
+    def run_and_report(func):
+        def guarded():
+            try:
+                return func()
+            except (CompactHydraException, OmegaConfBaseException) as exc:
+                if os.environ.get("HYDRA_FULL_ERROR") == "1":
+                    raise
+                text = str(exc).strip()
+                if isinstance(exc.__cause__, OmegaConfBaseException):
+                    text += "\n" + str(exc.__cause__).strip()
+                sys.exit(fail("ovmap", text))
+            except OSError as exc:
+                sys.exit(fail("ovmap", _os_message(exc)))
+
+        return original(guarded)
+
+    run_and_report.ovmap_wrapped = True
+    hydra_utils.run_and_report = run_and_report
 
 
 def main() -> None:
@@ -275,6 +324,7 @@ def main() -> None:
             f"ovmap's Hydra configs are missing (looked in {CONF_DIR}); "
             "install the project with `pip install -e .` from its clone"
         )
+    _report_hydra_errors()
     _hydra_main()
 
 

@@ -586,6 +586,11 @@ def has_metrics(c: Case, res: Result) -> None:
     expect((c.run / "metrics.json").is_file(), "no metrics.json")
 
 
+def split_ignored(c: Case, res: Result) -> None:
+    has_metrics(c, res)
+    expect("split 'val' is ignored" in res.err, "no log line saying the split is ignored")
+
+
 def no_scores_written(c: Case, res: Result) -> None:
     metrics = json.loads((c.run / "metrics.json").read_text())
     expect(metrics["benchmark"] is None, f"a run without GT scored something: {metrics}")
@@ -783,6 +788,7 @@ ROWS: list[Row] = [
     scannet("scores-above-one", edit_json(SCORE0, scores(lambda s: [1.5, *s[1:]])), SCORE0),
     config("masks-root-missing", "segmenter.root={data}/masks", names="data/masks/{scene}/masks2d"),
     # --- valid variations that must run ---------------------------------------------------------
+    scannet("scenes-win-over-split", None, None, "dataset.split=val", expect="ok", check=split_ignored),
     scannet("intrinsics-from-scene-txt", rm(f"{SD}/intrinsic"), expect="ok", check=has_metrics),
     scannet("no-scene-txt", rm(INFO), expect="ok", check=has_metrics),
     scannet("no-aggregation", rm(AGG), expect="ok", check=no_scores_written),
@@ -795,7 +801,6 @@ ROWS: list[Row] = [
     config("depth-scale-0", "dataset.depth_scale=0", mentions=("depth_scale",)),
     config("depth-scale-negative", "dataset.depth_scale=-1000", mentions=("depth_scale", "-1000")),
     config("split-typo", "dataset.split=vall", "dataset.scenes=null", mentions=("vall",)),
-    config("scenes-and-split", "dataset.split=val", mentions=("split", "scenes")),
     config("shard-out-of-range", "shard=2", "num_shards=2", mentions=("shard",)),
     config("num-shards-0", "num_shards=0", mentions=("num_shards",)),
     config("min-score-nan", "segmenter.min_score=nan", mentions=("min_score",)),

@@ -149,9 +149,6 @@ class ReplicaDataset(Dataset):
         self.max_frames = None if max_frames is None else int(max_frames)
         self.size = (int(height), int(width))
         self.K = intrinsics_matrix(fx, fy, cx, cy)
-        check_intrinsics(
-            self.K, self.size, None, "intrinsics dataset.fx/fy/cx/cy (against dataset.width/height)"
-        )
         self.depth_scale = float(depth_scale)
         self.gt_dir = Path(gt_dir) if gt_dir is not None else None
         if scenes is None:
@@ -204,17 +201,17 @@ class ReplicaDataset(Dataset):
                 depths[int(m.group(1))] = p
         if not colors:
             raise InputError("no colour images frame*.jpg", path=results)
-        if len(colors) != len(depths):
-            raise InputError(
-                f"{len(colors)} colour images (frame*.jpg) but {len(depths)} depth images "
-                "(depth*.png)",
-                path=results,
-            )
         missing = sorted(set(colors) - set(depths))
         if missing:
             raise InputError(
                 f"no depth image for colour image {colors[missing[0]].name}",
                 path=results / f"depth{missing[0]:06d}.png",
+            )
+        extra = sorted(set(depths) - set(colors))
+        if extra:
+            raise InputError(
+                f"no colour image for depth image {depths[extra[0]].name}",
+                path=results / f"frame{extra[0]:06d}.jpg",
             )
         numbers = sorted(colors)
         traj_path = folder / "traj.txt"
@@ -230,6 +227,8 @@ class ReplicaDataset(Dataset):
         # check the first pair from the headers, so a misconfigured size fails before any work
         _check_size(color_paths[0], image_size(color_paths[0]), self.size, "colour image")
         _check_size(depth_paths[0], image_size(depth_paths[0]), self.size, "depth image")
+        what = "intrinsics dataset.fx/fy/cx/cy (against dataset.width/height)"
+        check_intrinsics(self.K, self.size, None, what)
         return ReplicaFrameSource(
             color_paths, depth_paths, poses[keep], self.K, self.size, self.depth_scale
         )
