@@ -12,7 +12,7 @@ from PIL import Image
 
 from ovmap.data.checks import check_cameras, check_intrinsics, pose_problem
 from ovmap.data.folder import FolderDataset, write_folder_scene
-from ovmap.data.replica import ReplicaDataset
+from ovmap.data.replica import ReplicaDataset, write_replica_scene
 from ovmap.data.scannet import ScanNetDataset, write_scannet_scene
 from ovmap.data.types import Frame, ListFrameSource
 from ovmap.errors import InputError
@@ -192,8 +192,13 @@ def test_folder_scaled_pose_names_its_file(tmp_path):
 
 
 def test_replica_configured_intrinsics_checked(tmp_path):
-    (tmp_path / "office0").mkdir()
+    from tests.data.test_scannet import _small_scene
+
+    write_replica_scene(_small_scene(), tmp_path, name="office0")
+    size = {"width": 8, "height": 6, "cx": 3.5, "cy": 2.5}
     with pytest.raises(InputError, match="fx = 0"):
-        ReplicaDataset(str(tmp_path), scenes=["office0"], fx=0.0)
-    with pytest.raises(InputError, match=r"principal point .* of the 600×340"):
-        ReplicaDataset(str(tmp_path), scenes=["office0"], width=600, height=340)
+        ReplicaDataset(str(tmp_path), fx=0.0, fy=10.0, **size).load_scene("office0")
+    with pytest.raises(InputError, match=r"principal point \(7.5, 2.5\) .* of the 8×6"):
+        ReplicaDataset(str(tmp_path), fx=10.0, fy=10.0, **(size | {"cx": 7.5})).load_scene(
+            "office0"
+        )

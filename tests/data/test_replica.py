@@ -118,11 +118,13 @@ def test_wrong_size_of_a_later_frame(root, intr):
         frames[3]
 
 
-def test_color_depth_count_mismatch(root, intr):
+def test_missing_depth_image_is_named(root, intr):
     (root / "office0" / "results" / "depth000005.png").unlink()
-    with pytest.raises(InputError, match=r"6 colour images .* but 5 depth images") as err:
+    with pytest.raises(
+        InputError, match=r"no depth image for colour image frame000005\.jpg"
+    ) as err:
         ReplicaDataset(str(root), width=W, height=H, **intr).load_scene("office0")
-    assert "results" in str(err.value)
+    assert str(root / "office0" / "results" / "depth000005.png") in str(err.value)
 
 
 def test_unpaired_numbers(root, intr):
