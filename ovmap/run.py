@@ -25,6 +25,7 @@ from tqdm.contrib.logging import logging_redirect_tqdm
 from eval import EvalScene, evaluate, get_benchmark
 from eval.errors import EvalInputError
 from eval.io import write_ids_txt
+from ovmap.caches import cache_depth_of, cached_segmenter
 from ovmap.config import CONF_DIR, register_configs
 from ovmap.data.base import Dataset
 from ovmap.data.checks import check_cameras
@@ -35,7 +36,6 @@ from ovmap.ops.geometry import vertex_normals
 from ovmap.query import text_encoder_for
 from ovmap.run_folder import RunFolder, SceneOutputs, config_key, listed_masks
 from ovmap.segment2d.base import Segmenter
-from ovmap.segment2d.cache import CachingSegmenter
 from ovmap.semantic import semantic_labels
 from ovmap.utils.cli import fail
 from ovmap.utils.progress import bar_enabled, progress
@@ -144,10 +144,9 @@ class _Job:
 def _build_job(cfg: DictConfig) -> _Job:
     dataset: Dataset = build(cfg.dataset, "dataset")
     names = shard_scenes(dataset.scene_names(), int(cfg.shard), int(cfg.num_shards))
-    segmenter = build(cfg.segmenter, "segmenter")
-    if cfg.cache_dir and segmenter.cacheable:
-        segmenter = CachingSegmenter(segmenter, cfg.cache_dir)
-    pipeline = build(cfg.pipeline, "pipeline")
+    # The caches (2D masks, synthetic depth) are wrappers around the stages, switched on here.
+    segmenter = cached_segmenter(build(cfg.segmenter, "segmenter"), cfg.cache_dir)
+    pipeline = cache_depth_of(build(cfg.pipeline, "pipeline"))
     embedder = build(cfg.embed, "embed") if cfg.embed and "_target_" in cfg.embed else None
     return _Job(dataset, segmenter, pipeline, embedder, names)
 

@@ -2,10 +2,8 @@
 
 from __future__ import annotations
 
-import hashlib
 from pathlib import Path
 
-import numpy as np
 import torch
 from torch import Tensor
 
@@ -18,7 +16,6 @@ from ovmap.ops.depth import (
     supplement_depth,
 )
 from ovmap.ops.geometry import vertex_normals
-from ovmap.utils.io import atomic_path
 
 MODES = ("raw", "synthetic", "supplemented")
 
@@ -43,13 +40,13 @@ class DepthStage:
         close: trim the splats' overhang over farther surfaces (morphological closing).
         use_normals: tangent-plane depth from mesh vertex normals when the scene has faces.
         max_radius_px: largest splat radius in pixels.
-        cache_dir: when set, each frame's synthetic depth is kept in
-            ``<cache_dir>/<scene>/depth-<key>/<frame>.npy``, ``key`` hashing the cloud, the pose,
-            intrinsics and every splat setting, so sweeps over later stages render it once.
+        cache_dir: where the job keeps this stage's synthetic depth (``depth.cache_dir``, which
+            the depth configs set to the top-level ``cache_dir``). The stage only carries it: the
+            job wraps the stage in ``ovmap.caches.CachingDepth`` when it is set.
         rule: how ``supplemented`` combines the two (``supplement_depth``): ``paper`` (eq. 1 as
             written: synthetic where raw is 0 or synthetic is 0) or ``fill_holes`` (the released
-            code: synthetic only where raw is 0). Applied after the cache, so it is not part of
-            the cache key; the other modes ignore it.
+            code: synthetic only where raw is 0). Applied to the synthetic depth
+            (``from_synthetic``), so a cache of it serves both rules; the other modes ignore it.
 
     Example:
         >>> stage = DepthStage("raw")
@@ -89,8 +86,7 @@ class DepthStage:
         self.use_normals = bool(use_normals)
         self.max_radius_px = int(max_radius_px)
         self.cache_dir = Path(cache_dir) if cache_dir else None
-        self._cache_folder: Path | None = None
-        self._points: Tensor | None = None  # the cloud the cache below belongs to
+        self._points: Tensor | None = None  # the cloud the spacing and normals belong to
         self._spacing: float | None = None
         self._normals: Tensor | None = None
 
@@ -107,25 +103,23 @@ class DepthStage:
         self._normals = None
         if self.use_normals and scene.faces is not None and scene.faces.numel():
             self._normals = vertex_normals(scene.points, scene.faces)
-        self._cache_folder = None
-        if self.cache_dir is not None:
-            h = hashlib.sha1(scene.points.detach().cpu().numpy().tobytes())
-            h.update(
-                repr(
-                    (
-                        self._spacing,
-                        self.splat_scale,
-                        self.close,
-                        self._normals is not None,
-                        self.max_radius_px,
-                    )
-                ).encode()
+
+    def cache_key(self) -> str:
+        """What the synthetic depth of the prepared cloud depends on besides the cloud and the
+        cameras: the spacing, the splat settings and whether normals are used (after
+        ``prepare``). Not the mode or the rule: those are applied to the synthetic depth."""
+        return repr(
+            (
+                self._spacing,
+                self.splat_scale,
+                self.close,
+                self._normals is not None,
+                self.max_radius_px,
             )
-            self._cache_folder = self.cache_dir / scene.name / f"depth-{h.hexdigest()[:12]}"
-            self._cache_folder.mkdir(parents=True, exist_ok=True)
+        )
 
     def _cloud(self, points: Tensor) -> tuple[float, Tensor | None]:
-        if not _same_cloud(self._points, points):  # not prepared for this cloud: estimate now
+        if not same_cloud(self._points, points):  # not prepared for this cloud: estimate now
             self._points = points
             self._spacing = (
                 float(self.spacing) if self.spacing is not None else estimate_point_spacing(points)
@@ -137,7 +131,16 @@ class DepthStage:
             normals = self._normals = normals.to(points.device)
         return self._spacing, normals
 
-    def _render(self, points: Tensor, frames: list[Frame], size: tuple[int, int]) -> Tensor:
+    def synthetic(self, points: Tensor, frames: list[Frame]) -> Tensor:
+        """The synthetic depth I_d' of a batch of frames, splatted from ``points``.
+
+        Args:
+            points: (N, 3) scene cloud P, metres.
+            frames: B frames sharing one depth size (H, W) (``depth_size``).
+
+        Returns:
+            (B, H, W) metres, 0 = no point, on ``points``' device.
+        """
         spacing, normals = self._cloud(points)
         K = torch.stack([f.K for f in frames]).to(device=points.device, dtype=points.dtype)
         c2w = torch.stack([f.cam_to_world for f in frames]).to(
@@ -147,7 +150,7 @@ class DepthStage:
             points,
             K,
             c2w,
-            size,
+            frames[0].image_size,
             spacing,
             normals=normals,
             splat_scale=self.splat_scale,
@@ -155,24 +158,29 @@ class DepthStage:
             max_radius_px=self.max_radius_px,
         )
 
-    def _synthetic(self, points: Tensor, frames: list[Frame], size: tuple[int, int]) -> Tensor:
-        """Synthetic depth of the batch, read from / written to the cache when one is set."""
-        folder = self._cache_folder if _same_cloud(self._points, points) else None
-        if folder is None:
-            return self._render(points, frames, size)
-        paths = [folder / f"{_frame_cache_name(f)}.npy" for f in frames]
-        missing = [i for i, p in enumerate(paths) if not p.is_file()]
-        out = torch.zeros((len(frames), *size), dtype=torch.float32, device=points.device)
-        if missing:
-            rendered = self._render(points, [frames[i] for i in missing], size)
-            for j, i in enumerate(missing):
-                out[i] = rendered[j]
-                with atomic_path(paths[i]) as tmp:
-                    np.save(tmp, rendered[j].cpu().numpy())
-        for i, p in enumerate(paths):
-            if i not in missing:
-                out[i] = torch.from_numpy(np.load(p)).to(points.device)
-        return out
+    def from_synthetic(self, frames: list[Frame], synthetic: Tensor) -> Tensor:
+        """The depth the lift uses in ``synthetic`` or ``supplemented`` mode, given the frames'
+        synthetic depth (B, H, W); float32 metres on ``synthetic``'s device."""
+        if self.mode == "synthetic":
+            return synthetic
+        raw = self._raw(frames, synthetic.device)
+        return supplement_depth(raw, synthetic, self.rule)
+
+    @staticmethod
+    def depth_size(frames: list[Frame]) -> tuple[int, int]:
+        """The depth size (H, W) a batch shares; raises ``InputError`` for an empty batch or
+        frames of different sizes."""
+        if not frames:
+            raise InputError("the depth stage needs at least one frame")
+        size = frames[0].image_size
+        if any(f.image_size != size for f in frames):
+            sizes = sorted({f.image_size for f in frames})
+            raise InputError(f"all frames of a depth batch must share the depth size; got {sizes}")
+        return size
+
+    @staticmethod
+    def _raw(frames: list[Frame], device: torch.device) -> Tensor:
+        return torch.stack([f.depth for f in frames]).to(device=device, dtype=torch.float32)
 
     def __call__(self, points: Tensor, frames: list[Frame]) -> Tensor:
         """Depth of a batch of frames.
@@ -185,29 +193,13 @@ class DepthStage:
             (B, H, W) float32 metres, 0 = invalid, on ``points``' device. A frame may come back
             all zero (raw mode, a frame without depth); the pipeline skips such frames.
         """
-        if not frames:
-            raise InputError("the depth stage needs at least one frame")
-        size = frames[0].image_size
-        if any(f.image_size != size for f in frames):
-            sizes = sorted({f.image_size for f in frames})
-            raise InputError(f"all frames of a depth batch must share the depth size; got {sizes}")
-        device = points.device
+        self.depth_size(frames)
         if self.mode == "raw":
-            return torch.stack([f.depth for f in frames]).to(device=device, dtype=torch.float32)
-        synthetic = self._synthetic(points, frames, size)  # (B, H, W)
-        if self.mode == "synthetic":
-            return synthetic
-        raw = torch.stack([f.depth for f in frames]).to(device=device, dtype=torch.float32)
-        return supplement_depth(raw, synthetic, self.rule)
+            return self._raw(frames, points.device)
+        return self.from_synthetic(frames, self.synthetic(points, frames))  # (B, H, W)
 
 
-def _frame_cache_name(frame: Frame) -> str:
-    """Cache file stem of a frame: its name plus a hash of its camera (a moved camera misses)."""
-    cam = torch.cat([frame.K.reshape(-1), frame.cam_to_world.reshape(-1)]).double().cpu().numpy()
-    return f"{frame.name}-{hashlib.sha1(cam.tobytes()).hexdigest()[:8]}-{frame.image_size[0]}x{frame.image_size[1]}"
-
-
-def _same_cloud(a: Tensor | None, b: Tensor) -> bool:
+def same_cloud(a: Tensor | None, b: Tensor) -> bool:
     """Whether ``b`` is the cloud ``a`` (the same tensor, or a copy on another device)."""
     if a is None or a.shape != b.shape:
         return False

@@ -192,14 +192,26 @@ def test_depth_stage_rule():
         DepthStage(rule="nearest")
 
 
-def test_depth_rule_does_not_change_the_cache_key(tmp_path):
+def test_depth_stage_is_its_synthetic_depth_then_its_mode():
+    """The seams a cache wraps: ``stage(P, frames) == from_synthetic(frames, synthetic(P, ...))``,
+    and ``cache_key()`` names the render settings but not the rule applied after them."""
     scene = make_synthetic_scene("tiny", seed=0, frames=2)
-    folders = []
-    for rule in ("paper", "fill_holes"):
-        stage = DepthStage("supplemented", cache_dir=str(tmp_path), rule=rule)
+    frames = list(scene.frames)
+    keys = []
+    for mode, rule in (
+        ("synthetic", "paper"),
+        ("supplemented", "paper"),
+        ("supplemented", "fill_holes"),
+    ):
+        stage = DepthStage(mode, rule=rule)
         stage.prepare(scene)
-        folders.append(stage._cache_folder)
-    assert folders[0] == folders[1] and folders[0] is not None
+        split = stage.from_synthetic(frames, stage.synthetic(scene.points, frames))
+        assert torch.equal(stage(scene.points, frames), split)
+        keys.append(stage.cache_key())
+    assert keys[0] == keys[1] == keys[2]
+    other = DepthStage("synthetic", splat_scale=1.5)
+    other.prepare(scene)
+    assert other.cache_key() != keys[0]
 
 
 def test_estimate_point_spacing_mesh_and_cloud():
