@@ -26,6 +26,7 @@ from pathlib import Path
 from omegaconf import DictConfig, OmegaConf
 
 from ovmap.errors import InputError
+from ovmap.map import InstanceMap
 from ovmap.utils.io import write_json_atomic, write_text_atomic
 
 log = logging.getLogger("ovmap")
@@ -131,6 +132,10 @@ class RunFolder:
     def manifest_path(self, scene: str) -> Path:
         return self.root / MANIFEST_DIR / f"{scene}.json"
 
+    def map_path(self, scene: str) -> Path:
+        """Where the scene's map is saved (``save_maps``)."""
+        return self.root / "maps" / f"{scene}.npz"
+
     def _rel(self, path: Path) -> str:
         path = Path(path)
         try:
@@ -234,6 +239,20 @@ class RunFolder:
             if sha1_of(file) != record.get("sha1"):
                 return False, f"{file} changed"
         return True, ""
+
+    def trusted_map(self, scene: str, key: str, kinds: list[str]) -> InstanceMap | None:
+        """The saved map of a scene whose outputs config ``key`` finished (``trusted``), else
+        None, logging why when the scene left a manifest or a map behind."""
+        ok, why = self.trusted(scene, key, kinds)
+        if not ok:
+            if self.manifest_path(scene).is_file() or self.map_path(scene).is_file():
+                log.info("%s: saved outputs not trusted (%s); recomputing", scene, why)
+            return None
+        try:
+            return InstanceMap.load(self.map_path(scene))
+        except InputError as exc:
+            log.warning("%s: unreadable saved map (%s); recomputing", scene, exc)
+            return None
 
     def forget(self, scene: str) -> None:
         """Removes ``scene``'s manifest, then the files it listed, then any benchmark list and
