@@ -6,6 +6,12 @@ pair. Every op on groups returns canonical groups when given canonical groups, s
 entries are one contiguous run and its size (unique points) is a ``bincount`` of ``group_idx``.
 Each group carries one ``BestView`` record: the score α·pixels + β·points of its best 2D mask
 (eq. 5), that mask's frame and its label; merging keeps the higher-scored record (paper III-C).
+
+Where eq. 5 lives: the score is computed in one place, ``ovmap.ops.lift.mask_scores``, called by
+the lift stage; ``ovmap.stages.lift.LiftResult.best`` makes each lifted mask's ``BestView``; the
+merge ops only carry and compare these records (``BestView.better``); the pipeline reads the
+winners from the merge stage's ``MergedGroups.best`` into ``InstanceMap.scores / best_view /
+best_label``, which the embed stage (``ovmap.embed.stage``) crops.
 """
 
 from __future__ import annotations
@@ -37,6 +43,21 @@ class BestView(NamedTuple):
     @property
     def num_groups(self) -> int:
         return int(self.score.shape[0])
+
+    @staticmethod
+    def empty(device: torch.device | str | None = None) -> BestView:
+        """No record (G = 0).
+
+        Example:
+            >>> BestView.empty().num_groups
+            0
+        """
+        z = torch.zeros(0, dtype=torch.int64, device=device)
+        return BestView(torch.zeros(0, device=device), z, z)
+
+    def to(self, device: torch.device | str) -> BestView:
+        """The same records on ``device``."""
+        return BestView(self.score.to(device), self.frame.to(device), self.label.to(device))
 
     def take(self, idx: Tensor) -> BestView:
         """The records of groups ``idx`` (G',) int64.
@@ -176,7 +197,7 @@ def empty_groups(device: torch.device | str | None = None) -> Groups:
         0
     """
     z = torch.zeros(0, dtype=torch.int64, device=device)
-    return Groups(z, z, z, BestView(torch.zeros(0, device=device), z, z))
+    return Groups(z, z, z, BestView.empty(device))
 
 
 def concat_groups(groups: Sequence[Groups]) -> Groups:

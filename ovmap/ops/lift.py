@@ -133,6 +133,16 @@ def mask_scores(
 ) -> Tensor:
     """The paper's 3D mask score (eq. 5): α · pixel count + β · point count, (G,) float32.
 
+    The only place eq. 5 is computed: the lift stage scores its masks here
+    (``ovmap.stages.lift.LiftResult``), each mask's score, frame and label become its
+    ``ovmap.ops.groups.BestView`` record, and the merge keeps the higher-scored one.
+
+    Args:
+        pixel_count: (G,) int64 pixels of each 2D mask.
+        point_count: (G,) int64 points of P each mask lifted onto.
+        alpha: weight of the pixels (``lift.alpha``).
+        beta: weight of the points (``lift.beta``).
+
     Example:
         >>> mask_scores(torch.tensor([10]), torch.tensor([4]), alpha=0.5, beta=2.0).tolist()
         [13.0]
