@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from typing import NamedTuple
+from dataclasses import dataclass
 
 from torch import Tensor
 
@@ -16,12 +16,14 @@ from ovmap.ops.postprocess import (
 )
 
 
-class PostprocessResult(NamedTuple):
-    """Final instances and where they came from.
+@dataclass
+class PostprocessResult:
+    """What the post-processing stage hands on: the final instances and where they came from.
 
     Attributes:
         point_instance: (N,) int64 instance per point 0..K-1, -1 = none.
-        source: (K,) int64 input label (e.g. merged group) each instance came from.
+        source: (K,) int64 input label (e.g. merged group) each instance came from; the
+            pipeline gives instance k the best view of group ``source[k]``.
     """
 
     point_instance: Tensor
@@ -88,7 +90,8 @@ class PostprocessStage:
 
         Args:
             points: (N, 3) scene cloud, metres.
-            point_group: (N,) int64 label per point (e.g. the vote stage's groups), -1 = none.
+            point_group: (N,) int64 label per point (e.g. the vote stage's
+                ``VotedGroups.point_group``), -1 = none.
         """
         labels, source = point_group, None
         if self.dbscan_eps is not None:
