@@ -1,4 +1,12 @@
-"""Pipelines: compose the stages over a scene's frames and return its InstanceMap."""
+"""Pipelines: compose the stages over a scene's frames and return its InstanceMap.
+
+The OV-MAP pipeline's stages hand each other one typed record each, defined beside the stage
+that makes it: ``Superpoints`` (``stages/superpoints.py``) → the lift's ``LiftResult``
+(``stages/lift.py``, masks scored by eq. 5) → ``MergedGroups`` with each group's best view
+(``stages/merge.py``) → the voted map ``VotedGroups`` (``stages/vote.py``) →
+``PostprocessResult`` (``stages/postprocess.py``) → the ``InstanceMap``, whose best views
+(``scores``, ``best_view``, ``best_label``) the embed stage (``ovmap.embed.stage``) crops.
+"""
 
 from __future__ import annotations
 
@@ -12,6 +20,7 @@ from torch import Tensor
 from ovmap.data.types import Frame, Masks2D, Scene
 from ovmap.errors import InputError
 from ovmap.map import InstanceMap
+from ovmap.ops.groups import BestView
 from ovmap.ops.postprocess import relabel_instances
 from ovmap.ops.scatter import scatter_max
 from ovmap.segment2d.base import Segmenter
@@ -26,6 +35,30 @@ from ovmap.utils.device import resolve_device
 from ovmap.utils.progress import bar_enabled, progress
 
 log = logging.getLogger(__name__)
+
+
+def instance_map(
+    scene: Scene, point_instance: Tensor, best: BestView, provenance: dict[str, object]
+) -> InstanceMap:
+    """The CPU ``InstanceMap`` of ``scene`` whose K instances have the best views ``best``.
+
+    Args:
+        scene: the scene mapped (its CPU points and colours go into the map).
+        point_instance: (N,) int64 instance per point 0..K-1, -1 = none.
+        best: K records: ``score`` → ``InstanceMap.scores`` (float32), ``frame`` →
+            ``best_view``, ``label`` → ``best_label`` (int64; -1 = none).
+        provenance: the map's provenance.
+    """
+    return InstanceMap(
+        scene_name=scene.name,
+        points=scene.points,
+        colors=scene.colors,
+        point_instance=point_instance.cpu(),
+        scores=best.score.to(torch.float32).cpu(),
+        best_view=best.frame.long().cpu(),
+        best_label=best.label.long().cpu(),
+        provenance=provenance,
+    )
 
 
 def iter_frame_batches(
@@ -113,9 +146,7 @@ class FrameBaselinePipeline:
         n = scene.num_points
         best_score = torch.full((n,), -1.0, device=device)
         best_mask = torch.full((n,), -1, dtype=torch.int64, device=device)
-        mask_frames: list[Tensor] = []
-        mask_scores: list[Tensor] = []
-        mask_labels: list[Tensor] = []
+        views: list[BestView] = []  # each mask's eq. 5 record, masks numbered over all batches
         offset = 0
         batches = iter_frame_batches(scene, segmenter, self.batch_size, self.log_every, device)
         for frames, masks in batches:
@@ -127,29 +158,15 @@ class FrameBaselinePipeline:
             best_score = torch.where(better, score, best_score)
             winner = offset + res.lifted.mask_idx[arg.clamp_min(0)]
             best_mask = torch.where(better, winner, best_mask)
-            mask_frames.append(res.frame_index)
-            mask_scores.append(res.scores)
-            mask_labels.append(res.lifted.mask_label)
+            views.append(res.best)
             offset += g
-        frame_of = (
-            torch.cat(mask_frames).cpu() if mask_frames else torch.zeros(0, dtype=torch.int64)
-        )
-        score_of = torch.cat(mask_scores).cpu() if mask_scores else torch.zeros(0)
-        label_of = (
-            torch.cat(mask_labels).cpu().long()
-            if mask_labels
-            else torch.zeros(0, dtype=torch.int64)
-        )
+        best = BestView.cat(views).to("cpu") if views else BestView.empty()
         point_instance, kept = relabel_instances(best_mask.cpu(), offset, self.min_points)
-        return InstanceMap(
-            scene_name=scene.name,
-            points=scene.points,
-            colors=scene.colors,
-            point_instance=point_instance,
-            scores=score_of[kept].to(torch.float32),
-            best_view=frame_of[kept],
-            best_label=label_of[kept],
-            provenance={
+        return instance_map(
+            scene,
+            point_instance,
+            best.take(kept),  # each instance is one mask: its own best view
+            {
                 "pipeline": self.name,
                 "num_frames": len(scene.frames),
                 "num_masks_3d": int(offset),
@@ -228,7 +245,7 @@ class OVMapPipeline:
         t = time.perf_counter()
         device = resolve_device(self.device)
         on_device = scene.to(device)  # cloud, mesh, superpoints; frames move batch by batch
-        superpoint = self.superpoints(on_device)  # (N,) 0..S-1
+        superpoints = self.superpoints.run(on_device)  # (N,) ids 0..S-1
         t = timer.add("superpoints", t)
         self.depth.prepare(on_device)
         t = timer.add("depth", t)
@@ -243,34 +260,27 @@ class OVMapPipeline:
             frames, masks = batch
             depth = self.depth(points, frames)  # (B, H, W)
             t = timer.add("depth", t)
-            res = self.lift(points, frames, masks, depths=list(depth))
+            lifted = self.lift(points, frames, masks, depths=list(depth))
             t = timer.add("lift", t)
-            for groups in groups_per_frame(res, num_frames=len(frames)):
+            for groups in groups_per_frame(lifted, num_frames=len(frames)):
                 merger.push(groups)
             t = timer.add("merge", t)
-        groups = merger.finish()
+        merged = self.merge.refine(merger.finish(), points)
         t = timer.add("merge", t)
-        groups = self.merge.refine(groups, points)
-        t = timer.add("merge", t)
-        voted = self.vote(superpoint, groups)  # each superpoint's dominant group
+        voted = self.vote(superpoints.superpoint, merged, superpoints.num_superpoints)
         t = timer.add("vote", t)
         post = self.postprocess.run(points, voted.point_group)
         timer.add("postprocess", t)
         # Each instance is a piece of one group: it inherits that group's score and best view.
-        group_of = post.source  # (K,)
-        return InstanceMap(
-            scene_name=scene.name,
-            points=scene.points,
-            colors=scene.colors,
-            point_instance=post.point_instance.cpu(),
-            scores=groups.score[group_of].to(torch.float32).cpu(),
-            best_view=groups.best_frame[group_of].cpu(),
-            best_label=groups.best_label[group_of].cpu(),
-            provenance={
+        return instance_map(
+            scene,
+            post.point_instance,
+            merged.best.take(post.source),
+            {
                 "pipeline": self.name,
                 "num_frames": len(scene.frames),
-                "num_groups": int(groups.score.shape[0]),
-                "num_superpoints": int(superpoint.max()) + 1 if superpoint.numel() else 0,
+                "num_groups": merged.num_groups,
+                "num_superpoints": superpoints.num_superpoints,
                 "device": str(device),
                 "stage_seconds": {k_: round(v, 4) for k_, v in timer.seconds.items()},
             },
@@ -337,7 +347,7 @@ class SAM3DPipeline:
         device = resolve_device(self.device)
         on_device = scene.to(device)
         points = on_device.points
-        superpoint = self.superpoints(on_device) if self.merge.ensemble else None  # (N,)
+        superpoints = self.superpoints.run(on_device) if self.merge.ensemble else None
         t = timer.add("superpoints", t)
         self.depth.prepare(on_device)
         t = timer.add("depth", t)
@@ -366,18 +376,20 @@ class SAM3DPipeline:
             raise InputError(f"scene {scene.name}: no frame gave SAM3D a point")
         merged = merger.finish()
         t = timer.add("merge", t)
+        superpoint = superpoints.superpoint if superpoints is not None else None  # (N,)
         point_instance = self.merge.finish(merged, points, superpoint).cpu()  # (N,)
         timer.add("transfer", t)
         k = int(point_instance.max()) + 1 if point_instance.numel() else 0
-        return InstanceMap(
-            scene_name=scene.name,
-            points=scene.points,
-            colors=scene.colors,
-            point_instance=point_instance,
-            scores=torch.ones(k, dtype=torch.float32),
-            best_view=torch.full((k,), -1, dtype=torch.int64),
-            best_label=torch.full((k,), -1, dtype=torch.int64),
-            provenance={
+        no_view = BestView(  # SAM3D has no scores and no best view
+            torch.ones(k, dtype=torch.float32),
+            torch.full((k,), -1, dtype=torch.int64),
+            torch.full((k,), -1, dtype=torch.int64),
+        )
+        return instance_map(
+            scene,
+            point_instance,
+            no_view,
+            {
                 "pipeline": self.name,
                 "num_frames": len(scene.frames),
                 "num_frame_clouds": num_clouds,

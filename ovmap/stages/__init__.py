@@ -1,20 +1,31 @@
-"""Thin stage classes, one per paper step, built by Hydra from plain hyperparameters."""
+"""Thin stage classes, one per paper step, built by Hydra from plain hyperparameters.
+
+Each stage's output record is a dataclass defined beside it: ``LiftResult`` (lift),
+``MergedGroups`` (merge), ``Superpoints`` (superpoints), ``VotedGroups`` (vote),
+``PostprocessResult`` (postprocess). The depth stage and SAM3D's merge give bare (B, H, W)
+depths and (N,) labels; CLIP features are ``ovmap.embed.stage.EmbedStage``.
+"""
 
 from ovmap.stages.depth import DepthStage
-from ovmap.stages.lift import LiftStage, UnprojectLiftStage
-from ovmap.stages.merge import MergeStage
-from ovmap.stages.postprocess import PostprocessStage
+from ovmap.stages.lift import LiftResult, LiftStage, UnprojectLiftStage
+from ovmap.stages.merge import MergedGroups, MergeStage
+from ovmap.stages.postprocess import PostprocessResult, PostprocessStage
 from ovmap.stages.sam3d import SAM3DMergeStage
-from ovmap.stages.superpoints import SuperpointStage
-from ovmap.stages.vote import VoteStage
+from ovmap.stages.superpoints import Superpoints, SuperpointStage
+from ovmap.stages.vote import VotedGroups, VoteStage
 
 __all__ = [
     "DepthStage",
+    "LiftResult",
     "LiftStage",
     "MergeStage",
+    "MergedGroups",
+    "PostprocessResult",
     "PostprocessStage",
     "SAM3DMergeStage",
     "SuperpointStage",
+    "Superpoints",
     "UnprojectLiftStage",
     "VoteStage",
+    "VotedGroups",
 ]

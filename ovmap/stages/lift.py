@@ -2,8 +2,9 @@
 
 ``LiftStage`` (``lift=projection``) projects the cloud into the frames; ``UnprojectLiftStage``
 (``lift=unproject``) unprojects the pixels (paper Sec. III-A) with the released code's per-frame
-cleanup as options. Both give a ``LiftResult``; ``groups_per_frame`` turns it into the merge
-tree's leaves.
+cleanup as options. Both give a ``LiftResult`` whose masks are scored by eq. 5
+(``ovmap.ops.lift.mask_scores``, the one place that computes it); ``groups_per_frame`` turns it
+into the merge tree's leaves, each group carrying its mask's ``BestView``.
 """
 
 from __future__ import annotations
@@ -15,7 +16,7 @@ from torch import Tensor
 
 from ovmap.data.types import Frame, Masks2D
 from ovmap.errors import InputError
-from ovmap.ops.groups import Groups, make_groups
+from ovmap.ops.groups import BestView, Groups, make_groups
 from ovmap.ops.image import resample_labels
 from ovmap.ops.lift import (
     FRACTION_SCOPES,
@@ -39,17 +40,38 @@ def labels_on_depth_grid(masks: Masks2D, frame: Frame) -> Tensor:
 
 @dataclass
 class LiftResult:
-    """Lifted masks of a batch plus each mask's score (paper eq. 5) and source frame index.
+    """What a lift stage hands on: a batch's 3D masks on P, each with its eq. 5 score and frame.
+
+    Masks of all the batch's frames are numbered 0..G-1 in (frame, 2D label) order. Each mask is
+    a best-view candidate (paper eq. 5, scored by ``ovmap.ops.lift.mask_scores``, the one place
+    that computes it): ``best`` gives the ``BestView`` records the merge carries.
 
     Attributes:
-        lifted: the packed (point, mask) pairs.
-        scores: (G,) float32 α · pixels + β · points.
+        lifted: the packed (point, mask) pairs (``ovmap.ops.lift.LiftedMasks``):
+            ``point_idx`` / ``mask_idx`` (E,) int64 entries, ``mask_frame`` (G,) int64 batch
+            position, ``mask_label`` (G,) int64 2D mask id (1..M), ``pixel_count`` /
+            ``point_count`` (G,) int64.
+        scores: (G,) float32 α · pixels + β · points (eq. 5).
         frame_index: (G,) int64 index of each mask's frame in the scene.
     """
 
     lifted: LiftedMasks
     scores: Tensor
     frame_index: Tensor
+
+    @property
+    def best(self) -> BestView:
+        """(G records) each mask as its own best view: score, scene frame and 2D label.
+
+        Example:
+            >>> t = torch.tensor
+            >>> lm = LiftedMasks(t([3]), t([0]), t([0]), t([2]), t([9]), t([1]))
+            >>> LiftResult(lm, t([10.0]), t([30])).best.label.tolist()
+            [2]
+        """
+        return BestView(
+            self.scores.to(torch.float32), self.frame_index.long(), self.lifted.mask_label.long()
+        )
 
 
 class _BatchLift:
@@ -79,6 +101,10 @@ class _BatchLift:
             masks: their B label images (colour resolution; sampled onto the depth grid through
                 the colour and depth intrinsics, ``ovmap.ops.image.resample_labels``).
             depths: optional B (H, W) depths to use instead of the frames' raw depth.
+
+        Returns:
+            The batch's ``LiftResult``: masks under ``min_points`` points dropped, the rest
+            scored by eq. 5 (``mask_scores``) with their frames' scene indices.
         """
         if len(frames) != len(masks):
             raise InputError(f"got {len(frames)} frames but {len(masks)} mask sets")
@@ -121,7 +147,9 @@ class LiftStage(_BatchLift):
         self.beta = beta
         self.min_points = min_points
 
-    def _lift(self, points, labels, depth, K, c2w) -> LiftedMasks:
+    def _lift(
+        self, points: Tensor, labels: Tensor, depth: Tensor, K: Tensor, c2w: Tensor
+    ) -> LiftedMasks:
         return lift_masks_by_projection(points, labels, depth, K, c2w, self.depth_tolerance)
 
 
@@ -238,7 +266,9 @@ class UnprojectLiftStage(_BatchLift):
             else None
         )
 
-    def _lift(self, points, labels, depth, K, c2w) -> LiftedMasks:
+    def _lift(
+        self, points: Tensor, labels: Tensor, depth: Tensor, K: Tensor, c2w: Tensor
+    ) -> LiftedMasks:
         return lift_masks_by_unprojection(
             points,
             labels,
@@ -257,8 +287,8 @@ def groups_from_lift(lift_result: LiftResult) -> Groups:
     """Turns a ``LiftResult`` into canonical ``Groups`` (ovmap.ops.merge), one vote per entry.
 
     Group g is the lift's mask g (masks of all the batch's frames, numbered in (frame, label)
-    order); its score is the lift's mask score, ``best_frame`` its frame's scene index and
-    ``best_label`` its 2D mask id.
+    order); its ``BestView`` is the mask's own (``LiftResult.best``: eq. 5 score, scene frame,
+    2D mask id).
 
     Example:
         >>> t = torch.tensor
@@ -267,14 +297,8 @@ def groups_from_lift(lift_result: LiftResult) -> Groups:
         >>> g.point_idx.tolist(), g.group_idx.tolist(), g.best_label.tolist()
         ([3, 4, 5], [0, 0, 1], [1, 2])
     """
-    lifted = lift_result.lifted
-    return make_groups(
-        lifted.point_idx,
-        lifted.mask_idx,
-        lift_result.scores,
-        lift_result.frame_index,
-        lifted.mask_label,
-    )
+    lifted, best = lift_result.lifted, lift_result.best
+    return make_groups(lifted.point_idx, lifted.mask_idx, best.score, best.frame, best.label)
 
 
 def groups_per_frame(lift_result: LiftResult, num_frames: int | None = None) -> list[Groups]:

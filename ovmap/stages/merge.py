@@ -3,12 +3,52 @@
 from __future__ import annotations
 
 from collections.abc import Sequence
+from dataclasses import dataclass
 
 from torch import Tensor
 
 from ovmap.errors import InputError
-from ovmap.ops.groups import Groups
+from ovmap.ops.groups import BestView, Groups
 from ovmap.ops.merge import TreeMerger, check_merge_args, merge_tree, refine_voxel
+
+
+@dataclass
+class MergedGroups:
+    """What the merge stage hands on: the scene's merged 3D mask groups, each with its best view.
+
+    Field for field the op-level ``ovmap.ops.groups.Groups`` the merge ops work on (canonical
+    order: sorted by group, then point, no repeated pair), as the stage's own record so the vote
+    stage and the pipeline read a named hand-off; ``as_groups()`` gives the op view back.
+    ``best`` holds each group's winning view: the highest eq. 5 score over the masks merged into
+    it (scored by ``ovmap.ops.lift.mask_scores``, compared by ``BestView.better``), with that
+    mask's frame and 2D label.
+
+    Attributes:
+        point_idx: (E,) int64 index into P of each entry.
+        group_idx: (E,) int64 group of each entry, in 0..G-1, non-decreasing.
+        votes: (E,) int64 >= 1, how often the point was put in the group (the vote weights).
+        best: the G groups' ``BestView``: ``score`` (G,) float32, ``frame`` (G,) int64 scene
+            frame index, ``label`` (G,) int64 2D mask id in that frame.
+    """
+
+    point_idx: Tensor
+    group_idx: Tensor
+    votes: Tensor
+    best: BestView
+
+    @staticmethod
+    def from_groups(groups: Groups) -> MergedGroups:
+        """The record of the merge ops' ``Groups``."""
+        return MergedGroups(groups.point_idx, groups.group_idx, groups.votes, groups.best)
+
+    def as_groups(self) -> Groups:
+        """The op-level ``Groups`` (a NamedTuple view for ``ovmap.ops``)."""
+        return Groups(self.point_idx, self.group_idx, self.votes, self.best)
+
+    @property
+    def num_groups(self) -> int:
+        """G."""
+        return self.best.num_groups
 
 
 class MergeStage:
@@ -16,7 +56,7 @@ class MergeStage:
 
     The pipeline either streams (``merger = stage.start()``, ``merger.push(groups)`` per frame,
     ``stage.refine(merger.finish(), points)``) or calls ``stage(frames_groups, points)``; both
-    give the same groups.
+    give the same ``MergedGroups``.
 
     Args:
         rule: the overlap ratio — ``ovmap`` |a∩b| / max (the paper's OR, eq. 2),
@@ -56,19 +96,25 @@ class MergeStage:
             self.threshold, self.rule, compare=self.compare, skip_empty=self.skip_empty_frames
         )
 
-    def refine(self, groups: Groups, points: Tensor | None) -> Groups:
-        """The voxel refinement of merged groups (identity when ``refine_voxel`` is None)."""
+    def refine(self, groups: Groups, points: Tensor | None) -> MergedGroups:
+        """The stage's record of the tree's merged groups, after the voxel refinement
+        (none when ``refine_voxel`` is None).
+
+        Args:
+            groups: the merged ``Groups`` (``merger.finish()``).
+            points: (N, 3) scene cloud, needed only with ``refine_voxel``.
+        """
         if self.refine_voxel is None:
-            return groups
+            return MergedGroups.from_groups(groups)
         if points is None:
             raise InputError("merge.refine_voxel is set, so the merge stage needs the points")
-        return refine_voxel(groups, points, self.refine_voxel)
+        return MergedGroups.from_groups(refine_voxel(groups, points, self.refine_voxel))
 
-    def __call__(self, frames: Sequence[Groups], points: Tensor | None = None) -> Groups:
+    def __call__(self, frames: Sequence[Groups], points: Tensor | None = None) -> MergedGroups:
         """Merges T frames' groups (in frame order) and refines the result.
 
         Args:
-            frames: T canonical ``Groups``, one per frame.
+            frames: T canonical ``Groups``, one per frame (``ovmap.stages.lift.groups_per_frame``).
             points: (N, 3) scene cloud, needed only with ``refine_voxel``.
         """
         if self.skip_empty_frames and any(f.num_groups for f in frames):

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 
 import torch
 from torch import Tensor
@@ -12,6 +13,25 @@ from ovmap.errors import InputError
 from ovmap.ops.superpoints import relabel_segments, segment_mesh
 
 SUPERPOINT_METHODS = ("felzenszwalb", "precomputed", "none")
+
+
+@dataclass
+class Superpoints:
+    """What the superpoint stage hands on: one superpoint id per scene point.
+
+    Attributes:
+        superpoint: (N,) int64 superpoint of each point, contiguous 0..S-1 in order of first
+            appearance.
+        num_superpoints: S (0 for a scene without points).
+    """
+
+    superpoint: Tensor
+    num_superpoints: int
+
+    @staticmethod
+    def of(superpoint: Tensor) -> Superpoints:
+        """The record of contiguous ids ``superpoint`` (N,), S counted from them."""
+        return Superpoints(superpoint, int(superpoint.max()) + 1 if superpoint.numel() else 0)
 
 
 class SuperpointStage:
@@ -60,8 +80,13 @@ class SuperpointStage:
         self.k_thresh = float(k_thresh)
         self.seg_min_verts = seg_min_verts
 
+    def run(self, scene: Scene) -> Superpoints:
+        """The scene's ``Superpoints`` (ids and S)."""
+        return Superpoints.of(self(scene))
+
     def __call__(self, scene: Scene) -> Tensor:
-        """(N,) int64 superpoint id per scene point, 0..S-1 in order of first appearance."""
+        """(N,) int64 superpoint id per scene point, 0..S-1 in order of first appearance
+        (``run`` gives them with S as a ``Superpoints`` record)."""
         if self.method == "felzenszwalb":
             if scene.faces is None or scene.faces.numel() == 0:
                 raise InputError(
