@@ -1,11 +1,17 @@
-"""The embed stage: per-instance CLIP features from image crops of the instance's views."""
+"""The embed stage: per-instance CLIP features from image crops of the instance's views.
+
+The last stage of a run, after the pipeline: it takes the ``InstanceMap`` (its ``best_view``
+and ``best_label``, the winners of eq. 5 carried through the merge; the score is computed in
+``ovmap.ops.lift.mask_scores``) and the scene's frames, and gives the (K, C) features that
+``ovmap.run`` stores as ``InstanceMap.features``.
+"""
 
 from __future__ import annotations
 
 import logging
 from collections import deque
 from collections.abc import Iterator
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import Future, ThreadPoolExecutor
 
 import torch
 from torch import Tensor
@@ -31,6 +37,11 @@ log = logging.getLogger(__name__)
 
 class EmbedStage:
     """Instance features = mean of the L2-normalised CLIP features of its crops, renormalised.
+
+    Like the other stages it is built from plain hyperparameters with its model injected
+    (``encoder``, ``sam``), and one call maps its inputs to its output:
+    ``stage(imap, scene, segmenter) -> (K, C) features``; ``crops`` and ``encode_crops`` are
+    its two steps, callable alone.
 
     Args:
         encoder: the CLIP encoder (``load_open_clip(...)`` or any ``ClipEncoder``).
@@ -113,7 +124,7 @@ class EmbedStage:
     def crops(
         self, imap: InstanceMap, scene: Scene, segmenter: Segmenter | None = None
     ) -> ViewCrops:
-        """The crops the stage embeds, each shrunk by the encoder as it is cut.
+        """The crops the stage embeds (M of them), each shrunk by the encoder as it is cut.
 
         ``segmenter`` (the one that made the map) gives the best frames' 2D masks to
         ``crop="mask_box"`` / ``"mask_box_masked"``; it is prepared for ``scene`` here.
@@ -161,7 +172,7 @@ class EmbedStage:
                 yield torch.stack([self.encoder.preprocess(c) for c in chunk])
             return
         with ThreadPoolExecutor(self.preprocess_workers, thread_name_prefix="ovmap-crops") as pool:
-            pending: deque = deque()
+            pending: deque[list[Future[Tensor]]] = deque()
             for chunk in chunks:
                 pending.append([pool.submit(self.encoder.preprocess, c) for c in chunk])
                 if len(pending) > 2:
@@ -173,10 +184,18 @@ class EmbedStage:
     def __call__(
         self, imap: InstanceMap, scene: Scene, segmenter: Segmenter | None = None
     ) -> Tensor:
-        """(K, C) float32 L2-normalised features (zero rows for instances without crops).
+        """Features of the map's K instances.
 
-        ``segmenter``: the 2D mask source that made ``imap``; used only by the mask crops of
-        ``views="best"`` (their best frames are segmented again, once each).
+        Args:
+            imap: the map; ``views="best"`` reads ``imap.best_view`` / ``best_label`` (each
+                instance's eq. 5 winner, -1 = none), ``"topk"`` its points and instances.
+            scene: the scene the map was made of (its frames are cropped).
+            segmenter: the 2D mask source that made ``imap``; used only by the mask crops of
+                ``views="best"`` (their best frames are segmented again, once each).
+
+        Returns:
+            (K, C) float32 L2-normalised features, on the CPU; zero rows for instances
+            without a crop.
         """
         vc = self.crops(imap, scene, segmenter)
         feats = torch.nn.functional.normalize(self.encode_crops(vc.crops), dim=-1)
