@@ -22,9 +22,9 @@ from pathlib import Path
 
 import torch
 
-from ovmap.data.synthetic import make_synthetic_scene
 from ovmap.ops.depth import estimate_point_spacing, render_synthetic_depth, supplement_depth
 from ovmap.ops.geometry import vertex_normals
+from ovmap.synthetic import make_synthetic_scene
 
 DEFAULT_OUT = Path(__file__).resolve().parent / "results" / "bench_depth.json"
 BATCHES = (1, 4, 8, 16)

@@ -29,11 +29,11 @@ from hydra import compose, initialize_config_dir
 from hydra.utils import instantiate
 
 from ovmap.config import CONF_DIR, register_configs
-from ovmap.data.synthetic.dataset import make_synthetic_scene
 from ovmap.data.types import ListFrameSource, Scene
 from ovmap.embed.clip import load_open_clip
 from ovmap.embed.stage import EmbedStage
 from ovmap.map import InstanceMap
+from ovmap.synthetic.dataset import make_synthetic_scene
 from ovmap.testing.scenes import upscale_colour
 
 MB = 2**20

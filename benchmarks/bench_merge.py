@@ -68,9 +68,9 @@ def random_frames(
 
 def lifted_frames(preset: str, seed: int = 0):
     """Per-frame groups of a rendered, segmented and lifted synthetic scene."""
-    from ovmap.data.synthetic import make_synthetic_scene
-    from ovmap.segment2d.simulated import SimulatedSegmenter
     from ovmap.stages.lift import LiftStage, groups_per_frame
+    from ovmap.synthetic import make_synthetic_scene
+    from ovmap.synthetic.segmenter import SimulatedSegmenter
 
     scene = make_synthetic_scene(preset, seed=seed)
     seg, lift = SimulatedSegmenter(seed=seed), LiftStage()

@@ -42,8 +42,8 @@ def build_cache(cache: Path, seed: int) -> dict:
     """Renders the scannet-preset scene's frames and masks once into ``cache``."""
     from hydra.utils import instantiate
 
-    from ovmap.data.cache import write_frame_cache
-    from ovmap.data.synthetic import make_synthetic_scene
+    from ovmap.segment2d.frame_cache import write_frame_cache
+    from ovmap.synthetic import make_synthetic_scene
 
     t0 = time.perf_counter()
     scene = make_synthetic_scene("scannet", seed=seed)
@@ -67,8 +67,8 @@ def worker(
     import torch
     from hydra.utils import instantiate
 
-    from ovmap.data.cache import CachedFrameSource, CachedSegmenter
-    from ovmap.data.synthetic import make_synthetic_scene
+    from ovmap.segment2d.frame_cache import CachedFrameSource, CachedSegmenter
+    from ovmap.synthetic import make_synthetic_scene
 
     torch.set_num_threads(torch.get_num_threads())
     cfg = _compose(experiment, ["pictures=false", f"device={device}"])

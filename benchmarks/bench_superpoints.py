@@ -17,8 +17,8 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from anywhere in the repo
 
-from ovmap.data.synthetic import make_synthetic_scene
 from ovmap.ops import superpoints as sp
+from ovmap.synthetic import make_synthetic_scene
 from ovmap.utils.io import write_text_atomic
 
 DEFAULT_OUT = Path(__file__).resolve().parent / "results" / "bench_superpoints.json"

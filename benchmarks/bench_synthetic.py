@@ -24,7 +24,7 @@ def _run(preset: str, seed: int) -> dict:
     """Generates one scene and renders all its frames (with sensor artefacts); returns figures."""
     import torch
 
-    from ovmap.data.synthetic import make_synthetic_scene
+    from ovmap.synthetic import make_synthetic_scene
 
     rss_import = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     t0 = time.perf_counter()

@@ -11,7 +11,7 @@ from omegaconf import OmegaConf
 from omegaconf.errors import ConfigKeyError, ValidationError
 
 from ovmap.config import CONF_DIR, register_configs, schema_of
-from ovmap.segment2d import SimulatedSegmenter
+from ovmap.synthetic import SimulatedSegmenter
 
 register_configs()
 

@@ -15,7 +15,6 @@ from torch import Tensor
 
 from eval import evaluate, get_benchmark
 from ovmap.config import CONF_DIR, register_configs
-from ovmap.data.synthetic import make_synthetic_scene
 from ovmap.data.types import Frame, ListFrameSource, Masks2D, Scene
 from ovmap.embed.clip import ClipEncoder
 from ovmap.embed.stage import EmbedStage
@@ -23,6 +22,7 @@ from ovmap.errors import InputError
 from ovmap.map import InstanceMap
 from ovmap.ops.superpoints import segment_mesh
 from ovmap.run import eval_scene_of, run
+from ovmap.synthetic import make_synthetic_scene
 from ovmap.testing import PIPELINE_VARIANTS, DeviceMismatch, FakeCudaTensor, fake_cuda
 from ovmap.utils.device import resolve_device
 

@@ -49,7 +49,7 @@ def test_the_job_imports_without_open3d_and_torch_scatter():
     # The GPU image has neither: configs, the ScanNet loader and the pipeline must not need them.
     code = (
         "import sys; sys.modules['open3d'] = None; sys.modules['torch_scatter'] = None\n"
-        "import ovmap.run, ovmap.data.scannet, ovmap.data.synthetic, ovmap.embed.stage\n"
+        "import ovmap.run, ovmap.data.scannet, ovmap.synthetic, ovmap.embed.stage\n"
         "from ovmap.config import register_configs; register_configs()\n"
         "from ovmap.ops.scatter import HAS_TORCH_SCATTER; assert not HAS_TORCH_SCATTER\n"
     )

@@ -10,11 +10,11 @@ from hydra.utils import instantiate
 
 from eval import evaluate, get_benchmark
 from ovmap.config import CONF_DIR, register_configs
-from ovmap.data.synthetic import make_synthetic_scene
 from ovmap.data.types import Frame, ListFrameSource, Masks2D
 from ovmap.errors import InputError
 from ovmap.run import eval_scene_of
 from ovmap.segment2d.base import Segmenter
+from ovmap.synthetic import make_synthetic_scene
 
 register_configs()
 

@@ -9,9 +9,9 @@ from hydra import compose, initialize_config_dir
 
 from eval.io import write_ids_txt
 from ovmap.config import CONF_DIR
-from ovmap.data.synthetic import make_synthetic_scene
 from ovmap.map import InstanceMap
 from ovmap.run import run
+from ovmap.synthetic import make_synthetic_scene
 
 
 @pytest.mark.slow

@@ -11,7 +11,6 @@ from hydra.errors import InstantiationException
 from hydra.utils import instantiate
 
 from ovmap.config import CONF_DIR, register_configs
-from ovmap.data.synthetic import make_synthetic_scene
 from ovmap.errors import InputError
 from ovmap.map import InstanceMap
 from ovmap.pipeline import OVMapPipeline, SAM3DPipeline
@@ -26,6 +25,7 @@ from ovmap.stages import (
     VoteStage,
 )
 from ovmap.stages.lift import labels_on_depth_grid
+from ovmap.synthetic import make_synthetic_scene
 from ovmap.testing import fake_cuda
 
 register_configs()

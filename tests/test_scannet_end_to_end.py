@@ -6,8 +6,8 @@ import json
 import pytest
 
 from ovmap.data.scannet import write_scannet_scene
-from ovmap.data.synthetic import make_synthetic_scene
-from ovmap.segment2d import SimulatedSegmenter, write_masks2d
+from ovmap.segment2d import write_masks2d
+from ovmap.synthetic import SimulatedSegmenter, make_synthetic_scene
 
 
 @pytest.mark.slow

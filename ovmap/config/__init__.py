@@ -128,10 +128,9 @@ def register_configs() -> None:
     from ovmap.data.folder import FolderDataset
     from ovmap.data.replica import ReplicaDataset
     from ovmap.data.scannet import ScanNetDataset
-    from ovmap.data.synthetic import SensorArtefacts, SyntheticDataset
     from ovmap.embed.stage import EmbedStage
     from ovmap.pipeline import FrameBaselinePipeline, OVMapPipeline, SAM3DPipeline
-    from ovmap.segment2d import PrecomputedSegmenter, SimulatedSegmenter
+    from ovmap.segment2d import PrecomputedSegmenter
     from ovmap.segment2d.sam import SamSegmenter
     from ovmap.stages import (
         DepthStage,
@@ -143,6 +142,7 @@ def register_configs() -> None:
         UnprojectLiftStage,
         VoteStage,
     )
+    from ovmap.synthetic import SensorArtefacts, SimulatedSegmenter, SyntheticDataset
 
     cs = ConfigStore.instance()
     cs.store(

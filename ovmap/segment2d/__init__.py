@@ -1,4 +1,6 @@
-"""Class-agnostic 2D masks per frame: the segmenter interface, mask sources and mask filters."""
+"""Class-agnostic 2D masks per frame: the segmenter interface, mask sources and mask filters.
+
+The simulated segmenter of the synthetic benchmark lives in ``ovmap.synthetic``."""
 
 from ovmap.segment2d.base import Segmenter, format_cache_key
 from ovmap.segment2d.filters import border_band, filter_masks
@@ -8,13 +10,10 @@ from ovmap.segment2d.precomputed import (
     sort_by_score,
     write_masks2d,
 )
-from ovmap.segment2d.simulated import SimulatedMasks, SimulatedSegmenter
 
 __all__ = [
     "PrecomputedSegmenter",
     "Segmenter",
-    "SimulatedMasks",
-    "SimulatedSegmenter",
     "border_band",
     "filter_masks",
     "format_cache_key",

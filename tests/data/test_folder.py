@@ -15,8 +15,8 @@ from scipy.spatial import cKDTree
 
 from ovmap.data.folder import TSDF_MESH, FolderDataset, read_intrinsics, write_folder_scene
 from ovmap.data.imageio import scale_intrinsics, write_color
-from ovmap.data.synthetic import SensorArtefacts, make_synthetic_scene
 from ovmap.errors import InputError
+from ovmap.synthetic import SensorArtefacts, make_synthetic_scene
 
 H, W = 48, 64
 NFRAMES = 5

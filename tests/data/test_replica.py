@@ -11,8 +11,8 @@ import torch
 
 from ovmap.data.imageio import write_color, write_depth
 from ovmap.data.replica import ReplicaDataset, write_replica_scene
-from ovmap.data.synthetic import SensorArtefacts, make_synthetic_scene
 from ovmap.errors import InputError
+from ovmap.synthetic import SensorArtefacts, make_synthetic_scene
 
 H, W = 48, 64
 NFRAMES = 6

@@ -5,9 +5,9 @@ from __future__ import annotations
 import pytest
 import torch
 
-from ovmap.data.synthetic.dataset import make_synthetic_scene
 from ovmap.data.types import ListFrameSource, Scene
 from ovmap.map import InstanceMap
+from ovmap.synthetic.dataset import make_synthetic_scene
 
 
 @pytest.fixture(scope="session")

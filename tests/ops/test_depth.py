@@ -5,13 +5,13 @@ import math
 import pytest
 import torch
 
-from ovmap.data.synthetic import make_synthetic_scene
 from ovmap.data.types import Frame
 from ovmap.errors import InputError
 from ovmap.ops.camera import look_at
 from ovmap.ops.depth import estimate_point_spacing, render_synthetic_depth, supplement_depth
 from ovmap.ops.geometry import vertex_normals
 from ovmap.stages.depth import DepthStage
+from ovmap.synthetic import make_synthetic_scene
 
 INF = (math.inf, math.inf)
 
@@ -203,7 +203,7 @@ def test_depth_rule_does_not_change_the_cache_key(tmp_path):
 
 
 def test_estimate_point_spacing_mesh_and_cloud():
-    from ovmap.data.synthetic.primitives import grid_rect
+    from ovmap.synthetic.primitives import grid_rect
 
     mesh = grid_rect((0, 0, 0), (1.2, 0, 0), (0, 0.9, 0), 0.03)
     pts = torch.from_numpy(mesh.vertices).float()

@@ -2,8 +2,8 @@
 
 import torch
 
-from ovmap.data.synthetic import make_synthetic_scene
 from ovmap.stages.depth import DepthStage
+from ovmap.synthetic import make_synthetic_scene
 
 
 def test_depth_cache_round_trip_and_key(tmp_path, monkeypatch):

@@ -3,10 +3,10 @@
 import pytest
 import torch
 
-from ovmap.data.synthetic import make_synthetic_scene
 from ovmap.data.types import Frame, Masks2D
-from ovmap.segment2d import Segmenter, SimulatedSegmenter
+from ovmap.segment2d import Segmenter
 from ovmap.segment2d.cache import CachingSegmenter
+from ovmap.synthetic import SimulatedSegmenter, make_synthetic_scene
 
 
 def test_cache_round_trip_and_key(tmp_path):

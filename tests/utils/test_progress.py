@@ -9,9 +9,8 @@ import sys
 import pytest
 from tqdm import tqdm
 
-from ovmap.data.synthetic import make_synthetic_scene
 from ovmap.pipeline import iter_frame_batches
-from ovmap.segment2d import SimulatedSegmenter
+from ovmap.synthetic import SimulatedSegmenter, make_synthetic_scene
 from ovmap.utils.progress import bar_enabled, progress
 
 

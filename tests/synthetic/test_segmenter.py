@@ -8,7 +8,8 @@ import torch
 
 from ovmap.data.types import Frame, Masks2D
 from ovmap.errors import InputError
-from ovmap.segment2d import Segmenter, SimulatedSegmenter
+from ovmap.segment2d import Segmenter
+from ovmap.synthetic import SimulatedSegmenter
 
 H, W = 48, 64
 A, B = 3001, 3002  # touching, equal depth → mergeable

@@ -8,9 +8,9 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from ovmap.data.synthetic.artefacts import SensorArtefacts, apply_sensor_artefacts, frame_generator
-from ovmap.data.synthetic.mesh import SyntheticMesh
 from ovmap.data.types import Frame, FrameSource, check_tensor
+from ovmap.synthetic.artefacts import SensorArtefacts, apply_sensor_artefacts, frame_generator
+from ovmap.synthetic.mesh import SyntheticMesh
 
 if TYPE_CHECKING:
     import open3d as o3d

@@ -1,4 +1,7 @@
-"""A per-scene cache of frames and 2D masks as memory-mapped .npy arrays (read lazily, frame by frame).
+"""A per-scene cache of frames and their 2D masks as memory-mapped .npy arrays, read lazily.
+
+It lives with the segmenters, not in ``ovmap.data``, because it stores a segmenter's masks (and
+its cache key) beside the frames.
 
 Used by benchmarks ("masks precomputed") and sweeps, so expensive inputs (rendered synthetic frames,
 segmenter output) are produced once. A cache folder is written under a temporary name and renamed

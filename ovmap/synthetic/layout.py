@@ -8,9 +8,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ovmap.data.synthetic import objects as ob
-from ovmap.data.synthetic.objects import ObjectSpec, Surface
-from ovmap.data.synthetic.presets import SyntheticPreset
+from ovmap.synthetic import objects as ob
+from ovmap.synthetic.objects import ObjectSpec, Surface
+from ovmap.synthetic.presets import SyntheticPreset
 
 FLOOR, WALL = 0, -1
 """``PlacedObject.support`` of an object standing on the floor / hanging on a wall."""

@@ -12,7 +12,8 @@ from scipy.spatial import cKDTree
 
 from eval.classes import scannet200_classes
 from ovmap.data.base import Dataset
-from ovmap.data.synthetic import (
+from ovmap.errors import InputError
+from ovmap.synthetic import (
     PRESETS,
     SensorArtefacts,
     SyntheticDataset,
@@ -23,10 +24,9 @@ from ovmap.data.synthetic import (
     resolve_preset,
     scannet_intrinsics,
 )
-from ovmap.data.synthetic.artefacts import edge_mask
-from ovmap.data.synthetic.mesh import SyntheticMesh
-from ovmap.data.synthetic.trajectory import look_pose
-from ovmap.errors import InputError
+from ovmap.synthetic.artefacts import edge_mask
+from ovmap.synthetic.mesh import SyntheticMesh
+from ovmap.synthetic.trajectory import look_pose
 
 WALL_ID, FLOOR_ID = 1, 3
 

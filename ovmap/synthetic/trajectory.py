@@ -8,7 +8,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from ovmap.data.synthetic.layout import FLOOR, WALL, Layout
+from ovmap.synthetic.layout import FLOOR, WALL, Layout
 
 TALL = 1.2
 """Metres: the camera walks round furniture taller than this and passes over lower furniture."""

@@ -10,15 +10,15 @@ import numpy as np
 import torch
 
 from ovmap.data.base import Dataset
-from ovmap.data.synthetic.artefacts import SensorArtefacts
-from ovmap.data.synthetic.layout import Layout, make_layout
-from ovmap.data.synthetic.mesh import SyntheticMesh, build_mesh
-from ovmap.data.synthetic.objects import class_ids
-from ovmap.data.synthetic.presets import SyntheticPreset, resolve_preset
-from ovmap.data.synthetic.render import SyntheticFrameSource
-from ovmap.data.synthetic.trajectory import make_trajectory, scannet_intrinsics
 from ovmap.data.types import GroundTruth, Scene
 from ovmap.errors import InputError
+from ovmap.synthetic.artefacts import SensorArtefacts
+from ovmap.synthetic.layout import Layout, make_layout
+from ovmap.synthetic.mesh import SyntheticMesh, build_mesh
+from ovmap.synthetic.objects import class_ids
+from ovmap.synthetic.presets import SyntheticPreset, resolve_preset
+from ovmap.synthetic.render import SyntheticFrameSource
+from ovmap.synthetic.trajectory import make_trajectory, scannet_intrinsics
 
 # independent random streams per scene seed, so e.g. a colour change leaves the layout alone
 _LAYOUT, _COLORS, _CAMERA = 0, 1, 2
@@ -144,7 +144,7 @@ def make_synthetic_scene(
         seed,
     )
     meta = {
-        "generator": "ovmap.data.synthetic",
+        "generator": "ovmap.synthetic",
         "preset": params.name,
         "seed": seed,
         "params": dataclasses.asdict(params),

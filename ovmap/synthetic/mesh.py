@@ -8,10 +8,10 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from ovmap.data.synthetic import primitives as pr
-from ovmap.data.synthetic.layout import WALL, Layout, PlacedObject
-from ovmap.data.synthetic.objects import Part, class_ids
 from ovmap.errors import InputError
+from ovmap.synthetic import primitives as pr
+from ovmap.synthetic.layout import WALL, Layout, PlacedObject
+from ovmap.synthetic.objects import Part, class_ids
 
 WALL_COLOR = (214, 208, 196)
 FLOOR_COLOR = (150, 122, 92)
