@@ -1,0 +1,165 @@
+"""TSDF fusion: posed RGB-D frames → one coloured triangle mesh (open3d's TSDF volumes, CPU)."""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Sequence
+from typing import NamedTuple, Protocol
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from ovmap.errors import InputError
+
+log = logging.getLogger(__name__)
+
+_MAX_UNIFORM_RES = 512
+
+
+class RGBDFrame(Protocol):
+    """What fusion reads of one frame (``ovmap.data.Frame`` is one).
+
+    Attributes:
+        rgb: (Hc, Wc, 3) uint8 colour.
+        depth: (H, W) float32 metres, 0 = invalid.
+        K: (3, 3) depth intrinsics.
+        rgb_K: (3, 3) colour intrinsics when colour has another size than depth, else None.
+        cam_to_world: (4, 4) camera-to-world, OpenCV camera axes.
+    """
+
+    rgb: Tensor
+    depth: Tensor
+    K: Tensor
+    rgb_K: Tensor | None
+    cam_to_world: Tensor
+
+
+class FusedMesh(NamedTuple):
+    """The mesh extracted from a TSDF volume.
+
+    Attributes:
+        points: (N, 3) float32 vertices, metres.
+        colors: (N, 3) uint8 vertex colours.
+        faces: (F, 3) int64 triangles.
+    """
+
+    points: Tensor
+    colors: Tensor
+    faces: Tensor
+
+
+def fuse_tsdf(
+    frames: Sequence[RGBDFrame], voxel: float, trunc: float, max_depth: float
+) -> FusedMesh:
+    """Fuses frames into a triangle mesh with open3d's ``ScalableTSDFVolume`` (CPU).
+
+    Colour of a different size is sampled at each depth pixel through ``rgb_K · K⁻¹`` (colour and
+    depth share the optical centre), so any pair of intrinsics works.
+
+    Args:
+        frames: T posed RGB-D frames, read one at a time (a lazy ``FrameSource`` works); they are
+            read a second time when the fallback below runs.
+        voxel: voxel size in metres; trunc: SDF truncation in metres; max_depth: depth beyond
+            this (metres) is ignored.
+
+    Returns:
+        The extracted mesh: points (N, 3) float32, colors (N, 3) uint8, faces (F, 3) int64.
+
+    Raises:
+        InputError: the volume holds no surface (no valid depth, or wrong poses / scale).
+    """
+    import open3d as o3d
+
+    integration = o3d.pipelines.integration
+    volume = integration.ScalableTSDFVolume(
+        voxel_length=float(voxel),
+        sdf_trunc=float(trunc),
+        color_type=integration.TSDFVolumeColorType.RGB8,
+    )
+    lo, hi = _integrate(volume, frames, max_depth)
+    mesh = volume.extract_triangle_mesh()
+    if len(mesh.vertices) == 0 and np.isfinite(lo).all():
+        # Some open3d 0.20 CPU builds integrate nothing into the hashed (scalable) volume; a dense
+        # cube over the observed points gives the same surface at bounded memory.
+        length = float((hi - lo).max()) + 4.0 * trunc
+        resolution = min(_MAX_UNIFORM_RES, int(np.ceil(length / voxel)))
+        log.info(
+            "scalable TSDF came back empty; fusing again in a %d³ uniform volume (%.3f m voxels)",
+            resolution,
+            length / resolution,
+        )
+        volume = integration.UniformTSDFVolume(
+            length=length,
+            resolution=resolution,
+            sdf_trunc=float(trunc),
+            color_type=integration.TSDFVolumeColorType.RGB8,
+            origin=(lo - 2.0 * trunc).reshape(3, 1),
+        )
+        _integrate(volume, frames, max_depth)
+        mesh = volume.extract_triangle_mesh()
+    points = np.asarray(mesh.vertices)
+    if points.shape[0] == 0:
+        raise InputError(
+            "TSDF fusion produced no surface: check depth_scale, max_depth and the poses"
+        )
+    colors = np.clip(np.rint(np.asarray(mesh.vertex_colors) * 255.0), 0, 255).astype(np.uint8)
+    faces = np.asarray(mesh.triangles).astype(np.int64)
+    return FusedMesh(
+        torch.from_numpy(points.astype(np.float32)),
+        torch.from_numpy(colors),
+        torch.from_numpy(faces),
+    )
+
+
+def _integrate(
+    volume, frames: Sequence[RGBDFrame], max_depth: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """Integrates every frame into an open3d TSDF volume; returns the (3,) world bounds seen."""
+    import open3d as o3d
+
+    lo, hi = np.full(3, np.inf), np.full(3, -np.inf)
+    for i in range(len(frames)):
+        f = frames[i]
+        h, w = int(f.depth.shape[0]), int(f.depth.shape[1])
+        K = f.K.to(torch.float64)
+        rgb = f.rgb.numpy()
+        if f.rgb_K is not None:
+            rgb = _color_at_depth_pixels(rgb, f.rgb_K.to(torch.float64) @ torch.linalg.inv(K), h, w)
+        depth = np.ascontiguousarray(f.depth.numpy(), dtype=np.float32)
+        rgbd = o3d.geometry.RGBDImage.create_from_color_and_depth(
+            o3d.geometry.Image(np.ascontiguousarray(rgb)),
+            o3d.geometry.Image(depth),
+            depth_scale=1.0,
+            depth_trunc=float(max_depth),
+            convert_rgb_to_intensity=False,
+        )
+        intr = o3d.camera.PinholeCameraIntrinsic(
+            w, h, float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2])
+        )
+        cam_to_world = f.cam_to_world.to(torch.float64).numpy()
+        volume.integrate(rgbd, intr, np.linalg.inv(cam_to_world))
+        v, u = np.nonzero((depth > 0) & (depth <= max_depth))
+        if v.size:
+            z = depth[v, u].astype(np.float64)
+            x = (u - float(K[0, 2])) / float(K[0, 0]) * z
+            y = (v - float(K[1, 2])) / float(K[1, 1]) * z
+            world = np.stack([x, y, z], 1) @ cam_to_world[:3, :3].T + cam_to_world[:3, 3]
+            lo, hi = np.minimum(lo, world.min(0)), np.maximum(hi, world.max(0))
+    return lo, hi
+
+
+def _color_at_depth_pixels(rgb: np.ndarray, H: Tensor, h: int, w: int) -> np.ndarray:
+    """(h, w, 3) colour sampled (nearest) at the depth pixels mapped by homography ``H`` (3, 3);
+    pixels that map outside the (Hc, Wc, 3) ``rgb`` are black."""
+    v, u = np.meshgrid(
+        np.arange(h, dtype=np.float64), np.arange(w, dtype=np.float64), indexing="ij"
+    )
+    pix = np.stack([u, v, np.ones_like(u)], -1) @ H.numpy().T  # (h, w, 3)
+    uc = np.rint(pix[..., 0] / pix[..., 2]).astype(np.int64)
+    vc = np.rint(pix[..., 1] / pix[..., 2]).astype(np.int64)
+    hc, wc = rgb.shape[:2]
+    inside = (uc >= 0) & (uc < wc) & (vc >= 0) & (vc < hc)
+    out = np.zeros((h, w, 3), np.uint8)
+    out[inside] = rgb[vc[inside], uc[inside]]
+    return out
