@@ -32,12 +32,12 @@ from hydra.utils import instantiate  # noqa: E402
 
 from eval import evaluate, get_benchmark  # noqa: E402
 from ovmap.config import CONF_DIR, register_configs  # noqa: E402
-from ovmap.data.scannet import ScanNetDataset, write_scannet_scene  # noqa: E402
+from ovmap.data.scannet import ScanNetDataset  # noqa: E402
 from ovmap.run import eval_scene_of  # noqa: E402
 from ovmap.segment2d import PrecomputedSegmenter, write_masks2d  # noqa: E402
 from ovmap.segment2d.frame_cache import CachedFrameSource, CachedSegmenter, write_frame_cache  # noqa: E402
 from ovmap.synthetic import make_synthetic_scene  # noqa: E402
-from ovmap.testing import upscale_colour  # noqa: E402
+from ovmap.testing import upscale_colour, write_scannet_scene  # noqa: E402
 
 # name → (Hydra overrides, what the row is)
 CONFIGS: dict[str, tuple[list[str], str]] = {

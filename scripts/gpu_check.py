@@ -186,9 +186,9 @@ _FAKE = False
 
 def write_scene(root: Path) -> Path:
     """Writes the tiny synthetic scene in ScanNet layout with simulated masks in ``masks2d/``."""
-    from ovmap.data.scannet import write_scannet_scene
     from ovmap.segment2d import write_masks2d
     from ovmap.synthetic import SimulatedSegmenter, make_synthetic_scene
+    from ovmap.testing import write_scannet_scene
 
     scene = make_synthetic_scene("tiny", seed=0)
     folder = write_scannet_scene(scene, root)

@@ -41,14 +41,12 @@ from PIL import Image
 import eval.cli
 import ovmap.query_cli
 import ovmap.run
-from ovmap.data.folder import write_folder_scene
 from ovmap.data.plyio import read_ply, write_ply
-from ovmap.data.replica import write_replica_scene
-from ovmap.data.scannet import write_scannet_scene
 from ovmap.data.types import ListFrameSource
 from ovmap.map import InstanceMap
 from ovmap.segment2d import write_masks2d
 from ovmap.synthetic import SimulatedSegmenter, make_synthetic_scene
+from ovmap.testing import write_folder_scene, write_replica_scene, write_scannet_scene
 
 SCENE = "synthetic_tiny_s0"
 SPACING = 0.05  # mesh vertex spacing (m): ≈33k vertices, each run a few seconds at most

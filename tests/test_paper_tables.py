@@ -6,10 +6,9 @@ from pathlib import Path
 
 import pytest
 
-from ovmap.data.replica import write_replica_scene
-from ovmap.data.scannet import write_scannet_scene
 from ovmap.segment2d import write_masks2d
 from ovmap.synthetic import SimulatedSegmenter, make_synthetic_scene
+from ovmap.testing import write_replica_scene, write_scannet_scene
 
 ROOT = Path(__file__).resolve().parents[1]
 _spec = importlib.util.spec_from_file_location(

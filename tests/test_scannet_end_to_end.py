@@ -5,9 +5,9 @@ import json
 
 import pytest
 
-from ovmap.data.scannet import write_scannet_scene
 from ovmap.segment2d import write_masks2d
 from ovmap.synthetic import SimulatedSegmenter, make_synthetic_scene
+from ovmap.testing import write_scannet_scene
 
 
 @pytest.mark.slow

@@ -10,7 +10,8 @@ See ``docs/own-rgbd.md``. Layout::
 
 When no mesh is given, one is fused from the frames (``ovmap.ops.tsdf.fuse_tsdf``) and cached as
 ``<scene>/mesh_tsdf.ply`` with its parameters in ``mesh_tsdf.json``; it is rebuilt when a frame
-file is newer or the parameters / frames differ.
+file is newer or the parameters / frames differ. ``ovmap.testing.write_folder_scene`` writes a
+scene in this layout.
 """
 
 from __future__ import annotations
@@ -35,15 +36,12 @@ from ovmap.data.imageio import (
     read_mesh,
     read_pose_txt,
     scale_intrinsics,
-    write_color,
-    write_depth,
     write_mesh,
-    write_pose_txt,
 )
 from ovmap.data.types import Frame, FrameSource, Scene
 from ovmap.errors import InputError
 from ovmap.ops.tsdf import fuse_tsdf
-from ovmap.utils.io import write_json_atomic, write_text_atomic
+from ovmap.utils.io import write_json_atomic
 
 log = logging.getLogger(__name__)
 
@@ -387,43 +385,3 @@ class FolderDataset(Dataset):
                 "frame_stride": self.frame_stride,
             },
         )
-
-
-def write_folder_scene(
-    scene: Scene,
-    folder: str | Path,
-    depth_scale: float = 1000.0,
-    color_ext: str = ".png",
-    write_scene_mesh: bool = True,
-    intrinsics_format: str = "json",
-) -> Path:
-    """Writes a scene's frames (and optionally its mesh as ``mesh.ply``) in the folder layout.
-
-    Stems are ``%06d`` frame indices; intrinsics go to ``intrinsics.json`` (``"K"``, plus
-    ``"color"`` when the frames carry ``rgb_K``) or ``intrinsics.txt`` (3×3; needs one size).
-
-    Returns:
-        ``folder``.
-    """
-    folder = Path(folder)
-    for i in range(len(scene.frames)):
-        f = scene.frames[i]
-        stem = f"{i:06d}"
-        write_color(folder / "color" / f"{stem}{color_ext}", f.rgb)
-        write_depth(folder / "depth" / f"{stem}.png", f.depth, depth_scale)
-        write_pose_txt(folder / "poses" / f"{stem}.txt", f.cam_to_world)
-        if i == 0:
-            K = f.K.to(torch.float64).tolist()
-            if intrinsics_format == "json":
-                obj: dict = {"K": K}
-                if f.rgb_K is not None:
-                    obj["color"] = {"K": f.rgb_K.to(torch.float64).tolist()}
-                write_json_atomic(folder / "intrinsics.json", obj)
-            else:
-                write_text_atomic(
-                    folder / "intrinsics.txt",
-                    "".join(" ".join(repr(v) for v in r) + "\n" for r in K),
-                )
-    if write_scene_mesh:
-        write_mesh(folder / "mesh.ply", scene.points, scene.colors, scene.faces)
-    return folder

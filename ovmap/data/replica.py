@@ -1,4 +1,4 @@
-"""`ReplicaDataset` (``dataset=replica``): Replica scans in the NICE-SLAM layout, and a writer for it.
+"""`ReplicaDataset` (``dataset=replica``): Replica scans in the NICE-SLAM layout.
 
 Layout (NICE-SLAM's ``Replica.zip``)::
 
@@ -7,6 +7,8 @@ Layout (NICE-SLAM's ``Replica.zip``)::
     <root>/<scene>/traj.txt                one 4×4 camera-to-world per line (16 numbers)
     <root>/<scene>_mesh.ply                (or <root>/<scene>/<scene>_mesh.ply)
     <gt_dir or root/ground_truth>/<scene>.txt   optional GT, one label_id*1000+instance per vertex
+
+``ovmap.testing.write_replica_scene`` writes a scene in this layout.
 """
 
 from __future__ import annotations
@@ -27,14 +29,9 @@ from ovmap.data.imageio import (
     read_gt_txt,
     read_mesh,
     read_traj_txt,
-    write_color,
-    write_depth,
-    write_mesh,
-    write_traj_txt,
 )
 from ovmap.data.types import Frame, FrameSource, GroundTruth, Scene
 from ovmap.errors import InputError
-from ovmap.utils.io import write_text_atomic
 
 log = logging.getLogger(__name__)
 
@@ -269,39 +266,3 @@ class ReplicaDataset(Dataset):
                 "frame_stride": self.frame_stride,
             },
         )
-
-
-def write_replica_scene(
-    scene: Scene,
-    root: str | Path,
-    name: str | None = None,
-    depth_scale: float = 6553.5,
-    gt_dir: str | Path | None = None,
-) -> Path:
-    """Writes a scene (e.g. a synthetic one) in the NICE-SLAM Replica layout.
-
-    Colour is written as JPEG ``frame%06d.jpg``, depth as 16-bit ``depth%06d.png``, poses to
-    ``traj.txt``, the mesh to ``<root>/<name>_mesh.ply`` and, when the scene has GT, ids to
-    ``<gt_dir or root/ground_truth>/<name>.txt``. Frames must have colour and depth of one size.
-
-    Returns:
-        The scene folder ``<root>/<name>``.
-    """
-    root = Path(root)
-    name = name or scene.name
-    results = root / name / "results"
-    results.mkdir(parents=True, exist_ok=True)
-    for i in range(len(scene.frames)):
-        f = scene.frames[i]
-        if f.rgb_K is not None:
-            raise InputError(f"frame {i}: the Replica layout needs colour and depth of one size")
-        write_color(results / f"frame{i:06d}.jpg", f.rgb)
-        write_depth(results / f"depth{i:06d}.png", f.depth, depth_scale)
-    write_traj_txt(root / name / "traj.txt", scene.frames.poses())
-    write_mesh(root / f"{name}_mesh.ply", scene.points, scene.colors, scene.faces)
-    if scene.gt is not None:
-        gt_folder = Path(gt_dir) if gt_dir is not None else root / "ground_truth"
-        gt_folder.mkdir(parents=True, exist_ok=True)
-        ids = scene.gt.instance_ids.tolist()
-        write_text_atomic(gt_folder / f"{name}.txt", "".join(f"{v}\n" for v in ids))
-    return root / name

@@ -1,6 +1,6 @@
 """ScanNet v2 scenes (``dataset=scannet``): mesh, segs, aggregation GT and SensReader frames.
 
-Layout read (and written by ``write_scannet_scene``), per scene ``<root>/scans/<scene>/``::
+Layout read (and written by ``ovmap.testing.write_scannet_scene``), per scene ``<root>/scans/<scene>/``::
 
     <scene>_vh_clean_2.ply                  mesh: float x y z, uchar rgb(a), triangle faces
     <scene>_vh_clean_2.0.010000.segs.json   segIndices per vertex (→ scene.superpoints)
@@ -32,13 +32,12 @@ from eval.classes import scannet200_classes
 from ovmap.data.base import Dataset
 from ovmap.data.checks import check_image_size, check_intrinsics, check_pose
 from ovmap.data.imageio import image_size
-from ovmap.data.labels import LABEL_MAP_NAME, read_label_map, write_label_map
-from ovmap.data.plyio import read_ply, write_ply
-from ovmap.data.segs import read_segs_json, write_segs_json
+from ovmap.data.labels import LABEL_MAP_NAME, read_label_map
+from ovmap.data.plyio import read_ply
+from ovmap.data.segs import read_segs_json
 from ovmap.data.types import Frame, FrameSource, GroundTruth, Scene
 from ovmap.errors import InputError
-from ovmap.ops.superpoints import segment_mesh
-from ovmap.utils.io import atomic_path, read_text, write_json_atomic, write_text_atomic
+from ovmap.utils.io import read_text
 
 logger = logging.getLogger(__name__)
 
@@ -47,15 +46,18 @@ _SCAN_DIRS = ("scans", "scans_test")
 _IMAGE_ERRORS = (OSError, UnidentifiedImageError, SyntaxError, ValueError)
 
 
-def _mesh_path(scene_dir: Path) -> Path:
+def mesh_path(scene_dir: Path) -> Path:
+    """The scene's mesh, ``<scene>_vh_clean_2.ply``."""
     return scene_dir / f"{scene_dir.name}_vh_clean_2.ply"
 
 
-def _segs_path(scene_dir: Path) -> Path:
+def segs_path(scene_dir: Path) -> Path:
+    """The scene's superpoints, ``<scene>_vh_clean_2.0.010000.segs.json``."""
     return scene_dir / f"{scene_dir.name}_vh_clean_2.0.010000.segs.json"
 
 
-def _aggregation_path(scene_dir: Path) -> Path:
+def aggregation_path(scene_dir: Path) -> Path:
+    """The scene's GT instances, ``<scene>.aggregation.json``."""
     return scene_dir / f"{scene_dir.name}.aggregation.json"
 
 
@@ -408,7 +410,7 @@ class ScanNetDataset(Dataset):
         return source, skipped
 
     def _ground_truth(self, scene_dir: Path, segs: Tensor) -> GroundTruth:
-        path = _aggregation_path(scene_dir)
+        path = aggregation_path(scene_dir)
         try:
             data = json.loads(path.read_text())
         except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
@@ -444,20 +446,18 @@ class ScanNetDataset(Dataset):
     def load_scene(self, name: str) -> Scene:
         """Loads scene ``name``: mesh, superpoints, GT (if ``load_gt``) and lazy frames."""
         scene_dir = self.scene_dir(name)
-        mesh = read_ply(_mesh_path(scene_dir))
+        mesh = read_ply(mesh_path(scene_dir))
         if mesh.colors is None:
-            raise InputError(
-                "mesh has no red/green/blue vertex colours", path=_mesh_path(scene_dir)
-            )
+            raise InputError("mesh has no red/green/blue vertex colours", path=mesh_path(scene_dir))
         notes = []
         if mesh.faces is None:
             notes.append("mesh has no faces (a bare cloud): mesh superpoints need faces")
-            logger.warning("%s: %s", _mesh_path(scene_dir), notes[-1])
+            logger.warning("%s: %s", mesh_path(scene_dir), notes[-1])
         n = mesh.points.shape[0]
-        segs_file = _segs_path(scene_dir)
+        segs_file = segs_path(scene_dir)
         superpoints = read_segs_json(segs_file, num_points=n) if segs_file.exists() else None
         gt = None
-        if self.load_gt and _aggregation_path(scene_dir).exists():
+        if self.load_gt and aggregation_path(scene_dir).exists():
             if superpoints is None:
                 raise InputError(
                     "the segs.json file is needed to read the aggregation GT", path=segs_file
@@ -466,7 +466,7 @@ class ScanNetDataset(Dataset):
         info = read_scene_info(scene_dir / f"{name}.txt")
         frames, skipped = self._frames(scene_dir, info)
         meta = {
-            "mesh": str(_mesh_path(scene_dir)),
+            "mesh": str(mesh_path(scene_dir)),
             "dataset": "scannet",
             "root": str(scene_dir),
             "info": info,
@@ -484,117 +484,3 @@ class ScanNetDataset(Dataset):
             superpoints=superpoints,
             meta=meta,
         )
-
-
-def _write_matrix(path: Path, m: Tensor | np.ndarray) -> None:
-    m = np.asarray(m, dtype=np.float64)
-    write_text_atomic(path, "\n".join(" ".join(f"{v:.9g}" for v in row) for row in m) + "\n")
-
-
-def _as_4x4(k: Tensor) -> np.ndarray:
-    out = np.eye(4)
-    out[:3, :3] = k.double().cpu().numpy()
-    return out
-
-
-def _aggregation(name: str, segs: Tensor, gt: Tensor) -> dict:
-    """segGroups from per-vertex GT: each segment goes to its majority GT id (0 = none)."""
-    values, inverse = torch.unique(segs, return_inverse=True)  # (S,), (N,)
-    span = int(gt.max()) + 1
-    pair, counts = torch.unique(inverse * span + gt, return_counts=True)  # (P,)
-    seg_of, gt_of = pair // span, pair % span
-    order = torch.argsort(seg_of * (counts.max() + 1) + counts, stable=True)  # last = majority
-    majority = torch.zeros(values.shape[0], dtype=torch.int64)
-    majority[seg_of[order]] = gt_of[order]  # later (larger count) writes win
-    names = {c.id: c.name for c in scannet200_classes()}
-    groups = []
-    for k, gid in enumerate(torch.unique(majority[majority > 0]).tolist()):
-        label, instance = divmod(gid, 1000)
-        if instance < 1:
-            raise InputError(f"scene {name}: GT id {gid} has instance 0; instances start at 1")
-        segments = values[majority == gid].tolist()
-        groups.append(
-            {
-                "id": k,
-                "objectId": instance - 1,
-                "segments": segments,
-                "label": names.get(label, f"class {label}"),
-            }
-        )
-    return {
-        "sceneId": f"scannet.{name}",
-        "appId": "ovmap.write_scannet_scene",
-        "segGroups": groups,
-        "segmentsFile": f"scannet.{name}_vh_clean_2.0.010000.segs.json",
-    }
-
-
-def write_scannet_scene(scene: Scene, root: str | Path, stride_written: int = 1) -> Path:
-    """Writes a ``Scene`` in ScanNet's layout under ``root/scans/<scene.name>/`` (tests, users).
-
-    Writes the PLY mesh, segs.json (``segment_mesh(points, faces, 0.01, 20)``, as ScanNet's),
-    the aggregation (each GT instance takes the segments whose majority GT it is; labels as
-    ScanNet200 class names), ``<scene>.txt``, the SensReader export (``color/<t>.jpg``,
-    ``depth/<t>.png`` in mm, ``pose/<t>.txt``, ``intrinsic/``) for every ``stride_written``-th
-    frame t, and ``root/scannetv2-labels.combined.tsv`` with the ScanNet200 classes. Without
-    faces no segs/aggregation are written; without GT no aggregation.
-
-    Args:
-        scene: the scene; its frames must share one depth and one colour intrinsics.
-        root: the dataset root.
-        stride_written: write every n-th frame (file stems keep the original index).
-
-    Returns:
-        The scene folder.
-    """
-    stride = _check_positive_int("stride_written", stride_written)
-    root = Path(root)
-    folder = root / "scans" / scene.name
-    write_ply(_mesh_path(folder), scene.points, scene.colors, scene.faces)
-    if scene.faces is not None:
-        segs = segment_mesh(scene.points, scene.faces, 0.01, 20)
-        write_segs_json(_segs_path(folder), segs, scene.name, 0.01, 20)
-        if scene.gt is not None:
-            agg = _aggregation(scene.name, segs.cpu(), scene.gt.instance_ids.cpu())
-            write_json_atomic(_aggregation_path(folder), agg)
-    write_label_map(root, scannet200_classes())
-
-    indices = list(range(0, len(scene.frames), stride))
-    first = scene.frames[0]
-    depth_K, color_K = first.K, first.color_K
-    for t in indices:
-        frame = scene.frames[t]
-        if not (torch.equal(frame.K, depth_K) and torch.equal(frame.color_K, color_K)):
-            raise InputError(f"scene {scene.name}: ScanNet's layout needs one intrinsics per scene")
-        with atomic_path(folder / "color" / f"{t}.jpg") as tmp:
-            Image.fromarray(frame.rgb.cpu().numpy()).save(tmp, format="JPEG", quality=95)
-        mm = torch.round(frame.depth.cpu().double() * 1000.0).clamp(0, 65535)
-        with atomic_path(folder / "depth" / f"{t}.png") as tmp:
-            Image.fromarray(mm.numpy().astype(np.uint16)).save(tmp, format="PNG")
-        _write_matrix(folder / "pose" / f"{t}.txt", frame.cam_to_world.double().cpu().numpy())
-    _write_matrix(folder / "intrinsic" / "intrinsic_depth.txt", _as_4x4(depth_K))
-    _write_matrix(folder / "intrinsic" / "intrinsic_color.txt", _as_4x4(color_K))
-    _write_matrix(folder / "intrinsic" / "extrinsic_depth.txt", np.eye(4))
-    _write_matrix(folder / "intrinsic" / "extrinsic_color.txt", np.eye(4))
-    (hc, wc), (hd, wd) = first.rgb.shape[:2], first.depth.shape
-    info = {
-        "colorHeight": hc,
-        "colorWidth": wc,
-        "depthHeight": hd,
-        "depthWidth": wd,
-        "fx_color": float(color_K[0, 0]),
-        "fy_color": float(color_K[1, 1]),
-        "mx_color": float(color_K[0, 2]),
-        "my_color": float(color_K[1, 2]),
-        "fx_depth": float(depth_K[0, 0]),
-        "fy_depth": float(depth_K[1, 1]),
-        "mx_depth": float(depth_K[0, 2]),
-        "my_depth": float(depth_K[1, 2]),
-        "numColorFrames": len(indices),
-        "numDepthFrames": len(indices),
-        "axisAlignment": " ".join(f"{v:g}" for v in np.eye(4).reshape(-1)),
-    }
-    write_text_atomic(
-        folder / f"{scene.name}.txt", "".join(f"{k} = {v}\n" for k, v in info.items())
-    )
-    return folder

@@ -1,8 +1,10 @@
 """Helpers for testing ovmap code (and your own stages): a simulated CUDA device, the
-pipeline variants every device check runs, and scene transforms."""
+pipeline variants every device check runs, scene transforms and scene writers (a ``Scene`` written
+in ScanNet's, Replica's or the own-folder layout)."""
 
 from ovmap.testing.fake_cuda import DeviceMismatch, FakeCuda, FakeCudaTensor, fake_cuda
 from ovmap.testing.scenes import upscale_colour
+from ovmap.testing.writers import write_folder_scene, write_replica_scene, write_scannet_scene
 
 PIPELINE_VARIANTS: list[list[str]] = [
     [],
@@ -31,4 +33,7 @@ __all__ = [
     "FakeCudaTensor",
     "fake_cuda",
     "upscale_colour",
+    "write_folder_scene",
+    "write_replica_scene",
+    "write_scannet_scene",
 ]

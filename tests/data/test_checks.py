@@ -11,11 +11,12 @@ import torch
 from PIL import Image
 
 from ovmap.data.checks import check_cameras, check_intrinsics, pose_problem
-from ovmap.data.folder import FolderDataset, write_folder_scene
-from ovmap.data.replica import ReplicaDataset, write_replica_scene
-from ovmap.data.scannet import ScanNetDataset, write_scannet_scene
+from ovmap.data.folder import FolderDataset
+from ovmap.data.replica import ReplicaDataset
+from ovmap.data.scannet import ScanNetDataset
 from ovmap.data.types import Frame, ListFrameSource
 from ovmap.errors import InputError
+from ovmap.testing import write_folder_scene, write_replica_scene, write_scannet_scene
 
 K640 = torch.tensor([[577.6, 0, 318.9], [0, 577.6, 242.7], [0, 0, 1.0]])  # ScanNet's depth K
 

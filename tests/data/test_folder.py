@@ -13,10 +13,11 @@ import torch
 from PIL import Image
 from scipy.spatial import cKDTree
 
-from ovmap.data.folder import TSDF_MESH, FolderDataset, read_intrinsics, write_folder_scene
+from ovmap.data.folder import TSDF_MESH, FolderDataset, read_intrinsics
 from ovmap.data.imageio import scale_intrinsics, write_color
 from ovmap.errors import InputError
 from ovmap.synthetic import SensorArtefacts, make_synthetic_scene
+from ovmap.testing import write_folder_scene
 
 H, W = 48, 64
 NFRAMES = 5

@@ -10,9 +10,10 @@ import pytest
 import torch
 
 from ovmap.data.imageio import write_color, write_depth
-from ovmap.data.replica import ReplicaDataset, write_replica_scene
+from ovmap.data.replica import ReplicaDataset
 from ovmap.errors import InputError
 from ovmap.synthetic import SensorArtefacts, make_synthetic_scene
+from ovmap.testing import write_replica_scene
 
 H, W = 48, 64
 NFRAMES = 6

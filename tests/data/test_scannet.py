@@ -17,12 +17,13 @@ from PIL import Image
 from ovmap.config import CONF_DIR, register_configs
 from ovmap.data.labels import LABEL_MAP_NAME, read_label_map, write_label_map
 from ovmap.data.plyio import read_ply, write_ply
-from ovmap.data.scannet import ScanNetDataset, write_scannet_scene
+from ovmap.data.scannet import ScanNetDataset
 from ovmap.data.segs import write_segs_json
 from ovmap.data.types import Frame, GroundTruth, ListFrameSource, Scene
 from ovmap.errors import InputError
 from ovmap.ops.superpoints import segment_mesh
 from ovmap.synthetic import make_synthetic_scene
+from ovmap.testing import write_scannet_scene
 
 DEPTH_K = torch.tensor([[10.0, 0, 3.5], [0, 10.0, 2.5], [0, 0, 1]])
 
@@ -318,9 +319,10 @@ def test_no_warning_on_clean_scene(small_root):
 
 def test_bare_cloud_with_felzenszwalb_names_the_mesh_file(tmp_path):
     from ovmap.data.plyio import read_ply, write_ply
-    from ovmap.data.scannet import ScanNetDataset, write_scannet_scene
+    from ovmap.data.scannet import ScanNetDataset
     from ovmap.stages.superpoints import SuperpointStage
     from ovmap.synthetic import make_synthetic_scene
+    from ovmap.testing import write_scannet_scene
 
     scene = make_synthetic_scene("tiny", seed=0)
     folder = write_scannet_scene(scene, tmp_path)
