@@ -12,6 +12,7 @@ from torch import Tensor
 
 from ovmap.data.types import check_tensor
 from ovmap.errors import InputError
+from ovmap.query import QueryHit, TextEncoder, query_map, require_features, text_encoder_for
 from ovmap.utils.io import atomic_path
 
 MAP_FORMAT_VERSION = 1
@@ -80,7 +81,9 @@ class InstanceMap:
         ids = torch.arange(self.num_instances, dtype=torch.int64)
         return self.point_instance.unsqueeze(0) == ids.unsqueeze(1)
 
-    def query(self, texts: list[str], top_k: int = 5, encoder=None) -> list:
+    def query(
+        self, texts: list[str], top_k: int = 5, encoder: TextEncoder | None = None
+    ) -> list[list[QueryHit]]:
         """Instances best matching each text (see ``ovmap.query.query_map``).
 
         Args:
@@ -92,8 +95,6 @@ class InstanceMap:
         Returns:
             Per text, a list of ``ovmap.query.QueryHit``, best first.
         """
-        from ovmap.query import query_map, require_features, text_encoder_for
-
         require_features(self)  # before loading a CLIP model for nothing
         if encoder is None:
             encoder = text_encoder_for(self.config)

@@ -10,15 +10,12 @@ from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
 from pathlib import Path
-from typing import TYPE_CHECKING, NamedTuple, Protocol
+from typing import NamedTuple, Protocol
 
 import torch
 from torch import Tensor
 
 from ovmap.errors import InputError
-
-if TYPE_CHECKING:
-    from ovmap.map import InstanceMap
 
 EMBED_KEYS = ("model", "pretrained", "checkpoint", "cache_dir")
 """Keys of ``config["embed"]`` that select the CLIP model (also the CLI's overrides)."""
@@ -28,6 +25,29 @@ class TextEncoder(Protocol):
     """What queries need of a CLIP model: (Q,) texts → (Q, C) features (normalised here)."""
 
     def encode_text(self, texts: list[str]) -> Tensor: ...
+
+
+class FeatureMap(Protocol):
+    """What queries read of an instance map; ``ovmap.map.InstanceMap`` is one.
+
+    The map calls into this module (``InstanceMap.query``), so this module names the fields it
+    reads rather than importing the class (no import cycle).
+
+    Attributes:
+        scene_name: the scene's id.
+        points: (N, 3) float32 scene cloud, metres.
+        point_instance: (N,) int64 instance of each point, -1 = none.
+        features: (K, C) float32 instance features, or None.
+    """
+
+    scene_name: str
+    points: Tensor
+    point_instance: Tensor
+    features: Tensor | None
+
+    def instance_sizes(self) -> Tensor:
+        """(K,) int64 points per instance."""
+        ...
 
 
 class QueryHit(NamedTuple):
@@ -85,7 +105,7 @@ def encode_texts(text_encoder: TextEncoder, texts: Sequence[str], channels: int)
     return torch.nn.functional.normalize(out, dim=1)
 
 
-def require_features(imap: InstanceMap, path: str | Path | None = None) -> Tensor:
+def require_features(imap: FeatureMap, path: str | Path | None = None) -> Tensor:
     """The map's (K, C) features; an ``InputError`` (naming the map's file ``path`` when given)
     saying to run ``embed=clip`` when absent."""
     if imap.features is None:
@@ -98,7 +118,7 @@ def require_features(imap: InstanceMap, path: str | Path | None = None) -> Tenso
 
 
 def query_map(
-    imap: InstanceMap, texts: Sequence[str], text_encoder: TextEncoder, top_k: int = 5
+    imap: FeatureMap, texts: Sequence[str], text_encoder: TextEncoder, top_k: int = 5
 ) -> list[list[QueryHit]]:
     """Ranks the map's instances for each text by cosine similarity, best first.
 
@@ -133,7 +153,7 @@ def query_map(
     return results
 
 
-def _hit(imap: InstanceMap, instance: int, similarity: float, text: str) -> QueryHit:
+def _hit(imap: FeatureMap, instance: int, similarity: float, text: str) -> QueryHit:
     idx = torch.nonzero(imap.point_instance == instance).squeeze(1)  # (M,)
     pts = imap.points[idx].to(torch.float32)
     return QueryHit(
