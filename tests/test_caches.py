@@ -16,11 +16,11 @@ from ovmap.caches import (
     cached_segmenter,
     depth_file_stem,
 )
-from ovmap.data.synthetic import make_synthetic_scene
 from ovmap.data.types import Frame, Masks2D
 from ovmap.errors import InputError
-from ovmap.segment2d import PrecomputedSegmenter, Segmenter, SimulatedSegmenter
+from ovmap.segment2d import PrecomputedSegmenter, Segmenter
 from ovmap.stages.depth import DepthStage
+from ovmap.synthetic import SimulatedSegmenter, make_synthetic_scene
 
 
 def test_cache_round_trip_and_key(tmp_path):
