@@ -121,6 +121,25 @@ def check_image_size(
         )
 
 
+def check_frame_size(
+    got: tuple[int, ...], want: tuple[int, int] | None, path: str | Path, what: str, first: str
+) -> None:
+    """Checks one frame's image (H, W) against the scene's first frame's (None = unchecked).
+
+    Raises:
+        InputError: naming ``path``, both sizes (W×H) and the first frame.
+
+    Example:
+        >>> check_frame_size((480, 640), (480, 640), "depth/7.png", "depth", "0")
+    """
+    if want is not None and tuple(got) != tuple(want):
+        raise InputError(
+            f"{what} image is {got[1]}×{got[0]} (W×H) but the scene's first {what} image "
+            f"({first}) is {want[1]}×{want[0]}; every frame must share one size",
+            path=path,
+        )
+
+
 def pose_problem(pose: Tensor | np.ndarray) -> str | None:
     """Why a finite (4, 4) camera-to-world is not rigid, or None when it is.
 

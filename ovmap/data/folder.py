@@ -25,7 +25,7 @@ import torch
 from torch import Tensor
 
 from ovmap.data.base import Dataset
-from ovmap.data.checks import check_image_size, check_intrinsics
+from ovmap.data.checks import check_frame_size, check_image_size, check_intrinsics
 from ovmap.data.imageio import (
     MeshData,
     image_size,
@@ -148,16 +148,9 @@ class FolderFrameSource(FrameSource):
     def load(self, i: int) -> Frame:
         rgb = read_color(self.colors[i])
         depth = read_depth(self.depths[i], self.depth_scale)
-        for path, got, want, what in (
-            (self.colors[i], tuple(rgb.shape[:2]), self.color_size, "colour"),
-            (self.depths[i], tuple(depth.shape), self.depth_size, "depth"),
-        ):
-            if got != want:
-                raise InputError(
-                    f"{what} image is {got[1]}×{got[0]} (W×H) but the scene's first {what} "
-                    f"image is {want[1]}×{want[0]}",
-                    path=path,
-                )
+        first = self.stems[0]
+        check_frame_size(rgb.shape[:2], self.color_size, self.colors[i], "colour", first)
+        check_frame_size(depth.shape, self.depth_size, self.depths[i], "depth", first)
         return Frame(
             rgb=rgb,
             depth=depth,

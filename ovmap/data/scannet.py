@@ -30,7 +30,7 @@ from torch import Tensor
 
 from eval.classes import scannet200_classes
 from ovmap.data.base import Dataset
-from ovmap.data.checks import check_image_size, check_intrinsics, check_pose
+from ovmap.data.checks import check_frame_size, check_image_size, check_intrinsics, check_pose
 from ovmap.data.imageio import image_size
 from ovmap.data.labels import LABEL_MAP_NAME, read_label_map
 from ovmap.data.plyio import read_ply
@@ -247,16 +247,8 @@ class ScanNetFrameSource(FrameSource):
         rgb = self._read_color(color_path)
         depth = self._read_depth(depth_path)
         first = self.frame_ids[0]
-        for path, got, want, what in (
-            (color_path, rgb.shape[:2], self.color_size, "colour"),
-            (depth_path, depth.shape, self.depth_size, "depth"),
-        ):
-            if want is not None and tuple(got) != tuple(want):
-                raise InputError(
-                    f"{what} image is {got[1]}×{got[0]} (W×H) but the scene's first {what} "
-                    f"image ({first}) is {want[1]}×{want[0]}; every frame must share one size",
-                    path=path,
-                )
+        check_frame_size(rgb.shape[:2], self.color_size, color_path, "colour", first)
+        check_frame_size(depth.shape, self.depth_size, depth_path, "depth", first)
         same = rgb.shape[:2] == depth.shape and torch.equal(self.color_K, self.depth_K)
         return Frame(
             rgb=torch.from_numpy(rgb),
