@@ -1,21 +1,35 @@
-"""Per-stage time and peak memory of the OV-MAP pipeline on the `scannet` synthetic preset.
+"""Masks → map: the OV-MAP pipeline per stage, beside the SAM3D and per-frame baselines.
 
-Masks are precomputed: frames (depth, rgb, poses) and simulated masks are rendered once into a
-memory-mapped frame cache, then every stage after mask generation up to the saved instance map
-is timed in a fresh worker process (so its peak RSS is the pipeline's own), for growing frame
-counts to show that time grows linearly with frames.
+Two tables, masks precomputed in both (2D segmentation is not timed):
 
-    .venv/bin/python benchmarks/bench_pipeline.py [--frames 75 150 300] [--experiment ovmap_paper]
-        [--device cpu|cuda] [--out benchmarks/results/bench_pipeline.json]
+1. **Side by side** (``--side-by-side``, default on): a ScanNet-format scene the benchmark
+   writes itself (the ``scannet`` synthetic preset with a 3.6 cm mesh: ~98k vertices; every
+   second frame: 150 frames of 640×480 depth; colour at 640×480 and at ScanNet's 1296×968 with
+   its own intrinsics; simulated CropFormer-like masks as ``masks2d/<frame>.png`` + scores), read
+   through ``dataset=scannet segmenter=precomputed`` exactly as a user's scene would be. In one
+   worker process, on the same frames and masks: ``experiment=ovmap_paper``,
+   ``experiment=baseline_sam3d`` (SAM3D's released algorithm: raw depth, its own frame clouds
+   and merge) and ``experiment=frame_baseline``, each after a warm-up run on 8 frames (numba's
+   compiled kernels are loaded once per process; that one-off cost is reported on its own).
+2. **Frames** (``--frames``): OV-MAP on the ``scannet`` preset (~147k vertices) from a
+   memory-mapped frame cache, 75 / 150 / 300 frames, each in a fresh process for its peak RSS,
+   to show time grows linearly with frames.
 
-With ``--device cuda`` every stage runs on the GPU (``device=cuda``) and the peak GPU memory is
-reported beside the process's peak RSS.
+    .venv/bin/python benchmarks/bench_pipeline.py [--frames 75 150 300] [--no-side-by-side]
+        [--colour 480x640 968x1296] [--device cpu|cuda] [--repeat 3]
+        [--out benchmarks/results/bench_pipeline.json]
+
+Every figure is the best of ``--repeat`` runs (other jobs on a shared machine only ever add
+time). With ``--device cuda`` every stage runs on the GPU and the GPU's name and peak memory are
+recorded. Prints the tables and writes JSON.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
+import os
 import platform
 import resource
 import subprocess
@@ -27,6 +41,13 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+PIPELINES = {  # name → experiment
+    "ovmap": "ovmap_paper",
+    "sam3d": "baseline_sam3d",
+    "frame_baseline": "frame_baseline",
+}
+SCENE_SEED, SCENE_SPACING, SCENE_STRIDE = 0, 0.036, 2  # the ScanNet-format scene
+
 
 def _compose(experiment: str, overrides: list[str]):
     from hydra import compose, initialize_config_dir
@@ -36,6 +57,124 @@ def _compose(experiment: str, overrides: list[str]):
     register_configs()
     with initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):
         return compose("config", [f"experiment={experiment}", *overrides])
+
+
+def _peak_rss_gb() -> float:
+    return round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20, 3)
+
+
+# ------------------------------------------------------------------ the ScanNet-format scene
+
+
+def write_scannet_format_scene(root: Path, colour: tuple[int, int]) -> dict:
+    """Writes the side-by-side scene under ``root`` once (a ``done.json`` marks it complete)."""
+    import numpy as np
+    import torch
+    from PIL import Image
+
+    from ovmap.data.imageio import scale_intrinsics
+    from ovmap.data.types import Frame, FrameSource, Scene
+    from ovmap.segment2d.precomputed import write_masks2d
+    from ovmap.synthetic import SimulatedSegmenter, make_synthetic_scene
+    from ovmap.testing.writers import write_scannet_scene
+
+    done = root / "done.json"
+    if done.is_file():
+        return json.loads(done.read_text())
+    t0 = time.perf_counter()
+    scene = make_synthetic_scene("scannet", seed=SCENE_SEED, spacing=SCENE_SPACING)
+
+    class Resized(FrameSource):  # colour resized to ``colour`` with its own intrinsics
+        def __len__(self) -> int:
+            return len(scene.frames)
+
+        def load(self, i: int) -> Frame:
+            f = scene.frames[i]
+            if tuple(colour) == f.image_size:
+                return f
+            img = Image.fromarray(f.rgb.numpy()).resize((colour[1], colour[0]), Image.BILINEAR)
+            K = scale_intrinsics(f.K, f.image_size, colour)
+            rgb = torch.from_numpy(np.asarray(img).copy())
+            return Frame(rgb, f.depth, f.K, f.cam_to_world, f.index, f.name, K, f.instance_ids)
+
+        def poses(self):
+            return scene.frames.poses()
+
+        def intrinsics(self):
+            return scene.frames.intrinsics()
+
+    resized = Scene(scene.name, scene.points, scene.colors, scene.faces, Resized(), scene.gt)
+    folder = write_scannet_scene(resized, root, stride_written=SCENE_STRIDE)
+    segmenter = SimulatedSegmenter()
+    segmenter.prepare(resized)
+    for t in range(0, len(resized.frames), SCENE_STRIDE):  # the written frames' stems are t
+        write_masks2d(folder / "masks2d", str(t), segmenter(resized.frames[t]))
+    info = {
+        "scene": scene.name,
+        "layout": "ScanNet (SensReader export + masks2d/)",
+        "vertices": scene.num_points,
+        "frames": len(range(0, len(resized.frames), SCENE_STRIDE)),
+        "depth_size": list(scene.frames[0].image_size),
+        "colour_size": list(colour),
+        "write_seconds": round(time.perf_counter() - t0, 1),
+    }
+    done.write_text(json.dumps(info))
+    return info
+
+
+def side_by_side_worker(root: Path, name: str, device: str, repeat: int, out: Path) -> None:
+    """Times the three pipelines on the written scene in this one process."""
+    import torch
+    from hydra.utils import instantiate
+
+    overrides = [
+        "dataset=scannet",
+        f"dataset.root={root}",
+        f"dataset.scenes=[{name}]",
+        "dataset.frame_stride=1",
+        "segmenter=precomputed",
+        "pictures=false",
+        f"device={device}",
+    ]
+    dataset = instantiate(_compose("ovmap_paper", overrides).dataset)
+    scene = dataset.load_scene(name)
+    warm = dataclasses.replace(scene, frames=scene.frames.subset(range(8)))
+    results = {}
+    start = time.perf_counter()
+    for experiment in PIPELINES.values():  # warm-up: numba kernels load once per process
+        cfg = _compose(experiment, overrides)
+        instantiate(cfg.pipeline).run(warm, instantiate(cfg.segmenter))
+    warm_s = time.perf_counter() - start
+    for key, experiment in PIPELINES.items():
+        cfg = _compose(experiment, overrides)
+        best = None
+        for _ in range(repeat):
+            pipeline, segmenter = instantiate(cfg.pipeline), instantiate(cfg.segmenter)
+            if device.startswith("cuda"):
+                torch.cuda.synchronize()
+            t0 = time.perf_counter()
+            imap = pipeline.run(scene, segmenter)
+            if device.startswith("cuda"):
+                torch.cuda.synchronize()
+            total = time.perf_counter() - t0
+            if best is None or total < best["total_seconds"]:
+                stages = imap.provenance.get("stage_seconds", {})
+                best = {
+                    "experiment": experiment,
+                    "total_seconds": round(total, 3),
+                    "stage_seconds": {k: round(v, 3) for k, v in stages.items()},
+                    "instances": imap.num_instances,
+                }
+        best["peak_rss_gb_so_far"] = _peak_rss_gb()
+        results[key] = best
+    report = {"warmup_seconds": round(warm_s, 2), "pipelines": results, "device": device}
+    if device.startswith("cuda"):
+        report["gpu"] = torch.cuda.get_device_name()
+        report["peak_gpu_gb"] = round(torch.cuda.max_memory_allocated() / 2**30, 3)
+    out.write_text(json.dumps(report))
+
+
+# ------------------------------------------------------------------- frames on the preset
 
 
 def build_cache(cache: Path, seed: int) -> dict:
@@ -58,122 +197,193 @@ def build_cache(cache: Path, seed: int) -> dict:
     }
 
 
-def worker(
-    cache: Path, seed: int, frames: int, experiment: str, out_json: Path, device: str = "cpu"
+def frames_worker(
+    cache: Path, seed: int, frames: int, experiment: str, out: Path, device: str, repeat: int
 ) -> None:
-    """Runs the pipeline once on the cached scene and writes stage times and peak RSS."""
-    import dataclasses
-
+    """Runs the pipeline on the cached scene and writes stage times and peak RSS."""
     import torch
     from hydra.utils import instantiate
 
     from ovmap.segment2d.frame_cache import CachedFrameSource, CachedSegmenter
     from ovmap.synthetic import make_synthetic_scene
 
-    torch.set_num_threads(torch.get_num_threads())
     cfg = _compose(experiment, ["pictures=false", f"device={device}"])
     scene = make_synthetic_scene("scannet", seed=seed)
     source = CachedFrameSource(cache)
     view = source.subset(range(min(frames, len(source))))
     scene = dataclasses.replace(scene, frames=view)
-    segmenter = CachedSegmenter(cache)
-    pipeline = instantiate(cfg.pipeline)
-    rss_before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    warm = dataclasses.replace(scene, frames=source.subset(range(8)))
     t0 = time.perf_counter()
-    imap = pipeline.run(scene, segmenter)
-    t1 = time.perf_counter()
-    with tempfile.TemporaryDirectory() as d:
-        imap.save(Path(d) / "map.npz")
-    t2 = time.perf_counter()
-    stages = dict(imap.provenance.get("stage_seconds", {}))
-    stages["save map"] = t2 - t1
-    result = {
-        "frames": len(view),
-        "instances": imap.num_instances,
-        "stage_seconds": {k: round(v, 3) for k, v in stages.items()},
-        "total_seconds": round(t2 - t0, 3),
-        "peak_rss_gb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20, 3),
-        "rss_before_run_gb": round(rss_before / 2**20, 3),
+    instantiate(cfg.pipeline).run(warm, CachedSegmenter(cache))  # numba kernels load once
+    warm_s = time.perf_counter() - t0
+    rss_before = _peak_rss_gb()
+    best = None
+    for _ in range(repeat):
+        pipeline = instantiate(cfg.pipeline)
+        t0 = time.perf_counter()
+        imap = pipeline.run(scene, CachedSegmenter(cache))
+        t1 = time.perf_counter()
+        with tempfile.TemporaryDirectory() as d:
+            imap.save(Path(d) / "map.npz")
+        t2 = time.perf_counter()
+        if best is None or t2 - t0 < best["total_seconds"]:
+            stages = dict(imap.provenance.get("stage_seconds", {}))
+            stages["save map"] = t2 - t1
+            best = {
+                "frames": len(view),
+                "instances": imap.num_instances,
+                "stage_seconds": {k: round(v, 3) for k, v in stages.items()},
+                "total_seconds": round(t2 - t0, 3),
+            }
+    best |= {
+        "peak_rss_gb": _peak_rss_gb(),
+        "rss_before_run_gb": rss_before,
+        "warmup_seconds": round(warm_s, 2),
         "device": device,
     }
     if device.startswith("cuda"):
-        result["peak_gpu_gb"] = round(torch.cuda.max_memory_allocated() / 2**30, 3)
-        result["gpu"] = torch.cuda.get_device_name()
-    out_json.write_text(json.dumps(result))
+        best["peak_gpu_gb"] = round(torch.cuda.max_memory_allocated() / 2**30, 3)
+        best["gpu"] = torch.cuda.get_device_name()
+    out.write_text(json.dumps(best))
+
+
+# -------------------------------------------------------------------------------- main
+
+
+def _run_worker(args: list[str]) -> dict:
+    with tempfile.NamedTemporaryFile(suffix=".json", delete=False) as f:
+        out = Path(f.name)
+    try:
+        subprocess.run([sys.executable, __file__, *args, "--worker-out", str(out)], check=True)
+        return json.loads(out.read_text())
+    finally:
+        out.unlink(missing_ok=True)
+
+
+def _side_by_side_table(rows: list[dict]) -> None:
+    stages = ["load+segment", "depth", "lift", "frame_clouds", "merge", "transfer"]
+    stages += ["superpoints", "vote", "postprocess"]
+    print(
+        f"{'colour':>9} {'pipeline':>14} "
+        + " ".join(f"{s[:12]:>12}" for s in stages)
+        + f" {'total s':>8} {'× ovmap':>8} {'K':>4}"
+    )
+    for row in rows:
+        base = row["pipelines"]["ovmap"]["total_seconds"]
+        for key, r in row["pipelines"].items():
+            cells = " ".join(
+                f"{r['stage_seconds'][s]:>12.3f}" if s in r["stage_seconds"] else f"{'-':>12}"
+                for s in stages
+            )
+            print(
+                f"{row['colour']:>9} {key:>14} {cells} {r['total_seconds']:>8.2f} "
+                f"{r['total_seconds'] / base:>8.2f} {r['instances']:>4}"
+            )
+        print(f"{'':>9} (numba kernels loaded in the warm-up: {row['warmup_seconds']} s)")
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--frames", type=int, nargs="+", default=[75, 150, 300])
+    parser.add_argument("--frames", type=int, nargs="*", default=[75, 150, 300])
+    parser.add_argument("--side-by-side", action=argparse.BooleanOptionalAction, default=True)
+    parser.add_argument("--colour", nargs="+", default=["480x640", "968x1296"], help="HxW")
     parser.add_argument("--experiment", default="ovmap_paper")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--repeat", type=int, default=3)
     parser.add_argument("--device", default="cpu", help="cpu, cuda, cuda:<i> or auto")
-    parser.add_argument(
-        "--cache", type=Path, default=Path(tempfile.gettempdir()) / "ovmap_bench_scannet_s0"
-    )
+    tmp = Path(tempfile.gettempdir())
+    parser.add_argument("--cache", type=Path, default=tmp / "ovmap_bench_scannet_s0")
+    parser.add_argument("--scene-root", type=Path, default=tmp / "ovmap_bench_scannet_format")
     parser.add_argument(
         "--out", type=Path, default=ROOT / "benchmarks" / "results" / "bench_pipeline.json"
     )
-    parser.add_argument("--worker", type=int, help=argparse.SUPPRESS)
+    parser.add_argument("--worker", choices=["frames", "side"], help=argparse.SUPPRESS)
+    parser.add_argument("--worker-frames", type=int, help=argparse.SUPPRESS)
+    parser.add_argument("--worker-root", type=Path, help=argparse.SUPPRESS)
+    parser.add_argument("--worker-scene", help=argparse.SUPPRESS)
     parser.add_argument("--worker-out", type=Path, help=argparse.SUPPRESS)
     args = parser.parse_args()
-    if args.worker is not None:
-        worker(args.cache, args.seed, args.worker, args.experiment, args.worker_out, args.device)
+    if args.worker == "frames":
+        frames_worker(
+            args.cache,
+            args.seed,
+            args.worker_frames,
+            args.experiment,
+            args.worker_out,
+            args.device,
+            args.repeat,
+        )
+        return
+    if args.worker == "side":
+        side_by_side_worker(
+            args.worker_root, args.worker_scene, args.device, args.repeat, args.worker_out
+        )
         return
 
-    info = build_cache(args.cache, args.seed)
-    print(
-        f"scene {info['scene']}: {info['vertices']} vertices, {info['frames']} frames "
-        f"(cache ready in {info['cache_seconds']} s: {args.cache})"
-    )
-    runs = []
-    for n in args.frames:
-        with tempfile.NamedTemporaryFile(suffix=".json", delete=False) as f:
-            out = Path(f.name)
-        subprocess.run(
-            [
-                sys.executable,
-                __file__,
-                "--worker",
-                str(n),
-                "--worker-out",
-                str(out),
-                "--cache",
-                str(args.cache),
-                "--seed",
-                str(args.seed),
-                "--experiment",
-                args.experiment,
-                "--device",
-                args.device,
-            ],
-            check=True,
-            cwd=ROOT,
-        )
-        runs.append(json.loads(out.read_text()))
-        out.unlink()
-    stages = list(runs[-1]["stage_seconds"])
-    header = (
-        f"{'frames':>6} "
-        + " ".join(f"{s:>13}" for s in stages)
-        + f" {'total s':>8} {'peak GB':>8} {'GPU GB':>7} {'K':>4}"
-    )
-    print(header)
-    for r in runs:
-        cells = " ".join(f"{r['stage_seconds'].get(s, 0.0):>13.3f}" for s in stages)
-        print(
-            f"{r['frames']:>6} {cells} {r['total_seconds']:>8.2f} {r['peak_rss_gb']:>8.2f} "
-            f"{r.get('peak_gpu_gb', float('nan')):>7.2f} {r['instances']:>4}"
-        )
-    report = {
+    import torch
+
+    report: dict = {
         "benchmark": "pipeline",
-        "experiment": args.experiment,
         "device": args.device,
-        "scene": info,
-        "machine": {"cpu_count": __import__("os").cpu_count(), "python": platform.python_version()},
-        "note": "load+segment = reading cached frames and masks (masks precomputed)",
-        "runs": runs,
+        "machine": {
+            "cpu_count": os.cpu_count(),
+            "torch_threads": torch.get_num_threads(),
+            "python": platform.python_version(),
+            "torch": torch.__version__,
+        },
+        "repeat": args.repeat,
     }
+    common = ["--device", args.device, "--repeat", str(args.repeat)]
+    if args.side_by_side:
+        rows = []
+        for colour in args.colour:
+            hw = tuple(int(x) for x in colour.lower().split("x"))
+            root = args.scene_root / f"colour{hw[0]}x{hw[1]}"
+            info = write_scannet_format_scene(root, hw)
+            print(
+                f"scene {info['scene']} (ScanNet layout, {root}): {info['vertices']} vertices, "
+                f"{info['frames']} frames, depth {info['depth_size']}, colour {info['colour_size']}"
+            )
+            run = _run_worker(
+                [
+                    *("--worker", "side", "--worker-root", str(root)),
+                    *("--worker-scene", info["scene"], *common),
+                ]
+            )
+            rows.append({"colour": f"{hw[1]}x{hw[0]}", "scene": info, **run})
+        _side_by_side_table(rows)
+        report["side_by_side"] = rows
+    if args.frames:
+        info = build_cache(args.cache, args.seed)
+        print(
+            f"scene {info['scene']} (frame cache {args.cache}): {info['vertices']} vertices, "
+            f"{info['frames']} frames"
+        )
+        runs = []
+        for n in args.frames:
+            runs.append(
+                _run_worker(
+                    [
+                        *("--worker", "frames", "--worker-frames", str(n)),
+                        *("--cache", str(args.cache), "--seed", str(args.seed)),
+                        *("--experiment", args.experiment, *common),
+                    ]
+                )
+            )
+        stages = list(runs[-1]["stage_seconds"])
+        print(
+            f"{'frames':>6} "
+            + " ".join(f"{s[:12]:>12}" for s in stages)
+            + f" {'total s':>8} {'ms/frame':>8} {'peak GB':>8} {'K':>4}"
+        )
+        for r in runs:
+            cells = " ".join(f"{r['stage_seconds'].get(s, 0.0):>12.3f}" for s in stages)
+            print(
+                f"{r['frames']:>6} {cells} {r['total_seconds']:>8.2f} "
+                f"{1000 * r['total_seconds'] / r['frames']:>8.1f} {r['peak_rss_gb']:>8.2f} "
+                f"{r['instances']:>4}"
+            )
+        report["frames"] = {"experiment": args.experiment, "scene": info, "runs": runs}
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(report, indent=2) + "\n")
     print(f"wrote {args.out}")

@@ -21,6 +21,7 @@ The job switches them on in one place (``ovmap.job.build_job``, from ``cache_dir
 from __future__ import annotations
 
 import hashlib
+import threading
 from pathlib import Path
 
 import numpy as np
@@ -86,6 +87,7 @@ class CachingSegmenter(SceneCache, Segmenter):
         super().__init__(cache_dir)
         self.inner = inner
         self.name = f"cached-{inner.name}"
+        self._count_lock = threading.Lock()
         # The format tag keeps caches written before score files were strict (trailing scores of
         # unpainted ids, SAM scores above 1) out of use: they are re-segmented, not rejected.
         self.key = hashlib.sha1(f"{_MASKS_FORMAT}|{inner.cache_key()}".encode()).hexdigest()[:12]
@@ -94,13 +96,19 @@ class CachingSegmenter(SceneCache, Segmenter):
         self.inner.prepare(scene)
         self.open_folder(scene.name, self.key, self.inner.cache_key())
 
+    @property
+    def threadsafe(self) -> bool:  # type: ignore[override]
+        return self.inner.threadsafe  # a hit reads files; a miss runs the inner segmenter
+
     def __call__(self, frame: Frame) -> Masks2D:
         if self.folder is None:
             raise InputError("CachingSegmenter.prepare(scene) must be called before segmenting")
         if (self.folder / f"{frame.name}.png").is_file():
-            self.hits += 1
+            with self._count_lock:
+                self.hits += 1
             return read_masks2d(self.folder, frame.name)
-        self.misses += 1
+        with self._count_lock:
+            self.misses += 1
         masks = trim_unpainted_ids(self.inner(frame))  # what write_masks2d stores
         write_masks2d(self.folder, frame.name, masks)
         return masks

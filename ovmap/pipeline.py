@@ -12,7 +12,9 @@ from __future__ import annotations
 
 import logging
 import time
+from collections import deque
 from collections.abc import Iterator
+from concurrent.futures import Future, ThreadPoolExecutor
 
 import torch
 from torch import Tensor
@@ -61,12 +63,17 @@ def instance_map(
     )
 
 
+READ_AHEAD_WORKERS = 2
+"""Threads that read (and, for file-based segmenters, segment) frames ahead of the compute."""
+
+
 def iter_frame_batches(
     scene: Scene,
     segmenter: Segmenter,
     batch_size: int,
     log_every: int = 0,
     device: torch.device | None = None,
+    workers: int | None = None,
 ) -> Iterator[tuple[list[Frame], list[Masks2D]]]:
     """Yields (frames, masks) in batches of ``batch_size``, reading frames lazily.
 
@@ -74,29 +81,60 @@ def iter_frame_batches(
     it on its own device), then frame and masks move to ``device`` (None = left where they are).
     Frames without any valid depth are skipped with one warning that counts them at the end.
     On a terminal (stderr a TTY) a bar over the frames replaces the ``log_every`` lines.
+
+    When the frame source's ``load`` is thread-safe (``FrameSource.threadsafe_load``: files
+    decoded), ``workers`` threads (None = ``READ_AHEAD_WORKERS``) read up to two batches ahead while the caller computes the
+    current one, and segment them too when the segmenter is (``Segmenter.threadsafe``:
+    precomputed or cached masks); a model segments in the calling thread. Frames come out in
+    order and an error comes out at the frame that raised it, as without threads.
     """
     n = len(scene.frames)
     if n == 0:
         raise InputError(f"scene {scene.name} has no frames")
     segmenter.prepare(scene)
+    workers = READ_AHEAD_WORKERS if workers is None else int(workers)
+    threaded = workers > 0 and scene.frames.threadsafe_load
+    segment_ahead = threaded and segmenter.threadsafe
+
+    def read(i: int) -> tuple[Frame, Masks2D | None]:
+        frame = scene.frames[i]
+        if not frame.depth.numpy().any():  # depth is >= 0: any() is "some valid depth"
+            return frame, None
+        return frame, segmenter(frame) if segment_ahead else None
+
     skipped: list[str] = []
     frames: list[Frame] = []
     masks: list[Masks2D] = []
     start = time.perf_counter()
     bar = bar_enabled()  # a bar on a terminal, else the log_every lines
-    for i in progress(range(n), desc=scene.name, unit="frame", enabled=bar, leave=False):
-        frame = scene.frames[i]
-        if not bool((frame.depth > 0).any()):
-            skipped.append(frame.name)
-        else:
-            m = segmenter(frame)
-            frames.append(frame if device is None else frame.to(device))
-            masks.append(m if device is None else m.to(device))
-        if len(frames) == batch_size or (i == n - 1 and frames):
-            yield frames, masks
-            frames, masks = [], []
-        if log_every and not bar and ((i + 1) % log_every == 0 or i == n - 1):
-            log.info("%s: %d/%d frames (%.1f s)", scene.name, i + 1, n, time.perf_counter() - start)
+    pool = ThreadPoolExecutor(workers, thread_name_prefix="ovmap-read") if threaded else None
+    ahead: deque[Future] = deque()
+    submitted = 0
+    try:
+        for i in progress(range(n), desc=scene.name, unit="frame", enabled=bar, leave=False):
+            if pool is None:
+                frame, m = read(i)
+            else:
+                while submitted < n and submitted < i + 2 * batch_size:
+                    ahead.append(pool.submit(read, submitted))
+                    submitted += 1
+                frame, m = ahead.popleft().result()
+            if not frame.depth.numpy().any():
+                skipped.append(frame.name)
+            else:
+                m = segmenter(frame) if m is None else m
+                frames.append(frame if device is None else frame.to(device))
+                masks.append(m if device is None else m.to(device))
+            if len(frames) == batch_size or (i == n - 1 and frames):
+                yield frames, masks
+                frames, masks = [], []
+            if log_every and not bar and ((i + 1) % log_every == 0 or i == n - 1):
+                log.info(
+                    "%s: %d/%d frames (%.1f s)", scene.name, i + 1, n, time.perf_counter() - start
+                )
+    finally:
+        if pool is not None:
+            pool.shutdown(wait=True, cancel_futures=True)
     if skipped:
         log.warning(
             "%s: skipped %d frame(s) with no valid depth: %s",

@@ -30,8 +30,8 @@ from ovmap.data.imageio import (
     MeshData,
     image_size,
     intrinsics_matrix,
+    lazy_color,
     natural_key,
-    read_color,
     read_depth,
     read_mesh,
     read_pose_txt,
@@ -126,6 +126,8 @@ class FolderFrameSource(FrameSource):
         depth_scale: depth PNG value per metre.
     """
 
+    threadsafe_load = True  # file reads and decoding only
+
     def __init__(
         self,
         stems: list[str],
@@ -146,10 +148,10 @@ class FolderFrameSource(FrameSource):
         return len(self.stems)
 
     def load(self, i: int) -> Frame:
-        rgb = read_color(self.colors[i])
+        rgb = lazy_color(self.colors[i])  # decoded only if something uses the colour
         depth = read_depth(self.depths[i], self.depth_scale)
         first = self.stems[0]
-        check_frame_size(rgb.shape[:2], self.color_size, self.colors[i], "colour", first)
+        check_frame_size(rgb.size, self.color_size, self.colors[i], "colour", first)
         check_frame_size(depth.shape, self.depth_size, self.depths[i], "depth", first)
         return Frame(
             rgb=rgb,

@@ -16,6 +16,7 @@ from torch import Tensor
 
 from ovmap.data.checks import check_pose
 from ovmap.data.plyio import read_ply, write_ply
+from ovmap.data.types import LazyImage
 from ovmap.errors import InputError
 from ovmap.utils.io import atomic_path, write_text_atomic
 
@@ -72,6 +73,17 @@ def read_color(path: str | Path) -> Tensor:
     return torch.from_numpy(rgb.copy())
 
 
+def lazy_color(path: str | Path) -> LazyImage:
+    """A colour image whose size is read from its header now and whose pixels are decoded
+    (``read_color``) only when a frame's ``rgb`` is first used.
+
+    A missing or unreadable file is an error now; a file that is cut short or corrupt past its
+    header is one when (and only if) something decodes it.
+    """
+    path = Path(path)
+    return LazyImage(image_size(path, "colour image"), lambda: read_color(path), str(path))
+
+
 def read_depth(path: str | Path, depth_scale: float) -> Tensor:
     """Reads a 16-bit single-channel depth PNG as (H, W) float32 metres = value / depth_scale.
 
@@ -88,7 +100,7 @@ def read_depth(path: str | Path, depth_scale: float) -> Tensor:
             raw = np.asarray(img)
         except OSError as error:
             raise InputError(f"cannot decode depth image: {error}", path=path) from None
-    depth = raw.astype(np.float32) / np.float32(depth_scale)
+    depth = np.divide(raw, np.float32(depth_scale), dtype=np.float32)  # one pass, no temporary
     return torch.from_numpy(depth)
 
 

@@ -24,7 +24,7 @@ from ovmap.data.checks import check_intrinsics
 from ovmap.data.imageio import (
     image_size,
     intrinsics_matrix,
-    read_color,
+    lazy_color,
     read_depth,
     read_gt_txt,
     read_mesh,
@@ -60,6 +60,8 @@ class ReplicaFrameSource(FrameSource):
         depth_scale: depth PNG value per metre.
     """
 
+    threadsafe_load = True  # file reads and decoding only
+
     def __init__(
         self,
         colors: list[Path],
@@ -76,8 +78,8 @@ class ReplicaFrameSource(FrameSource):
         return len(self.colors)
 
     def load(self, i: int) -> Frame:
-        rgb = read_color(self.colors[i])
-        _check_size(self.colors[i], tuple(rgb.shape[:2]), self.size, "colour image")
+        rgb = lazy_color(self.colors[i])  # decoded only if something uses the colour
+        _check_size(self.colors[i], rgb.size, self.size, "colour image")
         depth = read_depth(self.depths[i], self.depth_scale)
         _check_size(self.depths[i], tuple(depth.shape), self.size, "depth image")
         return Frame(

@@ -31,7 +31,7 @@ from torch import Tensor
 from eval.classes import scannet200_classes
 from ovmap.data.base import Dataset
 from ovmap.data.checks import check_frame_size, check_image_size, check_intrinsics, check_pose
-from ovmap.data.imageio import image_size
+from ovmap.data.imageio import image_size, lazy_color
 from ovmap.data.labels import LABEL_MAP_NAME, read_label_map
 from ovmap.data.plyio import read_ply
 from ovmap.data.segs import read_segs_json
@@ -179,8 +179,9 @@ def _frame_ids(scene_dir: Path) -> list[str]:
 
 
 class ScanNetFrameSource(FrameSource):
-    """Lazy SensReader frames of one scene: ``load(i)`` decodes ``color/<id>.jpg`` and
-    ``depth/<id>.png``; poses are read once (pose txts only) when the source is made.
+    """Lazy SensReader frames of one scene: ``load(i)`` decodes ``depth/<id>.png`` and reads
+    ``color/<id>.jpg``'s header (the colour is decoded when first used, ``LazyImage``); poses
+    are read once (pose txts only) when the source is made. ``load`` may run in worker threads.
 
     Args:
         scene_dir: the scene folder.
@@ -192,6 +193,8 @@ class ScanNetFrameSource(FrameSource):
         depth_size, color_size: (H, W) every depth / colour image must have (the first frame's,
             checked against the intrinsics); None = not checked.
     """
+
+    threadsafe_load = True  # file reads and decoding only
 
     def __init__(
         self,
@@ -215,15 +218,6 @@ class ScanNetFrameSource(FrameSource):
     def __len__(self) -> int:
         return len(self.frame_ids)
 
-    def _read_color(self, path: Path) -> np.ndarray:
-        try:
-            with Image.open(path) as im:
-                return np.array(im.convert("RGB"), dtype=np.uint8)  # (Hc, Wc, 3)
-        except FileNotFoundError:
-            raise InputError("colour image not found", path=path) from None
-        except _IMAGE_ERRORS as exc:
-            raise InputError(f"cannot read the colour image ({exc})", path=path) from None
-
     def _read_depth(self, path: Path) -> np.ndarray:
         try:
             with Image.open(path) as im:
@@ -236,22 +230,20 @@ class ScanNetFrameSource(FrameSource):
             raise InputError("depth image not found", path=path) from None
         except _IMAGE_ERRORS as exc:
             raise InputError(f"cannot read the depth image ({exc})", path=path) from None
-        depth = raw.astype(np.float32) / np.float32(self.depth_scale)
-        depth[raw <= 0] = 0.0
-        return depth
+        return np.divide(raw, np.float32(self.depth_scale), dtype=np.float32)  # 0 stays 0
 
     def load(self, i: int) -> Frame:
         stem = self.frame_ids[i]
         color_path = self.scene_dir / "color" / f"{stem}.jpg"
         depth_path = self.scene_dir / "depth" / f"{stem}.png"
-        rgb = self._read_color(color_path)
+        rgb = lazy_color(color_path)  # decoded only if something uses the colour
         depth = self._read_depth(depth_path)
         first = self.frame_ids[0]
-        check_frame_size(rgb.shape[:2], self.color_size, color_path, "colour", first)
+        check_frame_size(rgb.size, self.color_size, color_path, "colour", first)
         check_frame_size(depth.shape, self.depth_size, depth_path, "depth", first)
-        same = rgb.shape[:2] == depth.shape and torch.equal(self.color_K, self.depth_K)
+        same = rgb.size == depth.shape and torch.equal(self.color_K, self.depth_K)
         return Frame(
-            rgb=torch.from_numpy(rgb),
+            rgb=rgb,
             depth=torch.from_numpy(depth),
             K=self.depth_K.clone(),
             cam_to_world=self._poses[i].clone(),

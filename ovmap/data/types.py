@@ -61,6 +61,60 @@ _FLOATS = (torch.float32, torch.float64)
 _INTS = (torch.int16, torch.int32, torch.int64, torch.uint8)
 
 
+class LazyImage:
+    """A colour image decoded on first use, whose size (from the file header) is known before.
+
+    Loaders give frames one of these as ``rgb`` so that a run that never looks at colour (masks
+    precomputed, no CLIP crops, no pictures) never decodes it: ``Frame.color_size`` answers
+    from the header, ``Frame.rgb`` decodes once and keeps the tensor.
+
+    Args:
+        size: (H, W) the image has (read from its header).
+        load: returns the decoded (H, W, 3) uint8 tensor.
+        where: what to name in an error (the file).
+
+    Example:
+        >>> img = LazyImage((2, 3), lambda: torch.zeros(2, 3, 3, dtype=torch.uint8))
+        >>> img.size, img.decode().shape
+        ((2, 3), torch.Size([2, 3, 3]))
+    """
+
+    def __init__(self, size: tuple[int, int], load: Callable[[], Tensor], where: str = ""):
+        self.size = (int(size[0]), int(size[1]))
+        if self.size[0] < 1 or self.size[1] < 1:
+            raise InputError(f"{where or 'colour image'}: size must be positive; got {size}")
+        self._load = load
+        self.where = where
+
+    def decode(self) -> Tensor:
+        """The decoded image; raises ``InputError`` when it is not the size its header gave."""
+        rgb = check_tensor("rgb", self._load(), (None, None, 3), (torch.uint8,), self.where)
+        if tuple(rgb.shape[:2]) != self.size:
+            raise InputError(
+                f"{self.where or 'colour image'}: decoded to {tuple(rgb.shape[:2])} (H×W), "
+                f"but its header said {self.size}"
+            )
+        return rgb
+
+
+class _ColourField:
+    """``Frame.rgb``: a tensor, or a ``LazyImage`` that is decoded (once) when first read."""
+
+    def __set_name__(self, owner: type, name: str) -> None:
+        self.slot = "_" + name
+
+    def __get__(self, obj: object, owner: type | None = None) -> Tensor:
+        if obj is None:  # asked for a class default by ``dataclass``: there is none
+            raise AttributeError(self.slot)
+        value = obj.__dict__[self.slot]
+        if isinstance(value, LazyImage):
+            value = obj.__dict__[self.slot] = value.decode()
+        return value
+
+    def __set__(self, obj: object, value: Tensor | LazyImage) -> None:
+        obj.__dict__[self.slot] = value
+
+
 @dataclass
 class Frame:
     """One posed RGB-D frame.
@@ -69,7 +123,9 @@ class Frame:
     ``K`` always belongs to ``depth`` and ``rgb_K`` to ``rgb`` when the sizes differ.
 
     Attributes:
-        rgb: (Hc, Wc, 3) uint8 colour image.
+        rgb: (Hc, Wc, 3) uint8 colour image. May be given as a ``LazyImage`` (the loaders do):
+            it is then decoded the first time ``rgb`` is read, and ``color_size`` (which needs
+            no decoding) is what size checks use.
         depth: (H, W) float32 metres, 0 = invalid.
         K: (3, 3) float32 intrinsics of ``depth``.
         cam_to_world: (4, 4) float32 camera-to-world pose, OpenCV camera axes.
@@ -82,7 +138,7 @@ class Frame:
             (``label_id * 1000 + instance``, 0 = none), only for synthetic scenes.
     """
 
-    rgb: Tensor
+    rgb: Tensor = _ColourField()  # type: ignore[assignment]  # a Tensor, or a LazyImage
     depth: Tensor
     K: Tensor
     cam_to_world: Tensor
@@ -93,13 +149,14 @@ class Frame:
 
     def __post_init__(self) -> None:
         where = f"frame {self.index}"
-        check_tensor("rgb", self.rgb, (None, None, 3), (torch.uint8,), where)
+        if not self.colour_is_lazy:
+            check_tensor("rgb", self.rgb, (None, None, 3), (torch.uint8,), where)
         check_tensor("depth", self.depth, (None, None), (torch.float32,), where)
         check_tensor("K", self.K, (3, 3), _FLOATS, where)
         check_tensor("cam_to_world", self.cam_to_world, (4, 4), _FLOATS, where)
-        if self.rgb.shape[:2] != self.depth.shape and self.rgb_K is None:
+        if self.color_size != _shape(self.depth) and self.rgb_K is None:
             raise InputError(
-                f"{where}: rgb {_shape(self.rgb)[:2]} and depth {_shape(self.depth)} differ in size, "
+                f"{where}: rgb {self.color_size} and depth {_shape(self.depth)} differ in size, "
                 "so rgb_K (the colour intrinsics) is required"
             )
         if self.rgb_K is not None:
@@ -119,14 +176,34 @@ class Frame:
         """(3, 3) intrinsics of ``rgb``."""
         return self.K if self.rgb_K is None else self.rgb_K
 
+    @property
+    def colour_is_lazy(self) -> bool:
+        """Whether ``rgb`` is a ``LazyImage`` not decoded yet."""
+        return isinstance(self.__dict__["_rgb"], LazyImage)
+
+    @property
+    def color_size(self) -> tuple[int, int]:
+        """(Hc, Wc) of the colour image, without decoding it."""
+        value = self.__dict__["_rgb"]
+        if isinstance(value, LazyImage):
+            return value.size
+        return int(value.shape[0]), int(value.shape[1])
+
     def to(self, device: torch.device | str) -> Frame:
-        """This frame with its tensors on ``device`` (itself when they already are)."""
+        """This frame with its tensors on ``device`` (itself when they already are). Colour
+        not decoded yet stays so: it is decoded, then moved, when first read."""
         device = torch.device(device)
         if self.depth.device == device:
             return self
+        colour = self.__dict__["_rgb"]
+        if isinstance(colour, LazyImage):
+            lazy = colour
+            colour = LazyImage(lazy.size, lambda: lazy.decode().to(device), lazy.where)
+        else:
+            colour = colour.to(device)
         return dataclasses.replace(
             self,
-            rgb=self.rgb.to(device),
+            rgb=colour,
             depth=self.depth.to(device),
             K=self.K.to(device),
             cam_to_world=self.cam_to_world.to(device),
@@ -141,7 +218,15 @@ class FrameSource(abc.ABC):
     Subclasses implement ``__len__`` and ``load(i)``; ``poses()`` and ``intrinsics()`` may be
     overridden to answer without decoding images (batched ops such as synthetic depth need only
     the cameras).
+
+    Attributes:
+        threadsafe_load: whether ``load`` may run in worker threads, several at once: it only
+            reads and decodes files (which releases the GIL) and does no heavy torch work (torch
+            ops from several threads would each start their own intra-op threads). The
+            pipelines then read frames ahead while the previous batch is computed.
     """
+
+    threadsafe_load: bool = False
 
     @abc.abstractmethod
     def __len__(self) -> int: ...
@@ -194,6 +279,10 @@ class SubsetFrameSource(FrameSource):
     def __len__(self) -> int:
         return len(self.indices)
 
+    @property
+    def threadsafe_load(self) -> bool:  # type: ignore[override]
+        return self.source.threadsafe_load
+
     def load(self, i: int) -> Frame:
         return self.source.load(self.indices[i])
 
@@ -222,6 +311,10 @@ class ListFrameSource(FrameSource):
 
     def __len__(self) -> int:
         return self._length
+
+    @property
+    def threadsafe_load(self) -> bool:  # type: ignore[override]
+        return self._frames is not None  # held frames: nothing to do; ``make`` may be anything
 
     def load(self, i: int) -> Frame:
         if self._frames is not None:
@@ -346,9 +439,9 @@ class Masks2D:
     def __post_init__(self) -> None:
         check_tensor("labels", self.labels, (None, None), (torch.int32,))
         check_tensor("scores", self.scores, (None,), (torch.float32,))
-        if self.labels.numel() and int(self.labels.min()) < 0:
+        low, top = (int(v) for v in torch.aminmax(self.labels)) if self.labels.numel() else (0, 0)
+        if low < 0:
             raise InputError("labels must be >= 0 (0 = no mask)")
-        top = int(self.labels.max()) if self.labels.numel() else 0
         if top > self.scores.shape[0]:
             raise InputError(
                 f"labels use ids up to {top} but only {self.scores.shape[0]} scores were given"

@@ -8,6 +8,9 @@ target centre's position in the source image.
 
 from __future__ import annotations
 
+import threading
+from collections import OrderedDict
+
 import torch
 from torch import Tensor
 
@@ -63,23 +66,51 @@ def resample_labels(
         cols = ((torch.arange(width, device=device) + 0.5) * w / width).long().clamp(max=w - 1)
         out = lab[:, rows[:, None], cols[None, :]]
         return out if batched else out[0]
-    ks = _batch_K(K_src, b, "K_src").to(device=device, dtype=torch.float64)
-    kd = _batch_K(K_dst, b, "K_dst").to(device=device, dtype=torch.float64)
-    vv, uu = torch.meshgrid(
-        torch.arange(height, device=device, dtype=torch.float64),
-        torch.arange(width, device=device, dtype=torch.float64),
-        indexing="ij",
-    )
-    pix = torch.stack([uu, vv, torch.ones_like(uu)], dim=-1).reshape(-1, 3)  # (HW, 3)
-    warp = ks @ torch.linalg.inv(kd)  # (B, 3, 3)
-    src = pix @ warp.transpose(1, 2)  # (B, HW, 3)
-    su = torch.floor(src[..., 0] / src[..., 2] + 0.5).long()
-    sv = torch.floor(src[..., 1] / src[..., 2] + 0.5).long()
-    inside = (su >= 0) & (su < w) & (sv >= 0) & (sv < h)  # (B, HW)
-    flat = sv.clamp(0, h - 1) * w + su.clamp(0, w - 1)
+    ks = _batch_K(K_src, b, "K_src")
+    kd = _batch_K(K_dst, b, "K_dst")
+    flat, inside = zip(*(_warp_index(ks[i], kd[i], (h, w), (height, width)) for i in range(b)))
+    flat, inside = torch.stack(flat).to(device), torch.stack(inside).to(device)  # (B, HW)
     out = torch.gather(lab.reshape(b, -1), 1, flat)
     out = torch.where(inside, out, torch.zeros_like(out)).reshape(b, height, width)
     return out if batched else out[0]
+
+
+_WARPS: OrderedDict[tuple, tuple[Tensor, Tensor]] = OrderedDict()
+_WARPS_KEPT = 8  # a scene has one or two (colour → depth, depth → colour)
+_WARPS_LOCK = threading.Lock()
+
+
+def _warp_index(
+    K_src: Tensor, K_dst: Tensor, src_hw: tuple[int, int], dst_hw: tuple[int, int]
+) -> tuple[Tensor, Tensor]:
+    """(HW,) int64 flat source pixel of every target pixel and (HW,) bool whether it falls in
+    the source, for one pair of intrinsics; the last few pairs are kept (every frame of a scene
+    shares its pair), so a frame's resampling is one gather."""
+    ks_key, kd_key = (tuple(k.double().flatten().tolist()) for k in (K_src, K_dst))
+    key = (ks_key, kd_key, tuple(src_hw), tuple(dst_hw))
+    with _WARPS_LOCK:
+        hit = _WARPS.get(key)
+        if hit is not None:
+            _WARPS.move_to_end(key)
+            return hit
+    (h, w), (height, width) = src_hw, dst_hw
+    ks, kd = K_src.cpu().to(torch.float64), K_dst.cpu().to(torch.float64)
+    vv, uu = torch.meshgrid(
+        torch.arange(height, dtype=torch.float64),
+        torch.arange(width, dtype=torch.float64),
+        indexing="ij",
+    )
+    pix = torch.stack([uu, vv, torch.ones_like(uu)], dim=-1).reshape(-1, 3)  # (HW, 3)
+    src = pix @ (ks @ torch.linalg.inv(kd)).T  # (HW, 3)
+    su = torch.floor(src[:, 0] / src[:, 2] + 0.5).long()
+    sv = torch.floor(src[:, 1] / src[:, 2] + 0.5).long()
+    inside = (su >= 0) & (su < w) & (sv >= 0) & (sv < h)  # (HW,)
+    flat = sv.clamp(0, h - 1) * w + su.clamp(0, w - 1)
+    with _WARPS_LOCK:
+        _WARPS[key] = (flat, inside)
+        while len(_WARPS) > _WARPS_KEPT:
+            _WARPS.popitem(last=False)
+    return flat, inside
 
 
 def _batch_K(K: Tensor, b: int, name: str) -> Tensor:

@@ -20,6 +20,7 @@ from torch import Tensor
 
 from ovmap.errors import InputError
 from ovmap.ops.camera import points_near_frustum, project_to_cameras, unproject_depth
+from ovmap.ops.lift_numba import attach_visible, label_histogram
 from ovmap.ops.postprocess import dbscan_clusters, knn_others, vote_labelled
 from ovmap.ops.scatter import scatter_count, scatter_max, scatter_min
 
@@ -69,6 +70,7 @@ def lift_masks_by_projection(
     K: Tensor,
     cam_to_world: Tensor,
     depth_tolerance: float = 0.03,
+    backend: str = "auto",
 ) -> LiftedMasks:
     """Attaches 2D masks to the scene points that are visible under them.
 
@@ -83,6 +85,10 @@ def lift_masks_by_projection(
         K: (B, 3, 3) or (3, 3) intrinsics of ``depth``/``labels``.
         cam_to_world: (B, 4, 4) camera-to-world, OpenCV axes.
         depth_tolerance: metres a point may differ from the pixel's depth and still attach.
+        backend: ``torch`` (tensor ops, any device), ``numba`` (one pass per frame,
+            ``ovmap.ops.lift_numba``; float32 CPU inputs) or ``auto`` (numba where it can run).
+            numba projects in float64, torch in float32: they attach the same points but for
+            those within a rounding of a pixel boundary.
 
     Returns:
         ``LiftedMasks``; masks that attach no point are left out.
@@ -98,7 +104,49 @@ def lift_masks_by_projection(
         raise InputError(
             f"labels and depth must both be (B, H, W); got {tuple(labels.shape)} and {tuple(depth.shape)}"
         )
+    if backend not in ("auto", "torch", "numba"):
+        raise InputError(f"unknown lift backend {backend!r}; valid: auto, torch, numba")
+    numba_ok = points.device.type == "cpu" and points.dtype == depth.dtype == torch.float32
+    if backend == "numba" and not numba_ok:
+        raise InputError("backend='numba' lifts float32 CPU points and depth")
     b, h, w = depth.shape
+    if numba_ok and backend != "torch":
+        # the same test in one numba pass per frame (ovmap.ops.lift_numba)
+        n = points.shape[0]
+        pts = points.contiguous().numpy()
+        Kb = (K.unsqueeze(0).expand(b, 3, 3) if K.ndim == 2 else K).to(torch.float64).numpy()
+        pose = cam_to_world.to(torch.float64).numpy()
+        d_np = depth.reshape(b, h * w).contiguous().numpy()
+        l_np = labels.reshape(b, h * w).to(torch.int32).contiguous().numpy()
+        tol = np.float32(depth_tolerance)
+        parts_p, parts_l, parts_f = [], [], []
+        for f in range(b):
+            pt, lb = np.empty(n, np.int64), np.empty(n, np.int64)
+            R, t = np.ascontiguousarray(pose[f, :3, :3]), np.ascontiguousarray(pose[f, :3, 3])
+            kf = Kb[f]
+            k = attach_visible(
+                pts,
+                R,
+                t,
+                kf[0, 0],
+                kf[1, 1],
+                kf[0, 2],
+                kf[1, 2],
+                d_np[f],
+                l_np[f],
+                h,
+                w,
+                tol,
+                pt,
+                lb,
+            )
+            parts_p.append(pt[:k])
+            parts_l.append(lb[:k])
+            parts_f.append(np.full(k, f, np.int64))
+        frame, point, lab = (
+            torch.from_numpy(np.concatenate(x)) for x in (parts_f, parts_p, parts_l)
+        )
+        return _pack(frame, point, lab, labels)
     proj = project_to_cameras(points, K, cam_to_world)
     uv = torch.round(proj.uv).long()  # (B, N, 2) nearest pixel centre
     u, v = uv[..., 0], uv[..., 1]
@@ -119,10 +167,14 @@ def _pack(frame: Tensor, point: Tensor, lab: Tensor, labels: Tensor) -> LiftedMa
     key = frame * num_labels + lab
     mask_keys, mask_idx = _compact(key, b * num_labels)  # (G,), (E,)
     mask_frame, mask_label = mask_keys // num_labels, mask_keys % num_labels
-    offsets = torch.arange(b, device=labels.device).view(b, 1) * num_labels
-    pixel_hist = torch.bincount(
-        (labels.reshape(b, -1).long() + offsets).reshape(-1), minlength=b * num_labels
-    )
+    if labels.device.type == "cpu":  # torch.bincount over B·H·W labels is ~40× slower
+        flat = labels.reshape(b, -1).to(torch.int32).contiguous().numpy()
+        pixel_hist = torch.from_numpy(label_histogram(flat, num_labels)).view(-1)
+    else:
+        offsets = torch.arange(b, device=labels.device).view(b, 1) * num_labels
+        pixel_hist = torch.bincount(
+            (labels.reshape(b, -1).long() + offsets).reshape(-1), minlength=b * num_labels
+        )
     pixel_count = pixel_hist.view(b, num_labels)[mask_frame, mask_label]
     point_count = torch.bincount(mask_idx, minlength=mask_keys.shape[0])
     return LiftedMasks(point, mask_idx, mask_frame, mask_label, pixel_count, point_count)

@@ -14,6 +14,7 @@ from scipy.spatial import KDTree, cKDTree
 from torch import Tensor
 
 from ovmap.errors import InputError
+from ovmap.ops.dbscan_numba import dbscan_pieces
 from ovmap.ops.scatter import scatter_count, scatter_max, scatter_min
 
 
@@ -94,6 +95,7 @@ def split_disconnected(
     eps: float = 0.1,
     min_samples: int = 5,
     min_fraction: float | None = None,
+    backend: str = "auto",
 ) -> Tensor:
     """DBSCAN inside every instance at once; each connected piece becomes its own instance.
 
@@ -113,6 +115,9 @@ def split_disconnected(
         min_samples: points within ``eps`` (self included) that make a core point (reference: 5).
         min_fraction: when set, pieces smaller than this fraction of their instance's largest
             piece are dropped (the reference drops clusters < 0.6 × the largest per mask).
+        backend: ``numba`` (``auto``: a voxel grid of cell ``eps``, ``ovmap.ops.dbscan_numba``)
+            or ``kdtree`` (one k-d-tree radius search, scipy's connected components). The same
+            clusters; numba never builds the pair list (~10× faster on a 100k-point room).
 
     Returns:
         (N,) int64 new instances 0..K'-1 ordered by (old instance, lowest point index of the
@@ -130,45 +135,34 @@ def split_disconnected(
         raise InputError(f"DBSCAN min_samples must be an int >= 1; got {min_samples!r}")
     if min_fraction is not None and not 0 < min_fraction <= 1:
         raise InputError(f"min_fraction must be in (0, 1] or None; got {min_fraction}")
+    if backend not in ("auto", "numba", "kdtree"):
+        raise InputError(f"unknown DBSCAN backend {backend!r}; valid: auto, numba, kdtree")
     device = point_instance.device
     out = torch.full_like(point_instance, -1)
-    sel, xyz, inst, pairs = _same_instance_pairs(points, point_instance, eps)
+    if backend == "kdtree":
+        sel, xyz, inst, pairs = _same_instance_pairs(points, point_instance, eps)
+        label = _pieces_from_pairs(xyz, pairs, int(sel.shape[0]), min_samples)
+    else:
+        sel, xyz, inst = _assigned(points, point_instance)
+        if sel.numel() == 0:
+            return out
+        label = torch.from_numpy(dbscan_pieces(xyz, inst.numpy(), float(eps), int(min_samples)))
     n = int(sel.shape[0])
     if n == 0:
         return out
-    i, j = pairs[:, 0], pairs[:, 1]
-    core = scatter_count(pairs.reshape(-1), n) + 1 >= min_samples  # (n,)
-
-    cc = core[i] & core[j]
-    ci, cj = i[cc].numpy(), j[cc].numpy()
-    graph = coo_matrix((np.ones(ci.shape[0], np.int8), (ci, cj)), shape=(n, n))
-    _, comp = connected_components(graph, directed=False)
-    comp = torch.from_numpy(comp.astype(np.int64))
-    label = torch.where(core, comp, -1)  # (n,)
-
-    # Border points: nearest core neighbour (entries sorted by core index so ties go lowest).
-    b1, b2 = ~core[i] & core[j], core[i] & ~core[j]
-    border = torch.cat([i[b1], j[b2]])
-    anchor = torch.cat([j[b1], i[b2]])
-    if border.numel():
-        order = torch.argsort(anchor, stable=True)
-        border, anchor = border[order], anchor[order]
-        dist = torch.from_numpy(np.linalg.norm(xyz[border.numpy()] - xyz[anchor.numpy()], axis=1))
-        _, arg = scatter_min(dist, border, n)  # (n,) entry of the nearest core, -1 if none
-        has = arg >= 0
-        label[has] = comp[anchor[arg[has]]]
+    num_pieces = int(label.max()) + 1
 
     # Pieces → instances ordered by (instance, first point), optionally dropping small ones.
     piece_ids, first = _first_index(label)  # pieces present, their lowest point position
     keep = torch.ones(piece_ids.shape[0], dtype=torch.bool)
     piece_inst = inst[first]
     if min_fraction is not None:
-        size = scatter_count(label[label >= 0], int(comp.max()) + 1)[piece_ids]
+        size = scatter_count(label[label >= 0], num_pieces)[piece_ids]
         largest, _ = scatter_max(size, piece_inst, int(inst.max()) + 1, fill=0)
         keep = size >= min_fraction * largest[piece_inst]
     order = torch.argsort(piece_inst * n + first)  # (instance, first point)
     order = order[keep[order]]
-    new_of_piece = torch.full((int(comp.max()) + 1,), -1, dtype=torch.int64)
+    new_of_piece = torch.full((max(num_pieces, 0),), -1, dtype=torch.int64)
     new_of_piece[piece_ids[order]] = torch.arange(order.shape[0])
     new = torch.where(label >= 0, new_of_piece[label.clamp_min(0)], -1)
     out[sel.to(device)] = new.to(device)
@@ -371,6 +365,43 @@ def vote_labelled(votes: Tensor, valid: Tensor, own: Tensor) -> Tensor:
     count = torch.where(ordered == big, 0, count)
     best = torch.gather(ordered, 1, torch.argmax(count, dim=1, keepdim=True)).squeeze(1)
     return torch.where(count.amax(dim=1) > 0, best, own)  # first maximum = lowest tied label
+
+
+def _pieces_from_pairs(xyz: np.ndarray, pairs: Tensor, n: int, min_samples: int) -> Tensor:
+    """(n,) int64 DBSCAN piece of every point (-1 = noise) from the same-instance pairs within
+    eps: core points by count, clusters as connected components of core-core pairs, border
+    points to their nearest core neighbour (ties: the lowest index)."""
+    if n == 0:
+        return torch.zeros(0, dtype=torch.int64)
+    i, j = pairs[:, 0], pairs[:, 1]
+    core = scatter_count(pairs.reshape(-1), n) + 1 >= min_samples  # (n,)
+    cc = core[i] & core[j]
+    ci, cj = i[cc].numpy(), j[cc].numpy()
+    graph = coo_matrix((np.ones(ci.shape[0], np.int8), (ci, cj)), shape=(n, n))
+    _, comp = connected_components(graph, directed=False)
+    comp = torch.from_numpy(comp.astype(np.int64))
+    label = torch.where(core, comp, -1)  # (n,)
+    # Border points: nearest core neighbour (entries sorted by core index so ties go lowest).
+    b1, b2 = ~core[i] & core[j], core[i] & ~core[j]
+    border = torch.cat([i[b1], j[b2]])
+    anchor = torch.cat([j[b1], i[b2]])
+    if border.numel():
+        order = torch.argsort(anchor, stable=True)
+        border, anchor = border[order], anchor[order]
+        dist = torch.from_numpy(np.linalg.norm(xyz[border.numpy()] - xyz[anchor.numpy()], axis=1))
+        _, arg = scatter_min(dist, border, n)  # (n,) entry of the nearest core, -1 if none
+        has = arg >= 0
+        label[has] = comp[anchor[arg[has]]]
+    return label
+
+
+def _assigned(points: Tensor, point_instance: Tensor) -> tuple[Tensor, np.ndarray, Tensor]:
+    """``sel`` (n,) the assigned points (ascending), ``xyz`` (n, 3) float64 their coordinates
+    and ``inst`` (n,) their instance rank."""
+    sel = (point_instance >= 0).nonzero().squeeze(1).cpu()  # (n,) assigned points, ascending
+    xyz = points.detach().cpu()[sel].to(torch.float64).contiguous().numpy()  # (n, 3)
+    _, inst = torch.unique(point_instance.cpu()[sel], return_inverse=True)  # (n,) rank
+    return sel, xyz, inst.reshape(-1)
 
 
 def _same_instance_pairs(

@@ -21,14 +21,21 @@ overhang while gaps inside a surface stay filled.
 
 from __future__ import annotations
 
+from concurrent.futures import ThreadPoolExecutor
 from typing import NamedTuple
 
+import numpy as np
 import torch
 from torch import Tensor
 
 from ovmap.errors import InputError
+from ovmap.ops.splat_numba import splat_frame
 
 _CHUNK_PIXELS = 640 * 480  # frames are splatted in chunks of about this many pixels
+_NO_ROWS = np.zeros((1, 3), dtype=np.float32)  # the kernel's stand-in for absent normals/points
+
+BACKENDS = ("auto", "torch", "numba")
+"""Implementations of ``render_point_depth``: tensor ops (any device) or the numba CPU kernel."""
 
 
 class PointRender(NamedTuple):
@@ -83,15 +90,19 @@ def _pass_plan(levels: list[int]) -> list[list[int]]:
 
 
 def _world_to_camera(points: Tensor, cam_to_world: Tensor) -> Tensor:
-    """(B, 3, N) camera coordinates of (N, 3) world points (rigid inverse, one matmul).
+    """(B, 3, N) camera coordinates of (N, 3) world points (rigid inverse, one GEMM a frame).
 
-    Channels first, so x, y and z are each contiguous (B, N) rows.
+    Channels first, so x, y and z are each contiguous (B, N) rows. Frame by frame, so a frame's
+    coordinates (and so its splat) do not depend on the batch it comes in: a GEMM's rounding
+    depends on its shape.
     """
-    b = cam_to_world.shape[0]
     Rt = cam_to_world[:, :3, :3].to(points.dtype).transpose(1, 2)  # (B, 3, 3) world → camera
     t = cam_to_world[:, :3, 3:].to(points.dtype)  # (B, 3, 1)
-    M = Rt.reshape(3 * b, 3)  # (3B, 3), a copy: one GEMM instead of B strided ones
-    return torch.addmm(-(Rt @ t).reshape(3 * b, 1), M, points.T).view(b, 3, -1)
+    shift = -(Rt @ t)  # (B, 3, 1)
+    out = points.new_empty(cam_to_world.shape[0], 3, points.shape[0])
+    for f in range(cam_to_world.shape[0]):
+        torch.addmm(shift[f], Rt[f], points.T, out=out[f])
+    return out
 
 
 def _check_inputs(points: Tensor, K: Tensor, cam_to_world: Tensor, image_size) -> tuple:
@@ -127,6 +138,7 @@ def render_point_depth(
     cull_back_faces: bool = True,
     close: bool = False,
     plane_depth: bool = False,
+    backend: str = "auto",
 ) -> PointRender:
     """Renders a cloud as square splats into a z-buffer (scatter-min of depth per pixel).
 
@@ -167,6 +179,11 @@ def render_point_depth(
             sixth of that with it, so a plane seen edge-on cannot run off (on the synthetic
             benchmark one radius beats two or three: longer extrapolations past convex edges
             cost more than they gain on grazing floors). The normals' sign does not matter.
+        backend: ``torch`` (tensor ops, any device), ``numba`` (the CPU kernel of
+            ``ovmap.ops.splat_numba``, float32 CPU inputs only) or ``auto`` (numba for float32
+            CPU inputs, else torch). numba projects in float64, torch in float32: they draw the
+            same winner in all but a few pixels in ten thousand (points within a rounding of a
+            pixel boundary).
 
     Returns:
         ``PointRender`` with depth (B, H, W) float32 metres (0 = none) and point_idx (B, H, W)
@@ -190,6 +207,28 @@ def render_point_depth(
         )
     if not near > 0:
         raise InputError(f"near must be > 0 metres; got {near}")
+    if backend not in BACKENDS:
+        raise InputError(f"unknown render backend {backend!r}; valid: {', '.join(BACKENDS)}")
+    numba_ok = points.device.type == "cpu" and points.dtype == torch.float32
+    if backend == "numba" and not numba_ok:
+        raise InputError(
+            f"backend='numba' renders float32 CPU points; got {points.dtype} on {points.device}"
+        )
+    if backend != "torch" and numba_ok:
+        return _render_numba(
+            points,
+            Kb,
+            cam_to_world,
+            (h, w),
+            float(radius),
+            int(radius_px),
+            int(max_radius_px),
+            float(near),
+            normals,
+            cull=cull_back_faces,
+            close=close,
+            plane_depth=plane_depth,
+        )
     chunk = max(1, _CHUNK_PIXELS // (h * w))
     if b > chunk:  # a few frames at a time: the buffers stay in cache (~1.4× faster per frame)
         parts = [
@@ -206,6 +245,7 @@ def render_point_depth(
                 cull_back_faces=cull_back_faces,
                 close=close,
                 plane_depth=plane_depth,
+                backend="torch",
             )
             for i in range(0, b, chunk)
         ]
@@ -279,6 +319,79 @@ def render_point_depth(
             reach = table(per.to(torch.float32), 0.0).index_select(0, flat).view(b, h, w)
         depth = _plane_depth(depth, flat, planes, reach, not close)
     return PointRender(depth, point_idx)
+
+
+_POOLS: dict[int, ThreadPoolExecutor] = {}
+
+
+def _pool(workers: int) -> ThreadPoolExecutor:
+    """A process-wide pool of ``workers`` threads for the numba kernel's frames."""
+    if workers not in _POOLS:
+        _POOLS[workers] = ThreadPoolExecutor(workers, thread_name_prefix="ovmap-splat")
+    return _POOLS[workers]
+
+
+def _render_numba(
+    points: Tensor,
+    K: Tensor,
+    cam_to_world: Tensor,
+    size: tuple[int, int],
+    radius: float,
+    radius_px: int,
+    max_radius_px: int,
+    near: float,
+    normals: Tensor | None,
+    *,
+    cull: bool,
+    close: bool,
+    plane_depth: bool,
+) -> PointRender:
+    """``render_point_depth`` on the CPU: each frame is one ``splat_frame`` call, frames in
+    parallel threads (``torch.get_num_threads()`` of them; the kernel releases the GIL)."""
+    b, (h, w) = cam_to_world.shape[0], size
+    K64 = K.to(torch.float64).numpy()
+    pose = cam_to_world.to(torch.float64).numpy()
+    use_normals = normals is not None
+    nrm = normals.to(torch.float32).contiguous().numpy() if use_normals else _NO_ROWS
+    pts = points.contiguous().numpy()
+    depth = torch.empty(b, h, w, dtype=torch.float32)
+    index = torch.empty(b, h, w, dtype=torch.int64)
+    d_np, i_np = depth.numpy(), index.numpy()
+    r32 = np.float32(radius)
+    far, nearer = (r32, np.float32(radius / 6)) if not close else (np.float32(radius / 6), r32)
+
+    def one(f: int) -> None:
+        splat_frame(
+            pts,
+            np.ascontiguousarray(pose[f, :3, :3]),
+            np.ascontiguousarray(pose[f, :3, 3]),
+            K64[f, 0, 0],
+            K64[f, 1, 1],
+            K64[f, 0, 2],
+            K64[f, 1, 2],
+            h,
+            w,
+            r32,
+            radius_px,
+            max_radius_px,
+            np.float32(near),
+            close,
+            use_normals and cull,
+            use_normals and plane_depth,
+            nrm,
+            far,
+            nearer,
+            d_np[f],
+            i_np[f],
+        )
+
+    workers = min(b, max(1, torch.get_num_threads()))
+    if workers == 1:
+        for f in range(b):
+            one(f)
+    else:
+        list(_pool(workers).map(one, range(b)))
+    return PointRender(depth, index)
 
 
 def _level_code(r: Tensor) -> Tensor:

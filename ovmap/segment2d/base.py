@@ -11,7 +11,7 @@ from ovmap.data.types import Frame, Masks2D, Scene
 class Segmenter(abc.ABC):
     """A class-agnostic 2D mask source: one frame in, that frame's masks out.
 
-    Implementations return masks at the frame's colour-image resolution (``frame.rgb.shape[:2]``),
+    Implementations return masks at the frame's colour-image resolution (``frame.color_size``),
     with ids 1..M ordered by descending score, and describe their configuration in
     ``cache_key()`` so masks can be cached per configuration.
 
@@ -19,10 +19,14 @@ class Segmenter(abc.ABC):
         name: short name of the mask source (``"simulated"``, ``"precomputed"``, ``"sam"``).
         cacheable: whether ``cache_dir=`` should keep this segmenter's masks; False for sources
             that read masks already on disk.
+        threadsafe: whether frames may be segmented in worker threads, several at once (the
+            pipelines then segment frames ahead, beside the frames' loading): true for sources
+            that read files; false for models (which have their own device and threads).
     """
 
     name: str = "segmenter"
     cacheable: bool = True
+    threadsafe: bool = False
 
     @abc.abstractmethod
     def __call__(self, frame: Frame) -> Masks2D:

@@ -64,6 +64,8 @@ def filter_masks(
     labels, scores = masks.labels, masks.scores
     num = masks.num_masks
     height, width = labels.shape
+    if (border_frac == 0 or max_border_ratio == 1) and bool((scores >= min_score).all()):
+        return masks  # nothing to drop: the renumbering would be the identity
     flat = labels.flatten().long()
     area = torch.bincount(flat, minlength=num + 1)[1:]  # (M,)
     band = border_band(height, width, border_frac, labels.device).flatten()

@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from ovmap.data.types import Frame, FrameSource, Masks2D, Scene
+from ovmap.data.types import Frame, FrameSource, LazyImage, Masks2D, Scene
 from ovmap.errors import InputError
 from ovmap.segment2d.base import Segmenter
 
@@ -101,6 +101,8 @@ def _read_meta(folder: Path) -> dict:
 class CachedFrameSource(FrameSource):
     """Frames of a cache folder, read lazily from memory-mapped arrays."""
 
+    threadsafe_load = True  # file reads and decoding only
+
     def __init__(self, folder: str | Path):
         self.folder = Path(folder)
         meta = _read_meta(self.folder)
@@ -116,8 +118,9 @@ class CachedFrameSource(FrameSource):
 
     def load(self, i: int) -> Frame:
         depth = torch.from_numpy(np.array(self._depth[i]))
-        rgb = torch.from_numpy(np.array(self._rgb[i]))
-        same = tuple(rgb.shape[:2]) == tuple(depth.shape)
+        size = tuple(self._rgb.shape[1:3])
+        rgb = LazyImage(size, lambda: torch.from_numpy(np.array(self._rgb[i])), str(self.folder))
+        same = size == tuple(depth.shape)
         return Frame(
             rgb=rgb,
             depth=depth,
@@ -139,6 +142,7 @@ class CachedSegmenter(Segmenter):
     """Masks of a cache folder written with a segmenter, looked up by frame index."""
 
     name = "cached"
+    threadsafe = True  # reads of memory-mapped arrays
 
     def __init__(self, folder: str | Path):
         self.folder = Path(folder)

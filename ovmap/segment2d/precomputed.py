@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import logging
 import math
+import threading
 from pathlib import Path
 
 import numpy as np
@@ -56,6 +57,7 @@ class PrecomputedSegmenter(Segmenter):
 
     name = "precomputed"
     cacheable = False  # the masks are files already
+    threadsafe = True  # file reads; the per-scene count below is kept under a lock
 
     def __init__(
         self,
@@ -81,6 +83,7 @@ class PrecomputedSegmenter(Segmenter):
         self.max_border_ratio = float(max_border_ratio)
         self._mask_dir: Path | None = None
         self.frames_without_scores = 0
+        self._lock = threading.Lock()
 
     def mask_dir(self, scene: Scene) -> Path:
         """The folder holding ``scene``'s mask files (not checked)."""
@@ -112,8 +115,10 @@ class PrecomputedSegmenter(Segmenter):
             raise InputError("PrecomputedSegmenter.prepare(scene) must be called before frames")
         masks = read_masks2d(self._mask_dir, frame.name)
         if not (self._mask_dir / f"{frame.name}.json").is_file():
-            self.frames_without_scores += 1
-            if self.frames_without_scores == 1:
+            with self._lock:
+                self.frames_without_scores += 1
+                first = self.frames_without_scores == 1
+            if first:
                 logger.warning(
                     "%s: %s.png has no %s.json score file; its masks (and those of any other "
                     "frame without one) score 1.0",
@@ -121,7 +126,7 @@ class PrecomputedSegmenter(Segmenter):
                     frame.name,
                     frame.name,
                 )
-        height, width = (int(s) for s in frame.rgb.shape[:2])
+        height, width = frame.color_size
         got_h, got_w = masks.labels.shape
         if (got_h, got_w) != (height, width):
             raise InputError(
@@ -154,6 +159,8 @@ def sort_by_score(masks: Masks2D) -> Masks2D:
         >>> out.labels.tolist(), out.scores.tolist()
         ([[2, 1, 0]], [0.75, 0.5])
     """
+    if masks.num_masks < 2 or bool((masks.scores[1:] <= masks.scores[:-1]).all()):
+        return masks  # already in order: the stable sort is the identity
     order = torch.sort(masks.scores, descending=True, stable=True).indices  # (M,) old id - 1
     lut = torch.zeros(masks.num_masks + 1, dtype=torch.int32, device=masks.labels.device)
     lut[order + 1] = torch.arange(
@@ -202,8 +209,7 @@ def read_masks2d(folder: str | Path, frame_name: str) -> Masks2D:
             f"got PIL mode {mode!r} (a colour or palette image?)",
             path=png,
         )
-    labels = labels.astype(np.int64)  # (H, W)
-    if labels.size and labels.min() < 0:
+    if labels.dtype.kind != "u" and labels.size and labels.min() < 0:  # 32-bit "I" images
         raise InputError(f"mask ids must be >= 0; got {labels.min()}", path=png)
     top = int(labels.max()) if labels.size else 0
     if scores_path.is_file():
@@ -224,6 +230,8 @@ def read_masks2d(folder: str | Path, frame_name: str) -> Masks2D:
             )
     else:
         scores = torch.ones(top, dtype=torch.float32)
+    if top > np.iinfo(np.int32).max:
+        raise InputError(f"mask ids must fit in 32 bits; got {top}", path=png)
     return Masks2D(labels=torch.from_numpy(labels.astype(np.int32)), scores=scores)
 
 

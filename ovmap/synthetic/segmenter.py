@@ -271,7 +271,7 @@ class SimulatedSegmenter(Segmenter):
             )
         gens = self._generators(frame.index)
         native = frame.instance_ids.to(torch.int64)  # (h, w)
-        height, width = int(frame.rgb.shape[0]), int(frame.rgb.shape[1])
+        height, width = frame.color_size
         ids_img = native  # (H, W): the depth-grid instance image on the colour grid
         if tuple(native.shape) != (height, width):
             ids_img = resample_labels(native, (height, width), frame.K, frame.color_K)

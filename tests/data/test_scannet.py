@@ -239,10 +239,10 @@ def test_missing_and_unreadable_images(small_root):
     folder = _scene_dir(small_root)
     frames = ScanNetDataset(str(small_root), frame_stride=1).load_scene("scene0000_00").frames
     (folder / "color" / "1.jpg").unlink()
-    with pytest.raises(InputError, match=r"color/1.jpg: colour image not found"):
+    with pytest.raises(InputError, match=r"color/1.jpg: colour image does not exist"):
         frames[1]
-    (folder / "color" / "2.jpg").write_bytes(b"not a jpeg")
-    with pytest.raises(InputError, match=r"color/2.jpg: cannot read the colour image"):
+    (folder / "color" / "2.jpg").write_bytes(b"not a jpeg")  # no header: an error at load
+    with pytest.raises(InputError, match=r"color/2.jpg: cannot read colour image"):
         frames[2]
     (folder / "depth" / "3.png").write_bytes(b"not a png")
     with pytest.raises(InputError, match=r"depth/3.png: cannot read the depth image"):
@@ -334,3 +334,20 @@ def test_bare_cloud_with_felzenszwalb_names_the_mesh_file(tmp_path):
     )
     with pytest.raises(InputError, match=r"_vh_clean_2\.ply: scene .* needs a mesh with faces"):
         SuperpointStage("felzenszwalb")(loaded)
+
+
+def test_colour_is_decoded_only_when_used(small_root):
+    """Frames read the colour's header at load and decode it when ``rgb`` is first read; a
+    JPEG cut short after its header is an error then, naming the file."""
+    folder = _scene_dir(small_root)
+    frames = ScanNetDataset(str(small_root), frame_stride=1).load_scene("scene0000_00").frames
+    good = frames[0]
+    assert good.colour_is_lazy and good.color_size == tuple(good.rgb.shape[:2])
+    assert not good.colour_is_lazy and good.rgb.dtype == torch.uint8
+    path = folder / "color" / "1.jpg"
+    data = path.read_bytes()
+    path.write_bytes(data[: data.index(b"\xff\xda") + 20])  # cut 20 bytes into the scan
+    cut = frames[1]  # loading needs only the header
+    assert cut.colour_is_lazy and cut.color_size == good.color_size
+    with pytest.raises(InputError, match=r"color/1.jpg: cannot decode colour image"):
+        _ = cut.rgb

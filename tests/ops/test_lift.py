@@ -1,5 +1,7 @@
-"""Lifting by projection against a naive per-point loop."""
+"""Lifting by projection against a naive per-point loop (our reading: consistency), on both
+implementations (torch tensor ops, the numba CPU kernels), and the two against each other."""
 
+import pytest
 import torch
 
 from ovmap.ops.camera import look_at
@@ -25,7 +27,8 @@ def _naive_lift(points, labels, depth, K, poses, tol):
     return pairs
 
 
-def test_lift_matches_naive_loop():
+@pytest.mark.parametrize("backend", ["torch", "numba"])
+def test_lift_matches_naive_loop(backend):
     g = torch.Generator().manual_seed(0)
     points = torch.rand(300, 3, generator=g) * torch.tensor([2.0, 2.0, 1.0])
     K = torch.tensor([[20.0, 0, 11.5], [0, 20.0, 8.5], [0, 0, 1]])
@@ -41,7 +44,9 @@ def test_lift_matches_naive_loop():
     depth = render_point_depth(points, K, poses, (18, 24)).depth
     depth = torch.where(depth > 0, depth + 0.01 * torch.randn(depth.shape, generator=g), depth)
     labels = torch.randint(0, 4, (2, 18, 24), generator=g, dtype=torch.int32)
-    out = lift_masks_by_projection(points, labels, depth, K, poses, depth_tolerance=0.03)
+    out = lift_masks_by_projection(
+        points, labels, depth, K, poses, depth_tolerance=0.03, backend=backend
+    )
     got = {
         (int(out.mask_frame[m]), int(out.mask_label[m]), int(p))
         for p, m in zip(out.point_idx, out.mask_idx)
@@ -72,3 +77,28 @@ def test_keep_masks_and_scores():
     assert torch.equal(torch.bincount(kept.mask_idx, minlength=kept.num_masks), kept.point_count)
     s = mask_scores(kept.pixel_count, kept.point_count, alpha=0.1, beta=2.0)
     assert torch.allclose(s, 0.1 * kept.pixel_count + 2.0 * kept.point_count)
+
+
+def test_lift_backends_agree_on_a_room():
+    """Both implementations on the synthetic room's frames and ground-truth masks: the same
+    masks, and the same (mask, point) pairs but for a few in ten thousand (points within a
+    float32 rounding of a pixel boundary: numba projects in float64)."""
+    from ovmap.synthetic import make_synthetic_scene
+
+    scene = make_synthetic_scene("tiny", seed=2)
+    frames = [scene.frames[i] for i in range(0, len(scene.frames), 3)]
+    labels = torch.stack([(f.instance_ids % 1000).to(torch.int32) for f in frames])
+    depth = torch.stack([f.depth for f in frames])
+    K = torch.stack([f.K for f in frames])
+    poses = torch.stack([f.cam_to_world for f in frames])
+    a, b = (
+        lift_masks_by_projection(scene.points, labels, depth, K, poses, 0.03, backend=x)
+        for x in ("numba", "torch")
+    )
+    assert a.point_idx.numel() > 1000
+    assert torch.equal(a.mask_frame, b.mask_frame) and torch.equal(a.mask_label, b.mask_label)
+    assert torch.equal(a.pixel_count, b.pixel_count)
+    pairs = [set(zip(m.mask_idx.tolist(), m.point_idx.tolist(), strict=True)) for m in (a, b)]
+    assert len(pairs[0] ^ pairs[1]) <= 1e-3 * len(pairs[0])
+    with pytest.raises(Exception, match="float32 CPU"):
+        lift_masks_by_projection(scene.points.double(), labels, depth, K, poses, backend="numba")

@@ -70,12 +70,35 @@ def _blobs(seed, n=90):
     return points, inst
 
 
+@pytest.mark.parametrize("backend", ["numba", "kdtree"])
 @pytest.mark.parametrize("min_fraction", [None, 0.6])
 @pytest.mark.parametrize("seed", range(8))
-def test_split_disconnected_matches_naive_dbscan(seed, min_fraction):
+def test_split_disconnected_matches_naive_dbscan(seed, min_fraction, backend):
+    """Both implementations (voxel-grid numba kernel, k-d-tree pairs) against our naive
+    DBSCAN loop (consistency with our reading of the algorithm)."""
     points, inst = _blobs(seed)
-    got = split_disconnected(points, inst, eps=0.15, min_samples=4, min_fraction=min_fraction)
+    got = split_disconnected(
+        points, inst, eps=0.15, min_samples=4, min_fraction=min_fraction, backend=backend
+    )
     assert got.tolist() == _naive_dbscan(points, inst, 0.15, 4, min_fraction)
+
+
+def test_split_backends_agree_on_a_room():
+    """The voxel-grid kernel and the k-d-tree path on a synthetic room cut into its GT
+    instances, then with the instances merged pairwise (so pieces must split)."""
+    from ovmap.synthetic import make_synthetic_scene
+
+    scene = make_synthetic_scene("tiny", seed=3)
+    inst = torch.unique(scene.gt.instance_ids, return_inverse=True)[1] - 1  # 0 = unlabelled
+    for labels in (inst, torch.where(inst >= 0, inst // 2, -1)):
+        a, b = (
+            split_disconnected(scene.points, labels, 0.1, 5, 0.6, backend=x)
+            for x in ("numba", "kdtree")
+        )
+        assert int(a.max()) > 5
+        assert torch.equal(a, b)
+    with pytest.raises(InputError, match="unknown DBSCAN backend"):
+        split_disconnected(scene.points, inst, backend="sklearn")
 
 
 def test_split_two_boxes_of_one_instance():
@@ -84,14 +107,16 @@ def test_split_two_boxes_of_one_instance():
     grid = torch.cat([grid * 0.02, torch.zeros(16, 1)], 1)
     points = torch.cat([grid, grid + torch.tensor([1.0, 0, 0]), torch.tensor([[3.0, 0, 0]])])
     inst = torch.full((33,), 7)
-    out = split_disconnected(points, inst, eps=0.05, min_samples=3)
-    assert out.tolist() == [0] * 16 + [1] * 16 + [-1]
-    # other instances are never joined to the pieces, however close
-    inst2 = inst.clone()
-    inst2[:16] = 2
-    out2 = split_disconnected(points, inst2, eps=0.05, min_samples=3)
-    assert out2.tolist() == [0] * 16 + [1] * 16 + [-1]
-    assert instance_source(inst2, out2).tolist() == [2, 7]
+    for backend in ("numba", "kdtree"):
+        out = split_disconnected(points, inst, eps=0.05, min_samples=3, backend=backend)
+        assert out.tolist() == [0] * 16 + [1] * 16 + [-1]
+        # other instances are never joined to the pieces, however close
+        inst2 = inst.clone()
+        inst2[:16] = 2
+        out2 = split_disconnected(points, inst2, eps=0.05, min_samples=3, backend=backend)
+        assert out2.tolist() == [0] * 16 + [1] * 16 + [-1]
+        assert instance_source(inst2, out2).tolist() == [2, 7]
+    assert bool((split_disconnected(points, torch.full((33,), -1)) == -1).all())
 
 
 def _naive_knn(points, labels, k):

@@ -1,4 +1,9 @@
-"""Point splatting against a naive per-point z-buffer loop, closing, plane depth and pinholes."""
+"""Point splatting against a naive per-point z-buffer loop, closing, plane depth and pinholes.
+
+Every behaviour test runs on both implementations (``backend``: the torch tensor ops and the
+numba CPU kernel); ``test_backends_agree_on_a_room`` checks them against each other. Both are
+our own code: the naive loop is our reading of the splat (consistency, not fidelity to a peer).
+"""
 
 import math
 
@@ -8,11 +13,14 @@ import torch
 from ovmap.errors import InputError
 from ovmap.ops.camera import look_at, project_to_cameras
 from ovmap.ops.render import (
+    BACKENDS,
     PointRender,
     quantize_splat_radius,
     render_point_depth,
     shade_points,
 )
+
+both_backends = pytest.mark.parametrize("backend", ["torch", "numba"])
 
 
 def _pow2_floor(r: int) -> int:
@@ -72,7 +80,8 @@ def _scene(seed, n=150):
 
 
 @pytest.mark.parametrize("close", [False, True])
-def test_render_matches_naive_zbuffer(close):
+@both_backends
+def test_render_matches_naive_zbuffer(close, backend):
     points, K, pose = _scene(3)
     for radius, radius_px, max_r in (
         (0.0, 0, 3),
@@ -90,32 +99,45 @@ def test_render_matches_naive_zbuffer(close):
             radius_px=radius_px,
             max_radius_px=max_r,
             close=close,
+            backend=backend,
         )
         d, o = _naive(points, K, pose, 16, 20, radius, radius_px, max_r, 0.05, close=close)
         assert torch.allclose(out.depth[0], d, atol=1e-6, rtol=0)  # float32 vs float64 z
         assert torch.equal(out.point_idx[0], o)
 
 
-def test_render_batch_equals_single_frames_and_ties_go_to_lower_index():
+@both_backends
+def test_render_batch_equals_single_frames_and_ties_go_to_lower_index(backend):
     points, K, pose = _scene(5, n=80)
     points = torch.cat([points, points[:10]])  # duplicates: equal depths, the lower index wins
     poses = torch.stack(
         [pose, look_at(torch.tensor([3.0, 1.0, 1.5]), torch.tensor([1.0, 1.0, 0.8]))]
     )
-    both = render_point_depth(points, K, poses, (16, 20), radius=0.2, max_radius_px=8, close=True)
+    both = render_point_depth(
+        points, K, poses, (16, 20), radius=0.2, max_radius_px=8, close=True, backend=backend
+    )
     for b in range(2):
         one = render_point_depth(
-            points, K, poses[b : b + 1], (16, 20), radius=0.2, max_radius_px=8, close=True
+            points,
+            K,
+            poses[b : b + 1],
+            (16, 20),
+            radius=0.2,
+            max_radius_px=8,
+            close=True,
+            backend=backend,
         )
-        assert torch.allclose(both.depth[b], one.depth[0], atol=1e-6, rtol=0)  # GEMM ulps
+        assert torch.equal(both.depth[b], one.depth[0])  # frame by frame: no GEMM ulps
         assert torch.equal(both.point_idx[b], one.point_idx[0])
     assert int(both.point_idx.max()) < 80
     # 640×480 frames are splatted one at a time inside a batch: same answer
     K2 = torch.tensor([[400.0, 0, 319.5], [0, 400.0, 239.5], [0, 0, 1]])
-    both = render_point_depth(points, K2, poses, (480, 640), radius=0.05, max_radius_px=32)
+    both = render_point_depth(
+        points, K2, poses, (480, 640), radius=0.05, max_radius_px=32, backend=backend
+    )
     for b in range(2):
         one = render_point_depth(
-            points, K2, poses[b : b + 1], (480, 640), radius=0.05, max_radius_px=32
+            points, K2, poses[b : b + 1], (480, 640), radius=0.05, max_radius_px=32, backend=backend
         )
         assert torch.allclose(both.depth[b], one.depth[0], atol=1e-6, rtol=0)
         assert torch.equal(both.point_idx[b], one.point_idx[0])
@@ -146,7 +168,8 @@ def _plane_grid(spacing, width, height, centre, normal_angle_deg=0.0, spin_deg=0
 @pytest.mark.parametrize("distance", [0.5, 0.8, 1.3, 2.0, 3.0])
 @pytest.mark.parametrize(("spin", "scale"), [(0.0, 1.0), (30.0, 1.5), (45.0, 1.5)])
 @pytest.mark.parametrize("close", [False, True])
-def test_no_pinholes_through_a_dense_plane(distance, spin, scale, close):
+@both_backends
+def test_no_pinholes_through_a_dense_plane(distance, spin, scale, close, backend):
     """A 2.9 cm grid 0.5 m in front of a second grid at 640×480: the front never shows holes.
 
     ``radius = spacing`` covers a grid whose rows run along the image axes; a grid spun in the
@@ -159,7 +182,14 @@ def test_no_pinholes_through_a_dense_plane(distance, spin, scale, close):
     K = torch.tensor([[fx, 0, 319.5], [0, fx, 239.5], [0, 0, 1]])
     pose = look_at(torch.zeros(3), torch.tensor([0.0, 1.0, 0.0]))
     out = render_point_depth(
-        points, K, pose[None], (480, 640), radius=scale * spacing, max_radius_px=64, close=close
+        points,
+        K,
+        pose[None],
+        (480, 640),
+        radius=scale * spacing,
+        max_radius_px=64,
+        close=close,
+        backend=backend,
     )
     # the front grid's silhouette, less half a point spacing: where its surface is certain
     proj = project_to_cameras(front, K, pose[None])
@@ -186,7 +216,8 @@ def _inside_hull(uv, h, w, margin):
     return (pa.abs() < a.abs().max() - margin) & (pb.abs() < b.abs().max() - margin)
 
 
-def test_closing_trims_the_overhang_of_a_near_object():
+@both_backends
+def test_closing_trims_the_overhang_of_a_near_object(backend):
     spacing = 0.029
     front, _ = _plane_grid(spacing, 0.3, 0.3, (0.0, 0.6, 0.0))
     back, _ = _plane_grid(spacing, 2.0, 1.6, (0.0, 1.6, 0.0))
@@ -194,8 +225,8 @@ def test_closing_trims_the_overhang_of_a_near_object():
     K = torch.tensor([[577.87, 0, 319.5], [0, 577.87, 239.5], [0, 0, 1]])
     pose = look_at(torch.zeros(3), torch.tensor([0.0, 1.0, 0.0]))[None]
     kw = {"radius": spacing, "max_radius_px": 64}
-    flat = render_point_depth(points, K, pose, (480, 640), **kw)
-    closed = render_point_depth(points, K, pose, (480, 640), close=True, **kw)
+    flat = render_point_depth(points, K, pose, (480, 640), **kw, backend=backend)
+    closed = render_point_depth(points, K, pose, (480, 640), close=True, **kw, backend=backend)
     true_area = (0.3 * 577.87 / 0.6) ** 2  # pixels of the front square
     area_flat = int((flat.depth[0] < 1.0).sum())
     area_closed = int((closed.depth[0] < 1.0).sum())
@@ -204,7 +235,8 @@ def test_closing_trims_the_overhang_of_a_near_object():
     assert bool((closed.depth[0] > 0).all())
 
 
-def test_plane_depth_is_exact_on_a_slanted_plane():
+@both_backends
+def test_plane_depth_is_exact_on_a_slanted_plane(backend):
     """A floor-like grid seen up to 52° off its normal: flat splats are biased, planes not."""
     spacing, width, length, centre = 0.029, 1.5, 3.0, torch.tensor([0.0, 2.5, -1.2])
     pts, normal = _plane_grid(spacing, width, length, tuple(centre.tolist()), normal_angle_deg=-60)
@@ -225,9 +257,9 @@ def test_plane_depth_is_exact_on_a_slanted_plane():
     assert inside.sum() > 2000
     for close in (False, True):
         kw = {"radius": spacing, "max_radius_px": 32, "close": close}
-        flat = render_point_depth(pts, K, pose, (120, 160), **kw).depth[0]
+        flat = render_point_depth(pts, K, pose, (120, 160), **kw, backend=backend).depth[0]
         plane = render_point_depth(
-            pts, K, pose, (120, 160), normals=normals, plane_depth=True, **kw
+            pts, K, pose, (120, 160), normals=normals, plane_depth=True, **kw, backend=backend
         ).depth[0]
         assert bool((flat[inside] > 0).all()) and bool((plane[inside] > 0).all())
         err_flat, err_plane = (flat - truth)[inside].abs(), (plane - truth)[inside].abs()
@@ -239,14 +271,15 @@ def test_plane_depth_is_exact_on_a_slanted_plane():
             assert float(err_plane.max()) < 1e-3
 
 
-def test_back_face_culling_keeps_working():
+@both_backends
+def test_back_face_culling_keeps_working(backend):
     pts = torch.tensor([[0.0, 0.0, 1.0], [0.0, 0.0, 2.0]])
     normals = torch.tensor([[0.0, 0.0, 1.0], [0.0, 0.0, -1.0]])  # the near one faces away
     K = torch.tensor([[1.0, 0, 1], [0, 1.0, 1], [0, 0, 1]])
-    r = render_point_depth(pts, K, torch.eye(4)[None], (3, 3), normals=normals)
+    r = render_point_depth(pts, K, torch.eye(4)[None], (3, 3), normals=normals, backend=backend)
     assert float(r.depth[0, 1, 1]) == 2.0 and int(r.point_idx[0, 1, 1]) == 1
     r = render_point_depth(
-        pts, K, torch.eye(4)[None], (3, 3), normals=normals, cull_back_faces=False
+        pts, K, torch.eye(4)[None], (3, 3), normals=normals, cull_back_faces=False, backend=backend
     )
     assert int(r.point_idx[0, 1, 1]) == 0
 
@@ -264,8 +297,46 @@ def test_render_follows_dtype_and_checks_inputs():
         render_point_depth(pts, K, torch.eye(4)[None], (3, 3), normals=torch.zeros(2, 3))
     with pytest.raises(InputError, match="near"):
         render_point_depth(pts, K, torch.eye(4)[None], (3, 3), near=0.0)
-    empty = render_point_depth(pts, K, torch.eye(4)[None], (3, 3), near=5.0)
-    assert bool((empty.depth == 0).all()) and bool((empty.point_idx == -1).all())
+    with pytest.raises(InputError, match="unknown render backend"):
+        render_point_depth(pts, K, torch.eye(4)[None], (3, 3), backend="cuda")
+    with pytest.raises(InputError, match="float32 CPU"):  # float64 points need the torch path
+        render_point_depth(pts, K, torch.eye(4, dtype=torch.float64)[None], (3, 3), backend="numba")
+    for backend in BACKENDS:
+        empty = render_point_depth(
+            pts.float(), K, torch.eye(4)[None], (3, 3), near=5.0, backend=backend
+        )
+        assert bool((empty.depth == 0).all()) and bool((empty.point_idx == -1).all())
+
+
+@pytest.mark.parametrize(
+    "kw",
+    [
+        {"radius": 0.036, "max_radius_px": 64, "close": True, "plane_depth": True},
+        {"radius": 0.036, "max_radius_px": 64, "close": False, "plane_depth": True},
+        {"radius": 0.05, "radius_px": 2, "max_radius_px": 16, "close": True, "plane_depth": True},
+        {"radius": 0.036, "max_radius_px": 8, "cull_back_faces": True},
+        {"radius_px": 1, "max_radius_px": 4},
+    ],
+)
+def test_backends_agree_on_a_room(kw):
+    """The numba kernel (float64 projection) and the torch ops (float32) on a synthetic room at
+    320×240: the same winner in all but a few pixels in ten thousand (points within a rounding
+    of a pixel boundary), the same depth wherever the winner is the same (consistency)."""
+    from ovmap.ops.geometry import vertex_normals
+    from ovmap.synthetic import make_synthetic_scene
+
+    scene = make_synthetic_scene("tiny", seed=1)
+    normals = vertex_normals(scene.points, scene.faces)
+    poses, K = scene.frames.poses()[::4], scene.frames.intrinsics()[::4]
+    h, w = scene.frames[0].image_size
+    a, b = (
+        render_point_depth(scene.points, K, poses, (h, w), normals=normals, backend=x, **kw)
+        for x in ("numba", "torch")
+    )
+    assert bool((a.depth > 0).float().mean() > 0.5)
+    same = a.point_idx == b.point_idx
+    assert float(same.float().mean()) > 0.9995
+    assert torch.allclose(a.depth[same], b.depth[same], atol=1e-4, rtol=0)
 
 
 def test_shade_points_background():
