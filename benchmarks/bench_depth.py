@@ -8,7 +8,10 @@ depth: pinholes (clean depth valid but the splat 0 or > clean + 5 cm), |Δ| < 3 
 Each batch is timed as the best of ``--repeat`` runs (other jobs share the 2 cores). Prints a table and writes JSON.
 
     .venv/bin/python benchmarks/bench_depth.py [--frames 60] [--check-frames 5] [--repeat 3]
-        [--out benchmarks/results/bench_depth.json]
+        [--spacing 0.036] [--out benchmarks/results/bench_depth.json]
+
+Settings without ``_torch`` run the numba CPU kernel (``depth.backend=auto``), the ``_torch``
+ones the tensor ops (``depth.backend=torch``, what a GPU runs).
 """
 
 from __future__ import annotations
@@ -32,6 +35,10 @@ SETTINGS = {  # name → render_synthetic_depth keywords (normals filled in belo
     "default": {"close": True, "normals": True},  # what DepthStage does on a mesh
     "no_normals": {"close": True, "normals": False},  # a bare cloud
     "splat_only": {"close": False, "normals": False},  # the plain z-buffer splat
+    # the same three with the tensor ops (depth.backend=torch; what a GPU runs)
+    "default_torch": {"close": True, "normals": True, "backend": "torch"},
+    "no_normals_torch": {"close": True, "normals": False, "backend": "torch"},
+    "splat_only_torch": {"close": False, "normals": False, "backend": "torch"},
 }
 
 
@@ -65,6 +72,9 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--preset", default="scannet")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument(
+        "--spacing", type=float, default=None, help="mesh spacing, m (0.036: ~98k vertices)"
+    )
+    parser.add_argument(
         "--frames", type=int, default=60, help="frames timed (spread over the scan)"
     )
     parser.add_argument("--check-frames", type=int, default=5, help="frames ray-cast for checks")
@@ -72,7 +82,8 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--out", type=Path, default=DEFAULT_OUT)
     args = parser.parse_args(argv)
 
-    scene = make_synthetic_scene(args.preset, seed=args.seed)
+    extra = {} if args.spacing is None else {"spacing": args.spacing}
+    scene = make_synthetic_scene(args.preset, seed=args.seed, **extra)
     total = len(scene.frames)
     step = max(1, total // args.frames)
     idx = list(range(0, total, step))[: args.frames]
@@ -135,21 +146,21 @@ def main(argv: list[str] | None = None) -> dict:
         f"{spacing_cloud * 100:.2f} cm (cloud, {prepare['spacing_cloud_ms']:.0f} ms), "
         f"normals {prepare['vertex_normals_ms']:.0f} ms; load average {os.getloadavg()[0]:.2f}"
     )
-    header = f"{'setting':12} " + " ".join(f"{'B=' + str(b):>8}" for b in BATCHES) + "   ms/frame"
+    header = f"{'setting':16} " + " ".join(f"{'B=' + str(b):>8}" for b in BATCHES) + "   ms/frame"
     print(header)
     print("-" * len(header))
     for setting in SETTINGS:
         row = [t["ms_per_frame"] for t in timings if t["setting"] == setting]
-        print(f"{setting:12} " + " ".join(f"{x:8.2f}" for x in row))
+        print(f"{setting:16} " + " ".join(f"{x:8.2f}" for x in row))
     print(f"supplement_depth: {supplement_ms:.3f} ms/frame")
     print(f"\nchecks on frames {check_idx} against clean ray-cast depth:")
     print(
-        f"{'setting':12} {'pinholes':>9} {'zeros':>9} {'|Δ|<3cm':>9} {'nearer':>9} "
+        f"{'setting':16} {'pinholes':>9} {'zeros':>9} {'|Δ|<3cm':>9} {'nearer':>9} "
         f"{'farther':>9} {'median mm':>9}"
     )
     for setting, c in checks.items():
         print(
-            f"{setting:12} {c['pinhole_share']:9.5f} {c['zero_share']:9.5f} "
+            f"{setting:16} {c['pinhole_share']:9.5f} {c['zero_share']:9.5f} "
             f"{c['within_3cm_share']:9.4f} {c['nearer_3cm_share']:9.4f} "
             f"{c['farther_3cm_share']:9.4f} {c['median_abs_err_mm']:9.2f}"
         )
@@ -177,6 +188,7 @@ def main(argv: list[str] | None = None) -> dict:
         "supplement_ms_per_frame": supplement_ms,
         "checks": checks,
         "settings": {k: {**v, "splat_scale": 1.0} for k, v in SETTINGS.items()},
+        "note": "settings without _torch run the numba CPU kernel (depth.backend=auto)",
     }
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(report, indent=2) + "\n")

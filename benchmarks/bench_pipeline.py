@@ -11,6 +11,8 @@ Two tables, masks precomputed in both (2D segmentation is not timed):
    ``experiment=baseline_sam3d`` (SAM3D's released algorithm: raw depth, its own frame clouds
    and merge) and ``experiment=frame_baseline``, each after a warm-up run on 8 frames (numba's
    compiled kernels are loaded once per process; that one-off cost is reported on its own).
+   Also timed: reading and decoding the frames and masks alone in one thread (what the
+   read-ahead threads do beside the compute).
 2. **Frames** (``--frames``): OV-MAP on the ``scannet`` preset (~147k vertices) from a
    memory-mapped frame cache, 75 / 150 / 300 frames, each in a fresh process for its peak RSS,
    to show time grows linearly with frames.
@@ -46,7 +48,7 @@ PIPELINES = {  # name → experiment
     "sam3d": "baseline_sam3d",
     "frame_baseline": "frame_baseline",
 }
-SCENE_SEED, SCENE_SPACING, SCENE_STRIDE = 0, 0.036, 2  # the ScanNet-format scene
+SCENE_SEED, SCENE_SPACING = 0, 0.036  # the ScanNet-format scene (every 2nd frame by default)
 
 
 def _compose(experiment: str, overrides: list[str]):
@@ -66,8 +68,14 @@ def _peak_rss_gb() -> float:
 # ------------------------------------------------------------------ the ScanNet-format scene
 
 
-def write_scannet_format_scene(root: Path, colour: tuple[int, int]) -> dict:
-    """Writes the side-by-side scene under ``root`` once (a ``done.json`` marks it complete)."""
+def scene_folder(root: Path, colour: tuple[int, int], stride: int = 2) -> Path:
+    """Where the side-by-side scene of one colour size and frame stride lives under ``root``."""
+    return root / (f"colour{colour[0]}x{colour[1]}" + ("" if stride == 2 else f"_every{stride}"))
+
+
+def write_scannet_format_scene(root: Path, colour: tuple[int, int], stride: int = 2) -> dict:
+    """Writes the side-by-side scene under ``root`` once (a ``done.json`` marks it complete):
+    every ``stride``-th frame of the 300-frame scan."""
     import numpy as np
     import torch
     from PIL import Image
@@ -104,16 +112,16 @@ def write_scannet_format_scene(root: Path, colour: tuple[int, int]) -> dict:
             return scene.frames.intrinsics()
 
     resized = Scene(scene.name, scene.points, scene.colors, scene.faces, Resized(), scene.gt)
-    folder = write_scannet_scene(resized, root, stride_written=SCENE_STRIDE)
+    folder = write_scannet_scene(resized, root, stride_written=stride)
     segmenter = SimulatedSegmenter()
     segmenter.prepare(resized)
-    for t in range(0, len(resized.frames), SCENE_STRIDE):  # the written frames' stems are t
+    for t in range(0, len(resized.frames), stride):  # the written frames' stems are t
         write_masks2d(folder / "masks2d", str(t), segmenter(resized.frames[t]))
     info = {
         "scene": scene.name,
         "layout": "ScanNet (SensReader export + masks2d/)",
         "vertices": scene.num_points,
-        "frames": len(range(0, len(resized.frames), SCENE_STRIDE)),
+        "frames": len(range(0, len(resized.frames), stride)),
         "depth_size": list(scene.frames[0].image_size),
         "colour_size": list(colour),
         "write_seconds": round(time.perf_counter() - t0, 1),
@@ -145,6 +153,16 @@ def side_by_side_worker(root: Path, name: str, device: str, repeat: int, out: Pa
         cfg = _compose(experiment, overrides)
         instantiate(cfg.pipeline).run(warm, instantiate(cfg.segmenter))
     warm_s = time.perf_counter() - start
+    from ovmap.pipeline import iter_frame_batches
+
+    decode = None  # reading and decoding frames and masks alone, in this thread (one core)
+    for _ in range(repeat):
+        segmenter = instantiate(_compose("ovmap_paper", overrides).segmenter)
+        t0 = time.perf_counter()
+        for _batch in iter_frame_batches(scene, segmenter, 8, workers=0):
+            pass
+        took = time.perf_counter() - t0
+        decode = took if decode is None else min(decode, took)
     for key, experiment in PIPELINES.items():
         cfg = _compose(experiment, overrides)
         best = None
@@ -167,7 +185,12 @@ def side_by_side_worker(root: Path, name: str, device: str, repeat: int, out: Pa
                 }
         best["peak_rss_gb_so_far"] = _peak_rss_gb()
         results[key] = best
-    report = {"warmup_seconds": round(warm_s, 2), "pipelines": results, "device": device}
+    report = {
+        "warmup_seconds": round(warm_s, 2),
+        "decode_ms_per_frame": round(1000 * decode / len(scene.frames), 2),
+        "pipelines": results,
+        "device": device,
+    }
     if device.startswith("cuda"):
         report["gpu"] = torch.cuda.get_device_name()
         report["peak_gpu_gb"] = round(torch.cuda.max_memory_allocated() / 2**30, 3)
@@ -262,7 +285,7 @@ def _run_worker(args: list[str]) -> dict:
 
 def _side_by_side_table(rows: list[dict]) -> None:
     stages = ["load+segment", "depth", "lift", "frame_clouds", "merge", "transfer"]
-    stages += ["superpoints", "vote", "postprocess"]
+    stages += ["keep best", "superpoints", "vote", "postprocess"]
     print(
         f"{'colour':>9} {'pipeline':>14} "
         + " ".join(f"{s[:12]:>12}" for s in stages)
@@ -279,7 +302,12 @@ def _side_by_side_table(rows: list[dict]) -> None:
                 f"{row['colour']:>9} {key:>14} {cells} {r['total_seconds']:>8.2f} "
                 f"{r['total_seconds'] / base:>8.2f} {r['instances']:>4}"
             )
-        print(f"{'':>9} (numba kernels loaded in the warm-up: {row['warmup_seconds']} s)")
+        print(
+            f"{'':>9} reading + decoding depth and masks alone, one thread: "
+            f"{row['decode_ms_per_frame']} ms a frame (the pipelines read ahead in two threads; "
+            f"load+segment is what their compute waited); numba kernels loaded in the warm-up: "
+            f"{row['warmup_seconds']} s"
+        )
 
 
 def main() -> None:
@@ -294,6 +322,10 @@ def main() -> None:
     tmp = Path(tempfile.gettempdir())
     parser.add_argument("--cache", type=Path, default=tmp / "ovmap_bench_scannet_s0")
     parser.add_argument("--scene-root", type=Path, default=tmp / "ovmap_bench_scannet_format")
+    parser.add_argument("--scene-stride", type=int, default=2, help="frames of the scan kept")
+    parser.add_argument(
+        "--write-scene", action="store_true", help="only write the side-by-side scenes"
+    )
     parser.add_argument(
         "--out", type=Path, default=ROOT / "benchmarks" / "results" / "bench_pipeline.json"
     )
@@ -338,8 +370,11 @@ def main() -> None:
         rows = []
         for colour in args.colour:
             hw = tuple(int(x) for x in colour.lower().split("x"))
-            root = args.scene_root / f"colour{hw[0]}x{hw[1]}"
-            info = write_scannet_format_scene(root, hw)
+            root = scene_folder(args.scene_root, hw, args.scene_stride)
+            info = write_scannet_format_scene(root, hw, args.scene_stride)
+            if args.write_scene:
+                print(f"wrote {root}: {info}")
+                continue
             print(
                 f"scene {info['scene']} (ScanNet layout, {root}): {info['vertices']} vertices, "
                 f"{info['frames']} frames, depth {info['depth_size']}, colour {info['colour_size']}"
@@ -351,6 +386,8 @@ def main() -> None:
                 ]
             )
             rows.append({"colour": f"{hw[1]}x{hw[0]}", "scene": info, **run})
+        if args.write_scene:
+            return
         _side_by_side_table(rows)
         report["side_by_side"] = rows
     if args.frames:

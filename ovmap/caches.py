@@ -152,7 +152,7 @@ class CachingDepth(SceneCache):
             scene.name,
             f"depth-{key.hexdigest()[:12]}",
             f"cloud sha1 {cloud.hexdigest()} ({scene.num_points} points); "
-            f"(spacing, splat_scale, close, normals, max_radius_px) = {settings}",
+            f"(spacing, splat_scale, close, normals, max_radius_px[, CPU kernel]) = {settings}",
         )
         self._points = scene.points
 

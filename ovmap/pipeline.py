@@ -98,9 +98,12 @@ def iter_frame_batches(
 
     def read(i: int) -> tuple[Frame, Masks2D | None]:
         frame = scene.frames[i]
-        if not frame.depth.numpy().any():  # depth is >= 0: any() is "some valid depth"
+        if not frame.depth.numpy().any() or not segment_ahead:  # depth >= 0: any() = valid
             return frame, None
-        return frame, segmenter(frame) if segment_ahead else None
+        masks = segmenter(frame)
+        if masks.labels.device.type == "cpu":
+            labels_on_depth_grid(masks, frame)  # kept on the masks for the lift
+        return frame, masks
 
     skipped: list[str] = []
     frames: list[Frame] = []
@@ -179,6 +182,8 @@ class FrameBaselinePipeline:
 
     def run(self, scene: Scene, segmenter: Segmenter) -> InstanceMap:
         """Builds the instance map of ``scene`` with masks from ``segmenter``."""
+        timer = StageTimer()
+        t = time.perf_counter()
         device = resolve_device(self.device)
         points = scene.points.to(device)
         n = scene.num_points
@@ -187,8 +192,14 @@ class FrameBaselinePipeline:
         views: list[BestView] = []  # each mask's eq. 5 record, masks numbered over all batches
         offset = 0
         batches = iter_frame_batches(scene, segmenter, self.batch_size, self.log_every, device)
-        for frames, masks in batches:
+        while True:
+            batch = next(batches, None)
+            t = timer.add("load+segment", t)
+            if batch is None:
+                break
+            frames, masks = batch
             res = self.lift(points, frames, masks)
+            t = timer.add("lift", t)
             g = res.lifted.num_masks
             entry_score = res.scores[res.lifted.mask_idx]  # (E,)
             score, arg = scatter_max(entry_score, res.lifted.point_idx, n, fill=-1.0)
@@ -198,8 +209,10 @@ class FrameBaselinePipeline:
             best_mask = torch.where(better, winner, best_mask)
             views.append(res.best)
             offset += g
+            t = timer.add("keep best", t)
         best = BestView.cat(views).to("cpu") if views else BestView.empty()
         point_instance, kept = relabel_instances(best_mask.cpu(), offset, self.min_points)
+        timer.add("keep best", t)
         return instance_map(
             scene,
             point_instance,
@@ -209,6 +222,7 @@ class FrameBaselinePipeline:
                 "num_frames": len(scene.frames),
                 "num_masks_3d": int(offset),
                 "device": str(device),
+                "stage_seconds": {k_: round(v, 4) for k_, v in timer.seconds.items()},
             },
         )
 

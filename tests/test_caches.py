@@ -116,11 +116,14 @@ def test_depth_rule_does_not_change_the_cache_key(tmp_path):
 
 
 def test_depth_cache_layout_is_the_one_written_before(tmp_path):
-    """A cache written before the cache became a wrapper (no ``cache_key.txt``) still hits: the
-    folder and file names are computed here as the depth stage used to compute them."""
+    """A cache written before the cache became a wrapper (no ``cache_key.txt``) still hits with
+    the splat that wrote it (``backend=torch``): the folder and file names are computed here as
+    the depth stage used to compute them. The numba kernel's renders go to another folder."""
     scene = make_synthetic_scene("tiny", seed=0, frames=1)
     frame = scene.frames[0]
-    stage = DepthStage("synthetic")
+    numba = CachingDepth(DepthStage("synthetic"), tmp_path)
+    numba.prepare(scene)
+    stage = DepthStage("synthetic", backend="torch")
     stage.prepare(scene)
     h = hashlib.sha1(scene.points.numpy().tobytes())
     h.update(repr((stage._spacing, 1.0, True, True, 64)).encode())
@@ -136,9 +139,8 @@ def test_depth_cache_layout_is_the_one_written_before(tmp_path):
     assert cached.folder == folder and depth_file_stem(frame) == stem
     assert torch.equal(cached(scene.points, [frame])[0], torch.from_numpy(old))
     assert (cached.misses, cached.hits) == (0, 1)
-    assert (
-        "(spacing, splat_scale, close, normals, max_radius_px)" in (folder / KEY_FILE).read_text()
-    )
+    assert "(spacing, splat_scale, close, normals, max_radius_px" in (folder / KEY_FILE).read_text()
+    assert numba.folder != folder and "numba-f64" in (numba.folder / KEY_FILE).read_text()
 
 
 def test_depth_cache_leaves_raw_depth_and_other_clouds_alone(tmp_path):

@@ -132,3 +132,104 @@ def test_empty_cloud_and_bare_cloud_errors(tiny_scene):
     cfg = _cfg()
     with pytest.raises(InputError, match="needs a mesh with faces"):
         instantiate(cfg.pipeline).run(bare, instantiate(cfg.segmenter))
+
+
+class _Recording(Segmenter):
+    """Masks of one square per frame; records which thread segmented each frame."""
+
+    name = "recording"
+
+    def __init__(self, threadsafe: bool, fail_at: str | None = None):
+        self.threadsafe = threadsafe
+        self.fail_at = fail_at
+        self.threads: dict[str, str] = {}
+
+    def __call__(self, frame):
+        import threading
+
+        self.threads[frame.name] = threading.current_thread().name
+        if frame.name == self.fail_at:
+            raise InputError(f"bad masks of frame {frame.name}")
+        h, w = frame.color_size
+        labels = torch.zeros(h, w, dtype=torch.int32)
+        labels[: h // 2, : w // 2] = 1
+        return Masks2D(labels, torch.ones(1))
+
+    def cache_key(self):
+        return "recording"
+
+
+class _FileLikeSource(ListFrameSource):
+    """Held frames whose colour is lazy (as the file loaders give it), loaded in any thread."""
+
+    threadsafe_load = True
+
+    def __init__(self, frames, loads):
+        super().__init__(frames)
+        self.loads = loads
+
+    def load(self, i):
+        import threading
+
+        from ovmap.data.types import LazyImage
+
+        self.loads.append((i, threading.current_thread().name))
+        f = super().load(i)
+        rgb = f.rgb
+        return dataclasses.replace(f, rgb=LazyImage(tuple(rgb.shape[:2]), lambda: rgb))
+
+
+@pytest.mark.parametrize("threadsafe", [True, False])
+def test_frames_are_read_ahead_in_order(tiny_scene, threadsafe):
+    """Thread-safe sources are read by the read-ahead threads (and thread-safe segmenters run
+    there too; others in the caller's thread); batches come out in frame order, colour is never
+    decoded, and an error comes out at the frame that raised it."""
+    from ovmap.pipeline import iter_frame_batches
+
+    held = [tiny_scene.frames[i] for i in range(12)]
+    loads: list = []
+    scene = dataclasses.replace(tiny_scene, frames=_FileLikeSource(held, loads))
+    seg = _Recording(threadsafe)
+    batches = list(iter_frame_batches(scene, seg, batch_size=5))
+    names = [f.name for frames, _ in batches for f in frames]
+    assert names == [f.name for f in held] and [len(b[0]) for b in batches] == [5, 5, 2]
+    assert all(f.colour_is_lazy for frames, _ in batches for f in frames)
+    assert {t for _, t in loads} <= {f"ovmap-read_{i}" for i in range(2)}
+    on_reader = {t.startswith("ovmap-read") for t in seg.threads.values()}
+    assert on_reader == {threadsafe}
+    seg = _Recording(threadsafe, fail_at=held[7].name)
+    got = []
+    with pytest.raises(InputError, match=f"bad masks of frame {held[7].name}"):
+        for frames, _ in iter_frame_batches(scene, seg, batch_size=5):
+            got += [f.name for f in frames]
+    assert got == [f.name for f in held[:5]]  # the first batch came out, the second did not
+    serial = list(iter_frame_batches(scene, _Recording(threadsafe), batch_size=5, workers=0))
+    for (fa, ma), (fb, mb) in zip(batches, serial, strict=True):
+        assert [f.name for f in fa] == [f.name for f in fb]
+        assert all(torch.equal(x.labels, y.labels) for x, y in zip(ma, mb, strict=True))
+
+
+def test_lazy_colour_moves_with_the_frame():
+    from ovmap.data.types import LazyImage
+
+    decoded = []
+
+    def load():
+        decoded.append(1)
+        return torch.full((4, 6, 3), 7, dtype=torch.uint8)
+
+    f = Frame(
+        LazyImage((4, 6), load), torch.ones(2, 3), torch.eye(3), torch.eye(4), 0, rgb_K=torch.eye(3)
+    )
+    g = f.to("meta")
+    assert g.colour_is_lazy and g.color_size == (4, 6) and not decoded
+    assert g.rgb.device.type == "meta" and decoded == [1]
+    with pytest.raises(InputError, match="header said"):
+        _ = Frame(
+            LazyImage((5, 6), load),
+            torch.ones(2, 3),
+            torch.eye(3),
+            torch.eye(4),
+            0,
+            rgb_K=torch.eye(3),
+        ).rgb

@@ -10,3 +10,4 @@ defaults:
 mode: supplemented
 rule: paper
 cache_dir: ${cache_dir}
+backend: auto  # auto | numba | torch: the splat's CPU implementation (auto = numba on the CPU, torch ops on a GPU)

@@ -5,3 +5,4 @@ defaults:
   - _self_
 mode: synthetic
 cache_dir: ${cache_dir}
+backend: auto  # auto | numba | torch: the splat's CPU implementation (auto = numba on the CPU, torch ops on a GPU)

@@ -6,3 +6,4 @@ depth_tolerance: 0.03
 alpha: 1.0
 beta: 1.0
 min_points: 1
+backend: auto  # auto | numba | torch (auto = numba on the CPU, torch ops on a GPU)

@@ -7,3 +7,4 @@ dbscan_min_samples: 5
 min_points: 50
 knn_smoothing_k: 0
 knn_rule: majority  # majority (ours: self and unassigned neighbours vote) | released (the released code)
+dbscan_backend: auto  # auto = numba (voxel grid) | kdtree: the same clusters

@@ -435,6 +435,9 @@ class Masks2D:
 
     labels: Tensor
     scores: Tensor
+    grids: dict = field(default_factory=dict, init=False, repr=False, compare=False)
+    """Memo of ``labels`` moved onto other pixel grids (``ovmap.stages.lift.labels_on_depth_grid``
+    fills it, e.g. in the read-ahead threads), keyed by the grid's size and intrinsics."""
 
     def __post_init__(self) -> None:
         check_tensor("labels", self.labels, (None, None), (torch.int32,))

@@ -79,6 +79,7 @@ def render_synthetic_depth(
     close: bool = True,
     max_radius_px: int = 64,
     near: float = 0.05,
+    backend: str = "auto",
 ) -> Tensor:
     """The paper's synthetic depth I_d': the scene cloud splatted into B cameras.
 
@@ -92,8 +93,8 @@ def render_synthetic_depth(
     and with ``normals`` every pixel gets the depth of its winning point's tangent plane (no
     flat-splat bias on slanted floors and walls). On the synthetic ``scannet`` preset (2.9 cm
     mesh, 640×480) this agrees with ray-cast depth within 3 cm on ~97.7 % of the pixels, no
-    pixel stays empty, ~0.05 % come out more than 5 cm too far, and it takes ~10 ms a frame on
-    2 CPU cores (``benchmarks/bench_depth.py``); without closing and normals ~6 ms, 78 %.
+    pixel stays empty, ~0.05 % come out more than 5 cm too far; for the time a frame takes see
+    ``benchmarks/README.md`` (``benchmarks/bench_depth.py``).
 
     Args:
         points: (N, 3) float scene cloud P, metres.
@@ -107,6 +108,8 @@ def render_synthetic_depth(
         max_radius_px: largest splat radius in pixels (points nearer than
             ``fx · splat_scale · spacing / max_radius_px`` may leave gaps).
         near: points closer than this to the camera plane (metres) are not drawn.
+        backend: ``render_point_depth``'s ``auto`` (the numba kernel on the CPU), ``numba`` or
+            ``torch``.
 
     Returns:
         (B, H, W) float32 metres, 0 where no point of P projects.
@@ -137,6 +140,7 @@ def render_synthetic_depth(
         cull_back_faces=False,
         close=close,
         plane_depth=normals is not None,
+        backend=backend,
     )
     return render.depth
 

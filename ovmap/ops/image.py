@@ -11,6 +11,7 @@ from __future__ import annotations
 import threading
 from collections import OrderedDict
 
+import numpy as np
 import torch
 from torch import Tensor
 
@@ -68,8 +69,15 @@ def resample_labels(
         return out if batched else out[0]
     ks = _batch_K(K_src, b, "K_src")
     kd = _batch_K(K_dst, b, "K_dst")
-    flat, inside = zip(*(_warp_index(ks[i], kd[i], (h, w), (height, width)) for i in range(b)))
-    flat, inside = torch.stack(flat).to(device), torch.stack(inside).to(device)  # (B, HW)
+    warps = [_warp_index(ks[i], kd[i], (h, w), (height, width)) for i in range(b)]
+    if device.type == "cpu":  # numpy: no intra-op threads (this runs in read-ahead threads too)
+        src = lab.reshape(b, -1).numpy()
+        out = np.zeros((b, height * width), dtype=src.dtype)
+        for i, (flat, inside) in enumerate(warps):
+            np.copyto(out[i], np.take(src[i], flat.numpy()), where=inside.numpy())
+        out = torch.from_numpy(out).reshape(b, height, width)
+        return out if batched else out[0]
+    flat, inside = (torch.stack(x).to(device) for x in zip(*warps))  # (B, HW)
     out = torch.gather(lab.reshape(b, -1), 1, flat)
     out = torch.where(inside, out, torch.zeros_like(out)).reshape(b, height, width)
     return out if batched else out[0]

@@ -16,6 +16,7 @@ from ovmap.ops.depth import (
     supplement_depth,
 )
 from ovmap.ops.geometry import vertex_normals
+from ovmap.ops.render import BACKENDS
 
 MODES = ("raw", "synthetic", "supplemented")
 
@@ -47,6 +48,9 @@ class DepthStage:
             written: synthetic where raw is 0 or synthetic is 0) or ``fill_holes`` (the released
             code: synthetic only where raw is 0). Applied to the synthetic depth
             (``from_synthetic``), so a cache of it serves both rules; the other modes ignore it.
+        backend: how the splat runs (``ovmap.ops.render.render_point_depth``): ``auto`` (the
+            numba kernel on the CPU, tensor ops on a GPU), ``numba`` or ``torch`` (the tensor
+            ops on the CPU too: the splat as it was before the numba kernel).
 
     Example:
         >>> stage = DepthStage("raw")
@@ -65,6 +69,7 @@ class DepthStage:
         max_radius_px: int = 64,
         cache_dir: str | None = None,
         rule: str = "paper",
+        backend: str = "auto",
     ):
         if mode not in MODES:
             raise InputError(f"unknown depth mode {mode!r}; valid modes: {', '.join(MODES)}")
@@ -78,6 +83,9 @@ class DepthStage:
             )
         if int(max_radius_px) < 1:
             raise InputError(f"depth.max_radius_px must be >= 1; got {max_radius_px}")
+        if backend not in BACKENDS:
+            raise InputError(f"unknown depth.backend {backend!r}; valid: {', '.join(BACKENDS)}")
+        self.backend = backend
         self.mode = mode
         self.rule = rule
         self.spacing = spacing
@@ -106,17 +114,20 @@ class DepthStage:
 
     def cache_key(self) -> str:
         """What the synthetic depth of the prepared cloud depends on besides the cloud and the
-        cameras: the spacing, the splat settings and whether normals are used (after
-        ``prepare``). Not the mode or the rule: those are applied to the synthetic depth."""
-        return repr(
-            (
-                self._spacing,
-                self.splat_scale,
-                self.close,
-                self._normals is not None,
-                self.max_radius_px,
-            )
+        cameras: the spacing, the splat settings, whether normals are used (after ``prepare``)
+        and, on the CPU, the splat's implementation. Not the mode or the rule: those are
+        applied to the synthetic depth."""
+        key = (
+            self._spacing,
+            self.splat_scale,
+            self.close,
+            self._normals is not None,
+            self.max_radius_px,
         )
+        if self._points is not None and self._points.device.type == "cpu":
+            if self.backend != "torch":  # the numba kernel's renders are not the torch path's
+                key = (*key, "numba-f64")  # (caches of the torch path keep their old key)
+        return repr(key)
 
     def _cloud(self, points: Tensor) -> tuple[float, Tensor | None]:
         if not same_cloud(self._points, points):  # not prepared for this cloud: estimate now
@@ -156,6 +167,7 @@ class DepthStage:
             splat_scale=self.splat_scale,
             close=self.close,
             max_radius_px=self.max_radius_px,
+            backend=self.backend if points.device.type == "cpu" else "auto",
         )
 
     def from_synthetic(self, frames: list[Frame], synthetic: Tensor) -> Tensor:

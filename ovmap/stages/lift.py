@@ -32,10 +32,21 @@ from ovmap.ops.lift import (
 
 def labels_on_depth_grid(masks: Masks2D, frame: Frame) -> Tensor:
     """(H, W) labels of ``masks`` (colour grid) on ``frame``'s depth grid (pixel-centre aligned,
-    through the colour and depth intrinsics when the grids differ)."""
+    through the colour and depth intrinsics when the grids differ). The result is kept on
+    ``masks`` (``Masks2D.grids``), so the read-ahead threads can compute it beforehand."""
     if tuple(masks.labels.shape) == frame.image_size:
         return masks.labels
-    return resample_labels(masks.labels, frame.image_size, frame.color_K, frame.K)
+    key = (
+        frame.image_size,
+        tuple(frame.color_K.flatten().tolist()),
+        tuple(frame.K.flatten().tolist()),
+    )
+    hit = masks.grids.get(key)
+    if hit is None or hit.device != masks.labels.device:
+        hit = masks.grids[key] = resample_labels(
+            masks.labels, frame.image_size, frame.color_K, frame.K
+        )
+    return hit
 
 
 @dataclass
@@ -131,6 +142,8 @@ class LiftStage(_BatchLift):
         alpha: weight of the 2D pixel count in the mask score.
         beta: weight of the 3D point count in the mask score.
         min_points: masks attaching fewer points are dropped.
+        backend: ``auto`` (the numba kernel on the CPU, tensor ops on a GPU), ``numba`` or
+            ``torch`` (``ovmap.ops.lift.lift_masks_by_projection``).
     """
 
     def __init__(
@@ -139,9 +152,13 @@ class LiftStage(_BatchLift):
         alpha: float = 1.0,
         beta: float = 1.0,
         min_points: int = 1,
+        backend: str = "auto",
     ):
         if depth_tolerance <= 0:
             raise InputError(f"lift.depth_tolerance must be > 0 metres; got {depth_tolerance}")
+        if backend not in ("auto", "numba", "torch"):
+            raise InputError(f"unknown lift.backend {backend!r}; valid: auto, numba, torch")
+        self.backend = backend
         self.depth_tolerance = depth_tolerance
         self.alpha = alpha
         self.beta = beta
@@ -150,7 +167,10 @@ class LiftStage(_BatchLift):
     def _lift(
         self, points: Tensor, labels: Tensor, depth: Tensor, K: Tensor, c2w: Tensor
     ) -> LiftedMasks:
-        return lift_masks_by_projection(points, labels, depth, K, c2w, self.depth_tolerance)
+        backend = self.backend if points.device.type == "cpu" else "auto"
+        return lift_masks_by_projection(
+            points, labels, depth, K, c2w, self.depth_tolerance, backend=backend
+        )
 
 
 class UnprojectLiftStage(_BatchLift):

@@ -49,6 +49,8 @@ class PostprocessStage:
         knn_rule: ``majority`` (ours: the point itself and unassigned neighbours vote) or
             ``released`` (the released code: self left out, unassigned neighbours ignored, see
             ``ovmap.ops.postprocess.knn_smooth``).
+        dbscan_backend: ``auto`` / ``numba`` (a voxel-grid kernel) or ``kdtree`` (one k-d-tree
+            radius search; ``ovmap.ops.postprocess.split_disconnected``): the same clusters.
     """
 
     def __init__(
@@ -59,6 +61,7 @@ class PostprocessStage:
         min_points: int = 50,
         knn_smoothing_k: int = 0,
         knn_rule: str = "majority",
+        dbscan_backend: str = "auto",
     ):
         if dbscan_eps is not None and not dbscan_eps > 0:
             raise InputError(f"postprocess.dbscan_eps must be > 0 metres or None; got {dbscan_eps}")
@@ -84,6 +87,11 @@ class PostprocessStage:
             )
         self.knn_smoothing_k = knn_smoothing_k
         self.knn_rule = knn_rule
+        if dbscan_backend not in ("auto", "numba", "kdtree"):
+            raise InputError(
+                f"unknown postprocess.dbscan_backend {dbscan_backend!r}; valid: auto, numba, kdtree"
+            )
+        self.dbscan_backend = dbscan_backend
 
     def run(self, points: Tensor, point_group: Tensor) -> PostprocessResult:
         """Post-processes and tracks each final instance's input label.
@@ -101,6 +109,7 @@ class PostprocessStage:
                 self.dbscan_eps,
                 self.dbscan_min_samples,
                 self.dbscan_min_fraction,
+                backend=self.dbscan_backend,
             )
             source = instance_source(point_group, labels)  # (K',) piece → input label
         if self.knn_smoothing_k > 0:
