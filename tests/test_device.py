@@ -23,7 +23,7 @@ from ovmap.map import InstanceMap
 from ovmap.ops.superpoints import segment_mesh
 from ovmap.run import eval_scene_of, run
 from ovmap.synthetic import make_synthetic_scene
-from ovmap.testing import PIPELINE_VARIANTS, DeviceMismatch, FakeCudaTensor, fake_cuda
+from ovmap.testing import PIPELINE_VARIANTS, DeviceMismatch, FakeCudaTensor, fake_cuda, torch_ops
 from ovmap.utils.device import resolve_device
 
 register_configs()
@@ -131,7 +131,9 @@ def test_fake_cuda_catches_a_forgotten_device():
 @pytest.mark.slow
 @pytest.mark.parametrize("overrides", PIPELINE_VARIANTS, ids=lambda o: " ".join(o) or "ovmap_paper")
 def test_pipeline_on_fake_cuda_equals_cpu(scene, overrides):
-    cpu = _map(scene, *overrides)
+    """The simulated GPU runs the tensor ops: the CPU map it must equal is the one made with
+    them too (``torch_ops``: not the numba CPU kernels, which project in float64)."""
+    cpu = _map(scene, *torch_ops(overrides))
     with fake_cuda() as mode:
         gpu = _map(scene, "device=cuda", *overrides)
     assert mode.calls > 1000  # the stages really ran under the simulated device
@@ -144,7 +146,7 @@ def test_pipeline_on_fake_cuda_equals_cpu(scene, overrides):
 
 @pytest.mark.slow
 def test_main_job_on_fake_cuda_scores_like_cpu(tmp_path):
-    cfg = _cfg("export_benchmark=true", "export_ply=true")
+    cfg = _cfg(*torch_ops(["export_benchmark=true", "export_ply=true"]))
     ap_cpu = run(cfg, tmp_path / "cpu")
     with fake_cuda():
         ap_gpu = run(

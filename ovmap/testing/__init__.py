@@ -26,12 +26,31 @@ different code on a device: each depth mode and supplement rule, both lifts (and
 unprojection lift's released cleanup), each merge ratio, each superpoint source, kNN
 smoothing, the frame baseline and SAM3D as released (with and without its ensemble)."""
 
+
+
+def torch_ops(overrides: list[str]) -> list[str]:
+    """``overrides`` plus what makes a CPU run use the tensor ops a GPU runs, instead of the
+    numba CPU kernels (``depth.backend``, ``lift.backend``, ``postprocess.dbscan_backend``): a
+    CPU map to compare a GPU map with bit for bit. (The kernels project in float64, the tensor
+    ops in float32, so the two differ at a few pixel-boundary points.)
+
+    Example:
+        >>> torch_ops(["lift=unproject"])
+        ['lift=unproject', 'depth.backend=torch', 'postprocess.dbscan_backend=kdtree']
+    """
+    extra = ["depth.backend=torch", "postprocess.dbscan_backend=kdtree"]
+    if not any(o.startswith("lift=unproject") for o in overrides):
+        extra.insert(1, "lift.backend=torch")
+    return [*overrides, *extra]
+
+
 __all__ = [
     "PIPELINE_VARIANTS",
     "DeviceMismatch",
     "FakeCuda",
     "FakeCudaTensor",
     "fake_cuda",
+    "torch_ops",
     "upscale_colour",
     "write_folder_scene",
     "write_replica_scene",
