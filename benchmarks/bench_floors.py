@@ -11,8 +11,10 @@ hand, with nothing else around it:
 - **post-process** (the voted map): every instance point's neighbour count within ``eps``, by
   scipy's k-d tree (``query_ball_point(return_length=True)``, both cores): the core-point test
   that any DBSCAN has to make.
-- **superpoints** (the mesh): sorting the mesh's edge weights (``np.sort`` of 3 per face),
-  the step Felzenszwalb's segmentation is built on.
+- **superpoints** (the mesh): Felzenszwalb's own two steps on the mesh's edge weights, the
+  stable sort of the 3 weights per face (``np.argsort(kind="stable")``: equal weights keep face
+  order) and the one union-find pass over the sorted edges; computing the weights, the normals
+  and the checks around them is what the stage adds.
 - and the machine's memory copy bandwidth (``np.copyto`` of 256 MB) for scale.
 
 Every figure is the best of ``--repeat`` runs. Prints a table and writes JSON.
@@ -54,7 +56,12 @@ def main() -> None:
     from scipy.spatial import cKDTree
 
     from ovmap.ops.lift_numba import attach_visible, label_histogram
-    from ovmap.ops.superpoints import segment_mesh
+    from ovmap.ops.superpoints import (
+        _edges_numba,
+        _felzenszwalb_roots,
+        _normals_np,
+        segment_mesh,
+    )
     from ovmap.pipeline import iter_frame_batches
     from ovmap.stages.lift import groups_per_frame, labels_on_depth_grid
 
@@ -141,8 +148,17 @@ def main() -> None:
     sp = lambda: segment_mesh(points, faces, 0.05, 20)  # noqa: E731
     sp()
     sp_s = _best(sp, args.repeat)
-    weights = np.random.default_rng(0).random(3 * faces.shape[0]).astype(np.float32)
-    sp_floor_s = _best(lambda: np.sort(weights), args.repeat)
+    p_np, normals = _normals_np(points, faces)
+    a, b_, wts = _edges_numba(p_np, np.ascontiguousarray(faces.numpy()), normals)
+
+    def sp_floor() -> None:
+        order = np.argsort(wts, kind="stable")
+        _felzenszwalb_roots(
+            p_np.shape[0], a[order], b_[order], wts[order], wts.dtype.type(0.05), 20
+        )
+
+    sp_floor()
+    sp_floor_s = _best(sp_floor, args.repeat)
 
     # ---- memory bandwidth for scale
     src = np.ones(2**25, np.float64)  # 256 MB
@@ -153,7 +169,7 @@ def main() -> None:
     rows = [
         ("lift, per frame", lift_s, lift_floor_s, "project + read depth/label under each point; label histogram"),
         ("post-process, scene", post_s, post_floor_s, f"neighbour counts within {eps} m (k-d tree, 2 threads)"),
-        ("superpoints, scene", sp_s, sp_floor_s, "sort of the mesh's edge weights"),
+        ("superpoints, scene", sp_s, sp_floor_s, "stable sort of the edge weights + union-find pass"),
     ]  # fmt: skip
     print(
         f"scene {info['scene']}: {n} vertices, {faces.shape[0]} faces, "

@@ -15,7 +15,7 @@ import numba
 import numpy as np
 
 
-@numba.njit(cache=True, nogil=True)
+@numba.njit(cache=True, nogil=True, error_model="numpy")
 def _find(parent, i):
     root = i
     while parent[root] != root:
@@ -25,7 +25,7 @@ def _find(parent, i):
     return root
 
 
-@numba.njit(cache=True, nogil=True)
+@numba.njit(cache=True, nogil=True, error_model="numpy")
 def dbscan_pieces(xyz, inst, eps, min_samples):
     """(n,) int64 piece of every point, -1 = noise; a piece is a DBSCAN cluster and is
     numbered by its lowest core point (the representative of its union-find set).

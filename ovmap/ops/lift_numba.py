@@ -14,7 +14,7 @@ import numba
 import numpy as np
 
 
-@numba.njit(cache=True, nogil=True)
+@numba.njit(cache=True, nogil=True, error_model="numpy")
 def label_histogram(labels, num_labels):
     """(B, num_labels) int64 pixel count of every label in each of B label images.
 
@@ -30,7 +30,7 @@ def label_histogram(labels, num_labels):
     return out
 
 
-@numba.njit(cache=True, nogil=True)
+@numba.njit(cache=True, nogil=True, error_model="numpy")
 def attach_visible(
     points, R, t, fx, fy, cx, cy, depth, labels, h, w, tolerance, point_out, label_out
 ):

@@ -31,7 +31,7 @@ EMPTY = np.iinfo(np.int64).max  # the key of "no point" (larger than every key)
 _LOW = 0xFFFFFFFF
 
 
-@numba.njit(cache=True, nogil=True)
+@numba.njit(cache=True, nogil=True, error_model="numpy")
 def _level_code(r: int) -> int:
     """0 for radius 0, else 1 + log2(r) (r a power of two)."""
     code = 0
@@ -41,7 +41,7 @@ def _level_code(r: int) -> int:
     return code
 
 
-@numba.njit(cache=True, nogil=True)
+@numba.njit(cache=True, nogil=True, error_model="numpy")
 def _pass(buf, hc, wc, a, tmp, take_max, box):
     """``x[i] = op(x[i], x[i + a])`` along W, then along H, in place on ``buf[:hc, :wc]``.
 
@@ -80,7 +80,7 @@ def _pass(buf, hc, wc, a, tmp, take_max, box):
     box[3] = x1
 
 
-@numba.njit(cache=True, nogil=True)
+@numba.njit(cache=True, nogil=True, error_model="numpy")
 def _plan(levels, nlev):
     """(nlev, 64) pass offsets run after inserting each level (ascending), wide ones first,
     -1 padded: ``ovmap.ops.render._pass_plan`` for the cascade's levels."""
@@ -98,7 +98,7 @@ def _plan(levels, nlev):
     return plan
 
 
-@numba.njit(cache=True, nogil=True)
+@numba.njit(cache=True, nogil=True, error_model="numpy")
 def _cascade_levels(levels, counts, nlev, h, w):
     """How many of the ascending ``levels`` the pass cascade draws; the rest (the largest) are
     drawn window by window. A level goes direct when its ``counts`` windows cost fewer pixel
@@ -118,7 +118,7 @@ def _cascade_levels(levels, counts, nlev, h, w):
     return keep
 
 
-@numba.njit(cache=True, nogil=True)
+@numba.njit(cache=True, nogil=True, error_model="numpy")
 def splat_frame(
     points,  # (N, 3) float32 world points
     R,  # (3, 3) float64 camera-to-world rotation

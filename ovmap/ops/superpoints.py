@@ -138,9 +138,9 @@ def _running_mean_normals(num_vertices: int, faces: np.ndarray, face_n: np.ndarr
 
 
 def _normals_np(points: Tensor, faces: Tensor) -> tuple[np.ndarray, np.ndarray]:
-    p = points.detach().cpu().numpy()
-    f = faces.detach().cpu().numpy()
-    return p, _running_mean_normals(p.shape[0], f, _face_unit_normals(p, f))
+    p = np.ascontiguousarray(points.detach().cpu().numpy())
+    f = np.ascontiguousarray(faces.detach().cpu().numpy())
+    return p, _running_mean_normals(p.shape[0], f, _face_unit_normals_numba(p, f))
 
 
 def segmentator_vertex_normals(points: Tensor, faces: Tensor) -> Tensor:
@@ -180,6 +180,56 @@ def _edges_np(p: np.ndarray, faces: np.ndarray, normals: np.ndarray) -> tuple[np
     weight = 1 - dot
     weight = np.where(dot2 > 0, weight * weight, weight)
     return a, b, weight
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def _edge_weight(p, normals, u, v, one):
+    """One directed edge's weight, op for op as ``_edges_np``."""
+    dx, dy, dz = p[v, 0] - p[u, 0], p[v, 1] - p[u, 1], p[v, 2] - p[u, 2]
+    length = np.sqrt(dx * dx + dy * dy + dz * dz)
+    dx, dy, dz = dx / length, dy / length, dz / length  # 0 length: NaN, never convex
+    dot = normals[u, 0] * normals[v, 0] + normals[u, 1] * normals[v, 1]
+    dot = dot + normals[u, 2] * normals[v, 2]
+    dot2 = normals[v, 0] * dx + normals[v, 1] * dy
+    dot2 = dot2 + normals[v, 2] * dz
+    w = one - dot
+    return w * w if dot2 > 0 else w
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def _edges_numba(p, faces, normals):
+    """``_edges_np`` in one pass: the same float ops in the same order (bit-identical weights,
+    tested), without its nine (3F, 3) temporaries."""
+    f = faces.shape[0]
+    a = np.empty(3 * f, np.int64)
+    b = np.empty(3 * f, np.int64)
+    weight = np.empty(3 * f, p.dtype)
+    one = p.dtype.type(1)
+    for i in range(f):
+        v0, v1, v2 = faces[i, 0], faces[i, 1], faces[i, 2]
+        a[3 * i], b[3 * i] = v0, v1
+        a[3 * i + 1], b[3 * i + 1] = v0, v2
+        a[3 * i + 2], b[3 * i + 2] = v2, v1
+        weight[3 * i] = _edge_weight(p, normals, v0, v1, one)
+        weight[3 * i + 1] = _edge_weight(p, normals, v0, v2, one)
+        weight[3 * i + 2] = _edge_weight(p, normals, v2, v1, one)
+    return a, b, weight
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def _face_unit_normals_numba(p, faces):
+    """``_face_unit_normals`` in one pass, op for op (bit-identical, tested)."""
+    out = np.empty((faces.shape[0], 3), p.dtype)
+    for i in range(faces.shape[0]):
+        i0, i1, i2 = faces[i, 0], faces[i, 1], faces[i, 2]
+        ux, uy, uz = p[i1, 0] - p[i0, 0], p[i1, 1] - p[i0, 1], p[i1, 2] - p[i0, 2]
+        vx, vy, vz = p[i2, 0] - p[i0, 0], p[i2, 1] - p[i0, 1], p[i2, 2] - p[i0, 2]
+        cx = uy * vz - uz * vy
+        cy = uz * vx - ux * vz
+        cz = ux * vy - uy * vx
+        length = np.sqrt(cx * cx + cy * cy + cz * cz)
+        out[i, 0], out[i, 1], out[i, 2] = cx / length, cy / length, cz / length
+    return out
 
 
 def segmentator_edges(points: Tensor, faces: Tensor) -> MeshEdges:
@@ -327,7 +377,8 @@ def segment_mesh(
     if isinstance(seg_min_verts, bool) or not isinstance(seg_min_verts, int) or seg_min_verts < 0:
         raise InputError(f"seg_min_verts must be an int >= 0; got {seg_min_verts!r}")
     p, normals = _normals_np(points, faces)
-    a, b, w = _edges_np(p, faces.detach().cpu().numpy(), normals)  # (3F,) each
+    face_np = np.ascontiguousarray(faces.detach().cpu().numpy())
+    a, b, w = _edges_numba(np.ascontiguousarray(p), face_np, normals)  # (3F,) each
     order = np.argsort(w, kind="stable")  # ties keep face order: our tie rule
     roots = _felzenszwalb_roots(
         p.shape[0], a[order], b[order], w[order], w.dtype.type(k_thresh), int(seg_min_verts)

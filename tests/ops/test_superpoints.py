@@ -371,3 +371,27 @@ def test_stage_rejects_bad_settings():
     with pytest.raises(InputError, match="seg_min_verts"):
         SuperpointStage(seg_min_verts=-1)
     assert "k_thresh=0.05" in repr(SuperpointStage())
+
+
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+def test_numba_face_normals_and_edge_weights_are_bit_identical(dtype):
+    """The one-pass numba kernels segment_mesh runs against the op-for-op numpy versions (the
+    Segmentator's float order), on a synthetic room: bit for bit (consistency)."""
+    from ovmap.ops.superpoints import (
+        _edges_np,
+        _edges_numba,
+        _face_unit_normals,
+        _face_unit_normals_numba,
+        _running_mean_normals,
+    )
+    from ovmap.synthetic import make_synthetic_scene
+
+    scene = make_synthetic_scene("tiny", seed=4)
+    p = np.ascontiguousarray(scene.points.numpy().astype(dtype))
+    f = np.ascontiguousarray(scene.faces.numpy())
+    f[0] = [f[0, 0], f[0, 0], f[0, 1]]  # a degenerate face: NaN normal, skipped
+    face_n = _face_unit_normals(p, f)
+    assert np.array_equal(face_n, _face_unit_normals_numba(p, f), equal_nan=True)
+    normals = _running_mean_normals(p.shape[0], f, face_n)
+    for x, y in zip(_edges_np(p, f, normals), _edges_numba(p, f, normals), strict=True):
+        assert x.dtype == y.dtype and np.array_equal(x, y, equal_nan=True)
