@@ -27,7 +27,6 @@ unprojection lift's released cleanup), each merge ratio, each superpoint source,
 smoothing, the frame baseline and SAM3D as released (with and without its ensemble)."""
 
 
-
 def torch_ops(overrides: list[str]) -> list[str]:
     """``overrides`` plus what makes a CPU run use the tensor ops a GPU runs, instead of the
     numba CPU kernels (``depth.backend``, ``lift.backend``, ``postprocess.dbscan_backend``): a
