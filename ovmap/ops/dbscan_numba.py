@@ -26,6 +26,13 @@ def _find(parent, i):
 
 
 @numba.njit(cache=True, nogil=True, error_model="numpy")
+def _d2(xyz, i, j):
+    """Squared distance of points i and j, summed in the order x, y, z."""
+    dx, dy, dz = xyz[i, 0] - xyz[j, 0], xyz[i, 1] - xyz[j, 1], xyz[i, 2] - xyz[j, 2]
+    return dx * dx + dy * dy + dz * dz
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")
 def dbscan_pieces(xyz, inst, eps, min_samples):
     """(n,) int64 piece of every point, -1 = noise; a piece is a DBSCAN cluster and is
     numbered by its lowest core point (the representative of its union-find set).
@@ -94,9 +101,7 @@ def dbscan_pieces(xyz, inst, eps, min_samples):
             if cc < 0:
                 break
             for q in range(starts[cc], starts[cc + 1]):
-                j = order[q]
-                dx, dy, dz = xyz[i, 0] - xyz[j, 0], xyz[i, 1] - xyz[j, 1], xyz[i, 2] - xyz[j, 2]
-                if dx * dx + dy * dy + dz * dz <= eps2:
+                if _d2(xyz, i, order[q]) <= eps2:
                     count[i] += 1
     core = count >= min_samples
     # 2. clusters: union-find over core-core neighbour pairs; the root is the lowest index
@@ -113,8 +118,7 @@ def dbscan_pieces(xyz, inst, eps, min_samples):
                 j = order[q]
                 if j <= i or not core[j]:
                     continue
-                dx, dy, dz = xyz[i, 0] - xyz[j, 0], xyz[i, 1] - xyz[j, 1], xyz[i, 2] - xyz[j, 2]
-                if dx * dx + dy * dy + dz * dz <= eps2:
+                if _d2(xyz, i, j) <= eps2:
                     a, b = _find(parent, i), _find(parent, j)
                     if a < b:
                         parent[b] = a
@@ -138,8 +142,7 @@ def dbscan_pieces(xyz, inst, eps, min_samples):
                 j = order[q]
                 if not core[j]:
                     continue
-                dx, dy, dz = xyz[i, 0] - xyz[j, 0], xyz[i, 1] - xyz[j, 1], xyz[i, 2] - xyz[j, 2]
-                d2 = dx * dx + dy * dy + dz * dz
+                d2 = _d2(xyz, i, j)
                 if d2 <= eps2:
                     d = np.sqrt(d2)
                     if d < best_d or (d == best_d and j < best):

@@ -42,6 +42,19 @@ def _level_code(r: int) -> int:
 
 
 @numba.njit(cache=True, nogil=True, error_model="numpy")
+def _fold(row, src, t, n, take_max):
+    """``row[x] = op(row[x], src[x])`` for x < n, through the scratch ``t`` (src may overlap row)."""
+    for x in range(n):
+        t[x] = src[x]
+    if take_max:
+        for x in range(n):
+            row[x] = max(row[x], t[x])
+    else:
+        for x in range(n):
+            row[x] = min(row[x], t[x])
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")
 def _pass(buf, hc, wc, a, tmp, take_max, box):
     """``x[i] = op(x[i], x[i + a])`` along W, then along H, in place on ``buf[:hc, :wc]``.
 
@@ -55,25 +68,9 @@ def _pass(buf, hc, wc, a, tmp, take_max, box):
     n = max(x1 - x0, 0)
     t = tmp[:n]  # rows are sliced so that loops start at 0: numba then skips negative-index
     for y in range(y0, y1):  # wraparound and LLVM vectorizes
-        row, src = buf[y, x0:x1], buf[y, x0 + a : x1 + a]
-        for x in range(n):
-            t[x] = src[x]
-        if take_max:
-            for x in range(n):
-                row[x] = max(row[x], t[x])
-        else:
-            for x in range(n):
-                row[x] = min(row[x], t[x])
+        _fold(buf[y, x0:x1], buf[y, x0 + a : x1 + a], t, n, take_max)
     for y in range(max(y0 - a, 0), min(y1, hc - a)):
-        row, below = buf[y, x0:x1], buf[y + a, x0:x1]
-        for x in range(n):
-            t[x] = below[x]
-        if take_max:
-            for x in range(n):
-                row[x] = max(row[x], t[x])
-        else:
-            for x in range(n):
-                row[x] = min(row[x], t[x])
+        _fold(buf[y, x0:x1], buf[y + a, x0:x1], t, n, take_max)
     box[0] = max(y0 - a, 0)
     box[1] = min(box[1], hc - a)
     box[2] = x0
