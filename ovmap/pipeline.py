@@ -96,14 +96,17 @@ def iter_frame_batches(
     threaded = workers > 0 and scene.frames.threadsafe_load
     segment_ahead = threaded and segmenter.threadsafe
 
-    def read(i: int) -> tuple[Frame, Masks2D | None]:
+    def read(i: int) -> tuple[Frame, bool, Masks2D | None]:
         frame = scene.frames[i]
-        if not frame.depth.numpy().any() or not segment_ahead:  # depth >= 0: any() = valid
-            return frame, None
+        depth = frame.depth
+        # numpy on the CPU: torch ops here would start intra-op threads in every reader thread
+        valid = bool((depth.numpy() > 0).any() if depth.device.type == "cpu" else (depth > 0).any())
+        if not valid or not segment_ahead:
+            return frame, valid, None
         masks = segmenter(frame)
         if masks.labels.device.type == "cpu":
             labels_on_depth_grid(masks, frame)  # kept on the masks for the lift
-        return frame, masks
+        return frame, valid, masks
 
     skipped: list[str] = []
     frames: list[Frame] = []
@@ -116,13 +119,13 @@ def iter_frame_batches(
     try:
         for i in progress(range(n), desc=scene.name, unit="frame", enabled=bar, leave=False):
             if pool is None:
-                frame, m = read(i)
+                frame, valid, m = read(i)
             else:
                 while submitted < n and submitted < i + 2 * batch_size:
                     ahead.append(pool.submit(read, submitted))
                     submitted += 1
-                frame, m = ahead.popleft().result()
-            if not frame.depth.numpy().any():
+                frame, valid, m = ahead.popleft().result()
+            if not valid:
                 skipped.append(frame.name)
             else:
                 m = segmenter(frame) if m is None else m
