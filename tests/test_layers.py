@@ -30,7 +30,7 @@ LAYERS: tuple[tuple[str, ...], ...] = (
     ("ovmap.stages",),
     ("ovmap.caches",),
     ("ovmap.map", "ovmap.embed", "ovmap.query"),
-    ("ovmap.pipeline",),
+    ("ovmap.pipeline", "ovmap.live"),
     ("ovmap.export", "ovmap.viz", "ovmap.semantic"),
     ("ovmap.config",),
     ("ovmap.run_folder", "ovmap.job", "ovmap.run", "ovmap.query_cli", "ovmap.superpoints_cli"),
