@@ -254,7 +254,8 @@ class OVMapPipeline:
         merge: the OR-rule tree merge (OR eq. 2, merge rule eq. 3), another ratio
             (``min_ratio``, ``iou``), or none (not SAM3D's own released merge, ``merge=sam3d``:
             that runs in ``SAM3DPipeline``).
-        superpoints: mesh segments voted on (Felzenszwalb, precomputed, none).
+        superpoints: segments voted on (Felzenszwalb on the mesh or on the cloud, precomputed,
+            none).
         vote: dominant-group voting inside each superpoint (eq. 4).
         postprocess: DBSCAN split, small-instance removal, optional kNN smoothing.
         batch_size: frames lifted together.

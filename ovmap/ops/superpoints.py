@@ -48,6 +48,7 @@ from typing import NamedTuple
 import numba
 import numpy as np
 import torch
+from scipy.spatial import cKDTree
 from torch import Tensor
 
 from ovmap.errors import InputError
@@ -382,6 +383,92 @@ def segment_mesh(
     order = np.argsort(w, kind="stable")  # ties keep face order: our tie rule
     roots = _felzenszwalb_roots(
         p.shape[0], a[order], b[order], w[order], w.dtype.type(k_thresh), int(seg_min_verts)
+    )
+    seg = torch.from_numpy(roots).to(points.device)
+    return relabel_segments(seg) if relabel else seg
+
+
+def cloud_normals(points: Tensor, knn: int = 16) -> Tensor:
+    """(N, 3) unoriented unit normals of a bare cloud: the direction of least variance of each
+    point's ``knn`` nearest neighbours (itself included), float64 PCA.
+
+    Example:
+        >>> g = torch.stack(torch.meshgrid(torch.arange(5.0), torch.arange(5.0), indexing="ij"), -1)
+        >>> pts = torch.cat([g.reshape(-1, 2), torch.zeros(25, 1)], 1)
+        >>> cloud_normals(pts, 8)[12].abs().tolist()
+        [0.0, 0.0, 1.0]
+    """
+    xyz = points.detach().cpu().to(torch.float64).numpy()
+    n = xyz.shape[0]
+    k = min(int(knn), n)
+    _, nbr = cKDTree(xyz).query(xyz, k=k)  # (N, k), the point itself first
+    nbr = nbr.reshape(n, k)
+    local = xyz[nbr] - xyz[nbr].mean(axis=1, keepdims=True)  # (N, k, 3)
+    cov = np.einsum("nki,nkj->nij", local, local)  # (N, 3, 3)
+    _, vecs = np.linalg.eigh(cov)  # ascending eigenvalues
+    return torch.from_numpy(np.ascontiguousarray(vecs[:, :, 0])).to(points.device)
+
+
+def segment_cloud(
+    points: Tensor,
+    knn: int = 16,
+    k_thresh: float = 0.05,
+    seg_min_verts: int = 20,
+    relabel: bool = True,
+) -> Tensor:
+    """Felzenszwalb superpoints of a bare cloud (no mesh): the Segmentator's graph segmentation
+    on a k-nearest-neighbour graph with PCA normals (``superpoints=felzenszwalb_cloud``).
+
+    Edges join every point to its ``knn`` nearest neighbours (each pair once). Their weight is
+    ``1 - |n_i · n_j|``: PCA normals have no sign, so unlike the mesh's ``segment_mesh`` there
+    is no convexity term (the Segmentator squares the weight of convex edges). Edges are sorted
+    stably (ties keep (i, j) order) and merged exactly as ``segment_mesh`` merges them
+    (``k_thresh``, ``seg_min_verts``).
+
+    Args:
+        points: (N, 3) float cloud, metres.
+        knn: neighbours per point, for the normals and the graph (>= 2).
+        k_thresh: Felzenszwalb's k.
+        seg_min_verts: segments smaller than this are merged into a neighbour.
+        relabel: contiguous ids 0..S-1 in order of first appearance (else root point indices).
+
+    Returns:
+        (N,) int64 segment id per point, on ``points``' device.
+
+    Raises:
+        InputError: a badly shaped or non-finite cloud, or bad parameters.
+
+    Example:
+        >>> g = torch.stack(torch.meshgrid(torch.arange(6.0), torch.arange(6.0), indexing="ij"), -1)
+        >>> flat = torch.cat([g.reshape(-1, 2) * 0.02, torch.zeros(36, 1)], 1)
+        >>> wall = flat[:, [0, 2, 1]] + torch.tensor([0.0, 0.3, 0.0])  # a second plane, turned
+        >>> seg = segment_cloud(torch.cat([flat, wall]), knn=8, seg_min_verts=5)
+        >>> len(set(seg[:36].tolist())), len(set(seg[36:].tolist())), seg[0] != seg[36]
+        (1, 1, tensor(True))
+    """
+    if points.ndim != 2 or points.shape[1] != 3 or not bool(torch.isfinite(points).all()):
+        raise InputError(f"points must be a finite (N, 3) cloud; got {tuple(points.shape)}")
+    if isinstance(knn, bool) or not isinstance(knn, int) or knn < 2:
+        raise InputError(f"knn must be an int >= 2; got {knn!r}")
+    if not (isinstance(k_thresh, int | float) and math.isfinite(k_thresh) and k_thresh >= 0):
+        raise InputError(f"k_thresh must be a finite number >= 0; got {k_thresh!r}")
+    if isinstance(seg_min_verts, bool) or not isinstance(seg_min_verts, int) or seg_min_verts < 0:
+        raise InputError(f"seg_min_verts must be an int >= 0; got {seg_min_verts!r}")
+    n = points.shape[0]
+    if n < 2:
+        return torch.zeros(n, dtype=torch.int64, device=points.device)
+    xyz = points.detach().cpu().to(torch.float64).numpy()
+    k = min(knn + 1, n)
+    _, nbr = cKDTree(xyz).query(xyz, k=k)  # (N, k), the point itself first
+    normals = cloud_normals(points.detach().cpu(), knn).numpy()
+    i = np.repeat(np.arange(n), k - 1)
+    j = nbr.reshape(n, k)[:, 1:].reshape(-1)
+    pair = np.unique(np.minimum(i, j) * n + np.maximum(i, j))  # each pair once, sorted
+    a, b = pair // n, pair % n
+    weight = (1.0 - np.abs((normals[a] * normals[b]).sum(1))).astype(np.float32)
+    order = np.argsort(weight, kind="stable")
+    roots = _felzenszwalb_roots(
+        n, a[order], b[order], weight[order], np.float32(k_thresh), int(seg_min_verts)
     )
     seg = torch.from_numpy(roots).to(points.device)
     return relabel_segments(seg) if relabel else seg

@@ -10,9 +10,9 @@ from torch import Tensor
 
 from ovmap.data.types import Scene
 from ovmap.errors import InputError
-from ovmap.ops.superpoints import relabel_segments, segment_mesh
+from ovmap.ops.superpoints import relabel_segments, segment_cloud, segment_mesh
 
-SUPERPOINT_METHODS = ("felzenszwalb", "precomputed", "none")
+SUPERPOINT_METHODS = ("felzenszwalb", "felzenszwalb_cloud", "precomputed", "none")
 
 
 @dataclass
@@ -39,11 +39,15 @@ class SuperpointStage:
 
     Args:
         method: ``felzenszwalb`` segments the scene's mesh like ScanNet's Segmentator
-            (``ovmap.ops.superpoints.segment_mesh``); ``precomputed`` takes the scene's own
+            (``ovmap.ops.superpoints.segment_mesh``); ``felzenszwalb_cloud`` segments the cloud
+            without a mesh, on a ``knn`` nearest-neighbour graph with PCA normals
+            (``segment_cloud``: for clouds without faces, and for live maps grown from the
+            frames); ``precomputed`` takes the scene's own
             segments (ScanNet's ``segs.json``, ``scene.superpoints``); ``none`` makes every
             point its own superpoint (voting then keeps the merged groups as they are).
         k_thresh: Felzenszwalb's k (``felzenszwalb`` only); OV-MAP uses 0.05.
-        seg_min_verts: minimum segment size in vertices (``felzenszwalb`` only).
+        seg_min_verts: minimum segment size in vertices (both Felzenszwalb methods).
+        knn: neighbours per point of ``felzenszwalb_cloud``'s graph and normals.
 
     Raises:
         InputError: unknown method (the message lists the valid ones) or bad parameters.
@@ -60,7 +64,11 @@ class SuperpointStage:
     """
 
     def __init__(
-        self, method: str = "felzenszwalb", k_thresh: float = 0.05, seg_min_verts: int = 20
+        self,
+        method: str = "felzenszwalb",
+        k_thresh: float = 0.05,
+        seg_min_verts: int = 20,
+        knn: int = 16,
     ):
         if method not in SUPERPOINT_METHODS:
             raise InputError(
@@ -76,9 +84,12 @@ class SuperpointStage:
             raise InputError(
                 f"superpoints.seg_min_verts must be an int >= 0; got {seg_min_verts!r}"
             )
+        if isinstance(knn, bool) or not isinstance(knn, int) or knn < 2:
+            raise InputError(f"superpoints.knn must be an int >= 2; got {knn!r}")
         self.method = method
         self.k_thresh = float(k_thresh)
         self.seg_min_verts = seg_min_verts
+        self.knn = knn
 
     def run(self, scene: Scene) -> Superpoints:
         """The scene's ``Superpoints`` (ids and S)."""
@@ -91,12 +102,15 @@ class SuperpointStage:
             if scene.faces is None or scene.faces.numel() == 0:
                 raise InputError(
                     f"scene {scene.name}: superpoints=felzenszwalb needs a mesh with faces; this "
-                    "scene has a bare cloud (no faces); use superpoints=precomputed or none",
+                    "scene has a bare cloud (no faces); use superpoints=felzenszwalb_cloud, "
+                    "precomputed or none",
                     path=scene.meta.get("mesh"),
                 )
             return segment_mesh(
                 scene.points, scene.faces, self.k_thresh, self.seg_min_verts, relabel=True
             )
+        if self.method == "felzenszwalb_cloud":
+            return segment_cloud(scene.points, self.knn, self.k_thresh, self.seg_min_verts)
         if self.method == "precomputed":
             if scene.superpoints is None:
                 raise InputError(
@@ -108,5 +122,5 @@ class SuperpointStage:
     def __repr__(self) -> str:
         return (
             f"SuperpointStage(method={self.method!r}, k_thresh={self.k_thresh}, "
-            f"seg_min_verts={self.seg_min_verts})"
+            f"seg_min_verts={self.seg_min_verts}, knn={self.knn})"
         )

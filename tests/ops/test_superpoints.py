@@ -364,8 +364,12 @@ def test_stage_precomputed_and_none():
 def test_stage_rejects_bad_settings():
     from ovmap.stages.superpoints import SuperpointStage
 
-    with pytest.raises(InputError, match="felzenszwalb, precomputed, none; got 'slic'"):
+    with pytest.raises(
+        InputError, match="felzenszwalb, felzenszwalb_cloud, precomputed, none; got 'slic'"
+    ):
         SuperpointStage("slic")
+    with pytest.raises(InputError, match="knn"):
+        SuperpointStage("felzenszwalb_cloud", knn=1)
     with pytest.raises(InputError, match="k_thresh"):
         SuperpointStage(k_thresh=float("nan"))
     with pytest.raises(InputError, match="seg_min_verts"):
@@ -395,3 +399,58 @@ def test_numba_face_normals_and_edge_weights_are_bit_identical(dtype):
     normals = _running_mean_normals(p.shape[0], f, face_n)
     for x, y in zip(_edges_np(p, f, normals), _edges_numba(p, f, normals), strict=True):
         assert x.dtype == y.dtype and np.array_equal(x, y, equal_nan=True)
+
+
+def test_cloud_superpoints_follow_the_objects_of_a_room():
+    """``segment_cloud`` on the synthetic room's bare cloud: segments rarely straddle two GT
+    instances (purity), there are far fewer of them than points, and it is deterministic."""
+    from ovmap.ops.superpoints import segment_cloud
+    from ovmap.synthetic import make_synthetic_scene
+
+    scene = make_synthetic_scene("tiny", seed=0)
+    seg = segment_cloud(scene.points, knn=16, k_thresh=0.05, seg_min_verts=20)
+    gt = scene.gt.instance_ids
+    assert seg.shape == gt.shape and int(seg.min()) == 0
+    num = int(seg.max()) + 1
+    assert 20 < num < scene.num_points // 20
+    pair, count = torch.unique(seg * (int(gt.max()) + 1) + gt, return_counts=True)
+    majority = torch.zeros(num, dtype=torch.int64).scatter_reduce_(
+        0, pair // (int(gt.max()) + 1), count, reduce="amax"
+    )
+    assert float(majority.sum()) / scene.num_points > 0.9  # points in their segment's majority
+    assert torch.equal(seg, segment_cloud(scene.points, knn=16, k_thresh=0.05, seg_min_verts=20))
+    with pytest.raises(InputError, match="knn"):
+        segment_cloud(scene.points, knn=1)
+
+
+def test_cloud_superpoints_stage_and_pipeline_on_a_bare_cloud():
+    """``superpoints=felzenszwalb_cloud`` maps a scene without faces (where ``felzenszwalb``
+    refuses) far better than no superpoints. (On this scene it stays below the mesh's: AP50
+    0.44 against 0.61; ``superpoints=none`` gives 0.13.)"""
+    import dataclasses
+
+    from hydra import compose, initialize_config_dir
+    from hydra.utils import instantiate
+
+    from eval import evaluate, get_benchmark
+    from ovmap.config import CONF_DIR, register_configs
+    from ovmap.run import eval_scene_of
+    from ovmap.synthetic import make_synthetic_scene
+
+    register_configs()
+    scene = make_synthetic_scene("tiny", seed=0)
+    bare = dataclasses.replace(scene, faces=None)
+    aps = {}
+    for name, method in (("none", "none"), ("cloud", "felzenszwalb_cloud")):
+        with initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):
+            cfg = compose("config", ["experiment=ovmap_paper", f"superpoints={method}"])
+        imap = instantiate(cfg.pipeline).run(bare, instantiate(cfg.segmenter))
+        res = evaluate(
+            [eval_scene_of(imap, bare.gt.instance_ids, True)], get_benchmark("class_agnostic")
+        )
+        aps[name] = res.summary()["ap50"]
+    assert aps["cloud"] > 0.35 and aps["cloud"] > aps["none"] + 0.2, aps
+    with initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):
+        cfg = compose("config", ["experiment=ovmap_paper"])
+    with pytest.raises(InputError, match="felzenszwalb_cloud"):
+        instantiate(cfg.superpoints)(bare)

@@ -1,0 +1,10 @@
+# Felzenszwalb superpoints of a bare cloud (no mesh): the Segmentator's graph segmentation on a
+# k-nearest-neighbour graph with PCA normals, weights 1 - |n_i . n_j| (no convexity term: PCA
+# normals have no sign). For clouds without faces, and for live maps grown from the frames.
+defaults:
+  - /superpoints_schema@_here_
+  - _self_
+method: felzenszwalb_cloud
+k_thresh: 0.05
+seg_min_verts: 20
+knn: 16
