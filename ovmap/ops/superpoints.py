@@ -399,14 +399,17 @@ def cloud_normals(points: Tensor, knn: int = 16) -> Tensor:
         [0.0, 0.0, 1.0]
     """
     xyz = points.detach().cpu().to(torch.float64).numpy()
-    n = xyz.shape[0]
-    k = min(int(knn), n)
+    k = min(int(knn), xyz.shape[0])
     _, nbr = cKDTree(xyz).query(xyz, k=k)  # (N, k), the point itself first
-    nbr = nbr.reshape(n, k)
+    return torch.from_numpy(_pca_normals(xyz, nbr.reshape(xyz.shape[0], k))).to(points.device)
+
+
+def _pca_normals(xyz: np.ndarray, nbr: np.ndarray) -> np.ndarray:
+    """(N, 3) least-variance directions of the neighbourhoods ``nbr`` (N, k) of ``xyz``."""
     local = xyz[nbr] - xyz[nbr].mean(axis=1, keepdims=True)  # (N, k, 3)
     cov = np.einsum("nki,nkj->nij", local, local)  # (N, 3, 3)
     _, vecs = np.linalg.eigh(cov)  # ascending eigenvalues
-    return torch.from_numpy(np.ascontiguousarray(vecs[:, :, 0])).to(points.device)
+    return np.ascontiguousarray(vecs[:, :, 0])
 
 
 def segment_cloud(
@@ -460,9 +463,10 @@ def segment_cloud(
     xyz = points.detach().cpu().to(torch.float64).numpy()
     k = min(knn + 1, n)
     _, nbr = cKDTree(xyz).query(xyz, k=k)  # (N, k), the point itself first
-    normals = cloud_normals(points.detach().cpu(), knn).numpy()
+    nbr = nbr.reshape(n, k)
+    normals = _pca_normals(xyz, nbr[:, : min(knn, n)])  # as cloud_normals(points, knn)
     i = np.repeat(np.arange(n), k - 1)
-    j = nbr.reshape(n, k)[:, 1:].reshape(-1)
+    j = nbr[:, 1:].reshape(-1)
     pair = np.unique(np.minimum(i, j) * n + np.maximum(i, j))  # each pair once, sorted
     a, b = pair // n, pair % n
     weight = (1.0 - np.abs((normals[a] * normals[b]).sum(1))).astype(np.float32)
