@@ -42,7 +42,7 @@ sys.path.insert(0, str(ROOT / "benchmarks"))
 
 def main() -> None:
     from bench_depth import _best
-    from bench_pipeline import _compose, write_scannet_format_scene
+    from bench_pipeline import _compose, scannet_overrides, write_scannet_format_scene
     from hydra.utils import instantiate
     from scipy.spatial import cKDTree
 
@@ -68,13 +68,7 @@ def main() -> None:
     )
     args = parser.parse_args()
     info = write_scannet_format_scene(args.scene_root, (480, 640))
-    overrides = [
-        "dataset=scannet",
-        f"dataset.root={args.scene_root}",
-        f"dataset.scenes=[{info['scene']}]",
-        "dataset.frame_stride=1",
-        "segmenter=precomputed",
-    ]
+    overrides = scannet_overrides(args.scene_root, info["scene"])
     cfg = _compose("ovmap_paper", overrides)
     scene = instantiate(cfg.dataset).load_scene(info["scene"])
     segmenter = instantiate(cfg.segmenter)

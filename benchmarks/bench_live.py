@@ -33,7 +33,13 @@ sys.path.insert(0, str(ROOT / "benchmarks"))
 
 
 def _scenes(args) -> list[tuple[str, object, object]]:
-    from bench_pipeline import _compose, build_cache, scene_folder, write_scannet_format_scene
+    from bench_pipeline import (
+        _compose,
+        build_cache,
+        scannet_overrides,
+        scene_folder,
+        write_scannet_format_scene,
+    )
     from hydra.utils import instantiate
 
     from ovmap.segment2d.frame_cache import CachedFrameSource, CachedSegmenter
@@ -44,13 +50,7 @@ def _scenes(args) -> list[tuple[str, object, object]]:
     preset = dataclasses.replace(preset, frames=CachedFrameSource(args.cache))
     root = scene_folder(args.scene_root, (480, 640))
     info = write_scannet_format_scene(root, (480, 640))
-    overrides = [
-        "dataset=scannet",
-        f"dataset.root={root}",
-        f"dataset.scenes=[{info['scene']}]",
-        "dataset.frame_stride=1",
-        "segmenter=precomputed",
-    ]
+    overrides = scannet_overrides(root, info["scene"])
     cfg = _compose("ovmap_paper", overrides)
     scannet = instantiate(cfg.dataset).load_scene(info["scene"])
     return [

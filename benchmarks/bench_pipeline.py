@@ -61,6 +61,18 @@ def _compose(experiment: str, overrides: list[str]):
         return compose("config", [f"experiment={experiment}", *overrides])
 
 
+def scannet_overrides(root: Path, scene: str) -> list[str]:
+    """Hydra overrides that read ``scene`` of the written ScanNet-format ``root`` as a user's
+    scene: every frame, its precomputed masks."""
+    return [
+        "dataset=scannet",
+        f"dataset.root={root}",
+        f"dataset.scenes=[{scene}]",
+        "dataset.frame_stride=1",
+        "segmenter=precomputed",
+    ]
+
+
 def _peak_rss_gb() -> float:
     return round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20, 3)
 
@@ -135,15 +147,7 @@ def side_by_side_worker(root: Path, name: str, device: str, repeat: int, out: Pa
     import torch
     from hydra.utils import instantiate
 
-    overrides = [
-        "dataset=scannet",
-        f"dataset.root={root}",
-        f"dataset.scenes=[{name}]",
-        "dataset.frame_stride=1",
-        "segmenter=precomputed",
-        "pictures=false",
-        f"device={device}",
-    ]
+    overrides = [*scannet_overrides(root, name), "pictures=false", f"device={device}"]
     dataset = instantiate(_compose("ovmap_paper", overrides).dataset)
     scene = dataset.load_scene(name)
     warm = dataclasses.replace(scene, frames=scene.frames.subset(range(8)))

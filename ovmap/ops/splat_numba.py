@@ -96,6 +96,23 @@ def _plan(levels, nlev):
 
 
 @numba.njit(cache=True, nogil=True, error_model="numpy")
+def _present_levels(counts):
+    """The radius levels with a nonzero count among the 16 level codes (``_level_code``),
+    ascending: (levels, their counts, their codes, how many), the arrays 16 long."""
+    levels = np.empty(16, np.int64)
+    count = np.empty(16, np.int64)
+    codes = np.empty(16, np.int64)
+    k = 0
+    for c in range(16):
+        if counts[c] > 0:
+            levels[k] = 0 if c == 0 else 1 << (c - 1)
+            count[k] = counts[c]
+            codes[k] = c
+            k += 1
+    return levels, count, codes, k
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")
 def _cascade_levels(levels, counts, nlev, h, w):
     """How many of the ascending ``levels`` the pass cascade draws; the rest (the largest) are
     drawn window by window. A level goes direct when its ``counts`` windows cost fewer pixel
@@ -194,14 +211,7 @@ def splat_frame(
         depth_out[:, :] = 0.0
         index_out[:, :] = -1
         return
-    levels = np.empty(16, np.int64)
-    lcount = np.empty(16, np.int64)
-    nlev = 0
-    for c in range(16):
-        if counts[c] > 0:
-            levels[nlev] = 0 if c == 0 else 1 << (c - 1)
-            lcount[nlev] = counts[c]
-            nlev += 1
+    levels, lcount, _, nlev = _present_levels(counts)
     # 2. the min splat: cascade levels by passes, the largest (few) levels window by window
     ncas = _cascade_levels(levels, lcount, nlev, h, w)
     ncas_splat = ncas
@@ -260,16 +270,7 @@ def splat_frame(
                         bb[c, 0] = y
                     bb[c, 1] = y + 1
                 lrow[x] = c
-        clev = np.empty(16, np.int64)
-        ccount = np.empty(16, np.int64)
-        ccode = np.empty(16, np.int64)
-        nc = 0
-        for c in range(16):
-            if pcount[c] > 0:
-                clev[nc] = 0 if c == 0 else 1 << (c - 1)
-                ccount[nc] = pcount[c]
-                ccode[nc] = c
-                nc += 1
+        clev, ccount, ccode, nc = _present_levels(pcount)
         ncas = _cascade_levels(clev, ccount, nc, h, w)
         top = clev[ncas - 1]
         pad = 2 * top
