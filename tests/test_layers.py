@@ -31,7 +31,7 @@ LAYERS: tuple[tuple[str, ...], ...] = (
     ("ovmap.caches",),
     ("ovmap.map", "ovmap.embed", "ovmap.query"),
     ("ovmap.pipeline", "ovmap.live"),
-    ("ovmap.export", "ovmap.viz", "ovmap.semantic"),
+    ("ovmap.export", "ovmap.viz", "ovmap.live_viz", "ovmap.semantic"),
     ("ovmap.config",),
     ("ovmap.run_folder", "ovmap.job", "ovmap.run", "ovmap.query_cli", "ovmap.superpoints_cli"),
     ("ovmap.testing",),
@@ -41,8 +41,10 @@ LAYERS: tuple[tuple[str, ...], ...] = (
 ``ovmap`` (the package root) only re-exports the error types. The map, the stage that gives its
 instances CLIP features and the text queries share a layer: the embed stage fills a map, and
 ``InstanceMap.query`` loads the map's CLIP model (``ovmap.embed.clip``) through ``ovmap.query``.
-``ovmap.testing`` (fake devices, scene writers for tests) may import anything and nothing imports
-it. ``eval`` (the evaluator) imports no ovmap module; ovmap may import it.
+The viewers (``ovmap.viz``'s pictures, ``ovmap.live_viz``'s rerun logger) sit above the map and
+the live mapper they draw. ``ovmap.testing`` (fake devices, scene writers for tests) may import
+anything and nothing imports it. ``eval`` (the evaluator) imports no ovmap module; ovmap may
+import it.
 """
 
 __all__ = ["LAYERS", "Import", "layer_lines", "layer_of", "module_imports"]

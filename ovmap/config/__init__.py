@@ -129,6 +129,7 @@ def register_configs() -> None:
     from ovmap.data.replica import ReplicaDataset
     from ovmap.data.scannet import ScanNetDataset
     from ovmap.embed.stage import EmbedStage
+    from ovmap.live_viz import NullLogger, RerunLogger
     from ovmap.pipeline import FrameBaselinePipeline, OVMapPipeline, SAM3DPipeline
     from ovmap.segment2d import PrecomputedSegmenter
     from ovmap.segment2d.sam import SamSegmenter
@@ -168,3 +169,5 @@ def register_configs() -> None:
     cs.store(name="postprocess_schema", node=schema_of(PostprocessStage))
     cs.store(name="eval_schema", node=EvalConf)
     cs.store(name="embed_clip_schema", node=schema_of(EmbedStage))
+    cs.store(name="viz_none_schema", node=schema_of(NullLogger))
+    cs.store(name="viz_rerun_schema", node=schema_of(RerunLogger))
