@@ -127,6 +127,7 @@ def register_configs() -> None:
     """
     from ovmap.data.folder import FolderDataset
     from ovmap.data.replica import ReplicaDataset
+    from ovmap.data.rosbag import RosbagDataset
     from ovmap.data.scannet import ScanNetDataset
     from ovmap.embed.stage import EmbedStage
     from ovmap.live_viz import NullLogger, RerunLogger
@@ -153,6 +154,7 @@ def register_configs() -> None:
     cs.store(name="dataset_scannet_schema", node=schema_of(ScanNetDataset))
     cs.store(name="dataset_replica_schema", node=schema_of(ReplicaDataset))
     cs.store(name="dataset_folder_schema", node=schema_of(FolderDataset))
+    cs.store(name="dataset_rosbag_schema", node=schema_of(RosbagDataset))
     cs.store(name="segmenter_simulated_schema", node=schema_of(SimulatedSegmenter))
     cs.store(name="segmenter_precomputed_schema", node=schema_of(PrecomputedSegmenter))
     cs.store(name="segmenter_sam_schema", node=schema_of(SamSegmenter))

@@ -9,9 +9,9 @@ See ``docs/own-rgbd.md``. Layout::
     <root>/<scene>/mesh.ply | cloud.ply   optional; otherwise a TSDF mesh is fused and cached
 
 When no mesh is given, one is fused from the frames (``ovmap.ops.tsdf.fuse_tsdf``) and cached as
-``<scene>/mesh_tsdf.ply`` with its parameters in ``mesh_tsdf.json``; it is rebuilt when a frame
-file is newer or the parameters / frames differ. ``ovmap.testing.write_folder_scene`` writes a
-scene in this layout.
+``<scene>/mesh_tsdf.ply`` with its parameters in ``mesh_tsdf.json`` (``ovmap.data.tsdf_cache``);
+it is rebuilt when a frame file is newer or the parameters / frames differ.
+``ovmap.testing.write_folder_scene`` writes a scene in this layout.
 """
 
 from __future__ import annotations
@@ -36,18 +36,15 @@ from ovmap.data.imageio import (
     read_mesh,
     read_pose_txt,
     scale_intrinsics,
-    write_mesh,
 )
+from ovmap.data.tsdf_cache import TSDF_MESH as TSDF_MESH  # the cache's name, for callers
+from ovmap.data.tsdf_cache import cached_tsdf_mesh
 from ovmap.data.types import Frame, FrameSource, Scene
 from ovmap.errors import InputError
-from ovmap.ops.tsdf import fuse_tsdf
-from ovmap.utils.io import write_json_atomic
 
 log = logging.getLogger(__name__)
 
 _COLOR_SUFFIXES = (".jpg", ".jpeg", ".png")
-TSDF_MESH = "mesh_tsdf.ply"
-_TSDF_META = "mesh_tsdf.json"
 
 
 def _k_from_json(obj: object, path: Path, where: str) -> Tensor:
@@ -318,45 +315,23 @@ class FolderDataset(Dataset):
         return self._folders[name]
 
     def _tsdf_mesh(self, folder: Path, frames: FolderFrameSource) -> tuple[MeshData, Path, str]:
-        path, meta_path = folder / TSDF_MESH, folder / _TSDF_META
-        want = {
-            **self.tsdf,
-            "depth_scale": self.depth_scale,
-            "frames": frames.stems,
-        }
-        if path.is_file() and meta_path.is_file():
-            try:
-                have = json.loads(meta_path.read_text())
-            except json.JSONDecodeError:
-                have = None
-            inputs = [*frames.colors, *frames.depths]
-            inputs += [folder / "poses" / f"{s}.txt" for s in frames.stems]
-            inputs += [
-                p for p in (folder / "intrinsics.txt", folder / "intrinsics.json") if p.is_file()
-            ]
-            newest = max(p.stat().st_mtime_ns for p in inputs)
-            if have == want and newest <= path.stat().st_mtime_ns:
-                log.info("folder %s: reusing cached TSDF mesh %s", folder.name, path)
-                return read_mesh(path), path, "tsdf-cached"
-            log.info(
-                "folder %s: cached TSDF mesh is stale (frames or parameters changed)", folder.name
-            )
-        log.info(
-            "folder %s: no mesh.ply / cloud.ply, fusing %d frames by TSDF (voxel %.3f m, trunc "
-            "%.3f m, max depth %.1f m)",
-            folder.name,
-            len(frames),
+        inputs = [*frames.colors, *frames.depths]
+        inputs += [folder / "poses" / f"{s}.txt" for s in frames.stems]
+        inputs += [
+            p for p in (folder / "intrinsics.txt", folder / "intrinsics.json") if p.is_file()
+        ]
+        return cached_tsdf_mesh(
+            frames,
+            folder,
             self.tsdf["voxel"],
             self.tsdf["trunc"],
             self.tsdf["max_depth"],
+            key={"depth_scale": self.depth_scale, "frames": frames.stems},
+            inputs=inputs,
+            label=f"folder {folder.name}",
+            reason="no mesh.ply / cloud.ply",
+            log=log,
         )
-        mesh = fuse_tsdf(frames, self.tsdf["voxel"], self.tsdf["trunc"], self.tsdf["max_depth"])
-        meta_path.unlink(missing_ok=True)
-        write_mesh(path, mesh.points, mesh.colors, mesh.faces)
-        write_json_atomic(meta_path, want)
-        log.info("folder %s: wrote %s (%d vertices)", folder.name, path, mesh.points.shape[0])
-        # read back so a fresh build and a cached load give identical tensors
-        return read_mesh(path), path, "tsdf"
 
     def load_scene(self, name: str) -> Scene:
         folder = self._folder(name)

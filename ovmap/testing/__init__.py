@@ -1,10 +1,16 @@
 """Helpers for testing ovmap code (and your own stages): a simulated CUDA device, the
 pipeline variants every device check runs, scene transforms and scene writers (a ``Scene`` written
-in ScanNet's, Replica's or the own-folder layout)."""
+in ScanNet's, Replica's or the own-folder layout, or as a ROS bag)."""
 
 from ovmap.testing.fake_cuda import DeviceMismatch, FakeCuda, FakeCudaTensor, fake_cuda
 from ovmap.testing.scenes import upscale_colour
-from ovmap.testing.writers import write_folder_scene, write_replica_scene, write_scannet_scene
+from ovmap.testing.writers import (
+    RosbagWriter,
+    write_folder_scene,
+    write_replica_scene,
+    write_rosbag,
+    write_scannet_scene,
+)
 
 PIPELINE_VARIANTS: list[list[str]] = [
     [],
@@ -48,10 +54,12 @@ __all__ = [
     "DeviceMismatch",
     "FakeCuda",
     "FakeCudaTensor",
+    "RosbagWriter",
     "fake_cuda",
     "torch_ops",
     "upscale_colour",
     "write_folder_scene",
     "write_replica_scene",
+    "write_rosbag",
     "write_scannet_scene",
 ]
