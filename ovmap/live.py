@@ -2,120 +2,400 @@
 
 ``LiveMapper`` runs the OV-MAP pipeline's own stages (``ovmap.pipeline.OVMapPipeline``) on a
 stream: each ``add(frame)`` splats the frame's synthetic depth, lifts its masks and pushes its
-groups into the streaming tree merger (O(log T) nodes held, no frame kept); ``snapshot()`` merges
-what the tree holds without closing it (``TreeMerger.current``), votes it into the superpoints
-and post-processes it. With a prior cloud or mesh (a robot back in a mapped room) the snapshot
-after the last frame is the offline map of the same frames, bit for bit: every per-frame step is
-the one the offline pipeline runs, and the tree pairs the frames alike (``tests/test_live.py``).
+groups into the streaming tree merger (O(log T) nodes held); ``snapshot()`` merges what the tree
+holds without closing it (``TreeMerger.current``), votes it into the superpoints,
+post-processes it and, with an embed stage, gives CLIP features to the instances whose best view
+is new; ``query(texts)`` answers on the latest snapshot.
 
-Not yet (issue 14): a cloud that grows from the frames (no prior), CLIP features kept up to date
-per snapshot and ``query``, stream sources (ROS bags), ``ovmap-live``.
+Two scene modes:
+
+- **prior** (``scene`` given: a robot back in a mapped room): the frames are lifted onto the
+  scene's cloud or mesh. The snapshot after the last frame is the offline map of the same frames,
+  bit for bit: every per-frame step is the one the offline pipeline runs, and the tree pairs the
+  frames alike (``tests/test_live.py``).
+- **no prior** (``scene=None``): the cloud grows from the frames (``ovmap.ops.voxelmap``: one
+  point per voxel of unprojected depth, ids stable as it grows); each frame's synthetic depth is
+  rendered from the cloud as it stands (the frame's own depth integrated first), and the
+  snapshot's superpoints come from the cloud's kNN graph (``superpoints=felzenszwalb_cloud``).
+
+Bounded memory: no frame is kept unless an embed stage needs it, and then only frames that are
+the best view of some group the tree holds (``TreeMerger.best_frames``); the CLIP features of
+(frame, mask) best views are kept while some held group still has that best view.
 """
 
 from __future__ import annotations
 
+import copy
 import logging
 import time
+from collections.abc import Sequence
+from typing import NamedTuple
 
-from ovmap.data.types import Frame, Masks2D, Scene
+import torch
+from torch import Tensor
+
+from ovmap.data.types import Frame, ListFrameSource, Masks2D, Scene
+from ovmap.embed.stage import EmbedStage
+from ovmap.embed.views import best_view_crops
 from ovmap.errors import InputError
 from ovmap.map import InstanceMap
+from ovmap.ops.scatter import scatter_sum
+from ovmap.ops.voxelmap import VoxelCloud
 from ovmap.pipeline import OVMapPipeline, instance_map
+from ovmap.query import QueryHit, TextEncoder, query_map
 from ovmap.segment2d.base import Segmenter
 from ovmap.stages.lift import groups_per_frame
 from ovmap.utils.device import resolve_device
 
 log = logging.getLogger(__name__)
 
+CLOUD_SUPERPOINTS = ("felzenszwalb_cloud", "none")
+"""Superpoint methods that work on a cloud grown from the frames (no mesh, no segs.json)."""
+
+
+class _Kept(NamedTuple):
+    """A frame kept for its crops (CPU; colour still lazy when its loader made it so)."""
+
+    frame: Frame
+    masks: Masks2D
+
+
+class _KeptFrames(Sequence):
+    """The kept frames as the frame sequence ``best_view_crops`` indexes by frame index."""
+
+    def __init__(self, kept: dict[int, _Kept]):
+        self.kept = kept
+
+    def __len__(self) -> int:
+        return max(self.kept, default=-1) + 1
+
+    def __getitem__(self, f):  # type: ignore[override]
+        if f not in self.kept:
+            raise InputError(f"live map: frame {f} is a best view but was not kept (a bug)")
+        return self.kept[f].frame
+
 
 class LiveMapper:
-    """The OV-MAP map of a stream of frames over a prior scene cloud, queryable at any moment.
+    """The OV-MAP map of a stream of frames, with or without a prior cloud, queryable any time.
 
     Args:
         pipeline: the OV-MAP pipeline whose stages (depth, lift, merge, superpoints, vote,
             post-process) and device are used (``instantiate(cfg.pipeline)``).
-        scene: the prior: its cloud or mesh, and its superpoints when precomputed. Its frames
-            are not read (they may be empty); frames come through ``add``.
-        segmenter: gives a frame's masks when ``add`` gets none (prepared once on ``scene``).
+        scene: the prior: its cloud or mesh, and its superpoints when precomputed; its frames
+            are not read (they may be empty); frames come through ``add``. None = no prior: the
+            cloud grows from the frames (``cloud``), and the superpoints must work on a bare
+            cloud (``CLOUD_SUPERPOINTS``).
+        segmenter: gives a frame's masks when ``add`` gets none. With a prior it is prepared on
+            ``scene`` here; without one the caller prepares it (a simulated segmenter needs the
+            true scene).
+        embed: the embed stage (``instantiate(cfg.embed)``, ``views=best``) that gives each
+            snapshot's instances CLIP features; None = maps without features.
+        cloud: the growing cloud of the no-prior mode; None = ``VoxelCloud()`` (2 cm voxels) on
+            the pipeline's device. Ignored with a prior.
+        name: the map's scene name without a prior (``scene.name`` with one).
 
     Example::
 
-        live = LiveMapper(instantiate(cfg.pipeline), scene, instantiate(cfg.segmenter))
+        live = LiveMapper(instantiate(cfg.pipeline), None, segmenter, embed)
         for frame in stream:
             live.add(frame)
-            imap = live.snapshot()  # the map so far
+            if frame.index % 50 == 0:
+                live.snapshot()
+                print(live.query(["a water purifier"])[0][:1])
     """
 
-    def __init__(self, pipeline: OVMapPipeline, scene: Scene, segmenter: Segmenter | None = None):
+    def __init__(
+        self,
+        pipeline: OVMapPipeline,
+        scene: Scene | None = None,
+        segmenter: Segmenter | None = None,
+        embed: EmbedStage | None = None,
+        cloud: VoxelCloud | None = None,
+        name: str = "live",
+    ):
         if not isinstance(pipeline, OVMapPipeline):
             raise InputError(
                 f"LiveMapper runs the OV-MAP pipeline's stages (pipeline=ovmap); got "
                 f"{type(pipeline).__name__}"
             )
+        if embed is not None and embed.views != "best":
+            raise InputError(
+                f"live maps take each instance's crop from its best view (embed.views=best); "
+                f"embed.views={embed.views!r} needs every frame after the last one"
+            )
         self.pipeline = pipeline
         self.scene = scene
         self.segmenter = segmenter
+        self.embed = embed
         self.device = resolve_device(pipeline.device)
-        self._on_device = scene.to(self.device)
-        self.points = self._on_device.points
-        self.superpoints = pipeline.superpoints.run(self._on_device)  # (N,) ids 0..S-1
-        pipeline.depth.prepare(self._on_device)
-        if segmenter is not None:
-            segmenter.prepare(scene)
+        self.cloud: VoxelCloud | None = None
+        if scene is None:
+            method = pipeline.superpoints.method
+            if method not in CLOUD_SUPERPOINTS:
+                raise InputError(
+                    f"live mapping without a prior grows a bare cloud, so superpoints={method} "
+                    f"cannot run on it; use superpoints={' or '.join(CLOUD_SUPERPOINTS)}"
+                )
+            self.cloud = cloud if cloud is not None else VoxelCloud(device=self.device)
+            self.name = name
+        else:
+            self._on_device = scene.to(self.device)
+            self._superpoints = pipeline.superpoints.run(self._on_device)  # (N,) ids 0..S-1
+            pipeline.depth.prepare(self._on_device)
+            if segmenter is not None:
+                segmenter.prepare(scene)
+            self.name = scene.name
         self._merger = pipeline.merge.start()
-        self.num_frames = 0  # frames added, those without valid depth included
-        self.skipped: list[str] = []  # frames without valid depth, left out of the tree
+        self._kept: dict[int, _Kept] = {}  # frames that are a held group's best view (embed)
+        self._features: dict[tuple[int, int], Tensor] = {}  # (frame, label) → (C,) feature
+        self._last_index: int | None = None
+        self.latest: InstanceMap | None = None  # the last snapshot
+        self.num_frames = 0  # frames added, those skipped included
+        self.skipped: list[str] = []  # frames without valid depth or pose, left out of the tree
         self.seconds = 0.0  # time spent in add
+        self.embedded = 0  # instances whose feature was computed (not taken from the cache)
+
+    @property
+    def points(self) -> Tensor:
+        """(N, 3) the cloud the masks are lifted onto: the prior's, or the grown one so far."""
+        return self._on_device.points if self.cloud is None else self.cloud.points
+
+    @property
+    def kept_frames(self) -> int:
+        """Frames held for their crops now."""
+        return len(self._kept)
 
     def add(self, frame: Frame, masks: Masks2D | None = None) -> None:
-        """Adds the next frame (frames in stream order; ``frame.index`` is its stream position).
+        """Adds the next frame (in stream order: ``frame.index`` increases).
 
         Args:
             frame: the posed RGB-D frame.
             masks: its 2D masks at colour resolution; None = the segmenter's.
 
         Raises:
-            InputError: no masks and no segmenter, or what the stages raise for bad input.
+            InputError: no masks and no segmenter, frame indices not increasing, or what the
+                stages raise for bad input.
         """
         start = time.perf_counter()
-        self.num_frames += 1
-        if not bool((frame.depth > 0).any()):
+        why = self._unusable(frame)
+        if why:
+            self.num_frames += 1
             self.skipped.append(frame.name)
-            if len(self.skipped) == 1:
-                log.warning("%s: frame %s has no valid depth: skipped", self.scene.name, frame.name)
+            log.warning("%s: frame %s %s: skipped", self.name, frame.name, why)
             return
+        if self._last_index is not None and frame.index <= self._last_index:
+            raise InputError(
+                f"{self.name}: frame {frame.name} has index {frame.index}, not after the last "
+                f"frame's {self._last_index}; live frames come in stream order"
+            )
         if masks is None:
             if self.segmenter is None:
                 raise InputError("LiveMapper.add got no masks and has no segmenter")
             masks = self.segmenter(frame)
-        frame, masks = frame.to(self.device), masks.to(self.device)
-        depth = self.pipeline.depth(self.points, [frame])  # (1, H, W)
-        lifted = self.pipeline.lift(self.points, [frame], [masks], depths=list(depth))
+        self._last_index = frame.index
+        self.num_frames += 1
+        keep = copy.copy(frame) if self.embed is not None else None  # before colour is decoded
+        on_dev, masks_dev = frame.to(self.device), masks.to(self.device)
+        if self.cloud is not None:
+            self._grow(on_dev)
+        points = self.points
+        depth = self.pipeline.depth(points, [on_dev])  # (1, H, W)
+        lifted = self.pipeline.lift(points, [on_dev], [masks_dev], depths=list(depth))
         for groups in groups_per_frame(lifted, num_frames=1):
             self._merger.push(groups)
+        if keep is not None:
+            self._kept[frame.index] = _Kept(keep.to("cpu"), masks.to("cpu"))
+            self._prune()
         self.seconds += time.perf_counter() - start
 
+    def _grow(self, frame: Frame) -> None:
+        """Integrates the frame's depth into the cloud: its samples where the cloud, rendered
+        in this camera, has no surface within ``cloud.surface_tol``."""
+        cloud, depth = self.cloud, self.pipeline.depth
+        assert cloud is not None
+        known = None
+        if cloud.num_points and cloud.surface_tol is not None:
+            depth.prepare_cloud(cloud.points, cloud.voxel)
+            known = depth.synthetic(cloud.points, [frame])[0]  # (H, W)
+        cloud.integrate(frame.depth, frame.K, frame.cam_to_world, frame.rgb, frame.rgb_K, known)
+        depth.prepare_cloud(cloud.points, cloud.voxel)
+
+    @staticmethod
+    def _unusable(frame: Frame) -> str:
+        if not bool(torch.isfinite(frame.cam_to_world).all()):
+            return "has a non-finite pose (untracked)"
+        if not bool((frame.depth > 0).any()):
+            return "has no valid depth"
+        return ""
+
+    def _prune(self) -> None:
+        """Drops kept frames and cached features no held group has as its best view."""
+        held = set(self._merger.best_frames().tolist())
+        for f in [f for f in self._kept if f not in held]:
+            del self._kept[f]
+        for key in [k for k in self._features if k[0] not in held]:
+            del self._features[key]
+
+    def _cloud_scene(self) -> Scene:
+        assert self.cloud is not None
+        return Scene(
+            self.name,
+            self.cloud.points,
+            self.cloud.colors,
+            None,
+            ListFrameSource([]),
+            meta={"live": "grown", "voxel": self.cloud.voxel},
+        )
+
     def snapshot(self) -> InstanceMap:
-        """The ``InstanceMap`` of every frame added so far (the stream stays open).
+        """The ``InstanceMap`` of every frame added so far (the stream stays open); it is also
+        kept as ``latest``, which ``query`` answers on.
 
         Raises:
-            InputError: no frame with valid depth was added yet.
+            InputError: no usable frame was added yet.
         """
         if self.num_frames == len(self.skipped):
-            raise InputError(f"scene {self.scene.name}: no frame with valid depth was added yet")
+            raise InputError(f"{self.name}: no frame with valid depth and pose was added yet")
         p = self.pipeline
-        merged = p.merge.refine(self._merger.current(), self.points)
-        voted = p.vote(self.superpoints.superpoint, merged, self.superpoints.num_superpoints)
-        post = p.postprocess.run(self.points, voted.point_group)
-        return instance_map(
-            self.scene,
+        if self.cloud is None:
+            scene, superpoints = self._on_device, self._superpoints
+        else:
+            scene = self._cloud_scene()
+            superpoints = p.superpoints.run(scene, view_dirs=self.cloud.view_dirs)
+        points = scene.points
+        merged = p.merge.refine(self._merger.current(), points)
+        voted = p.vote(superpoints.superpoint, merged, superpoints.num_superpoints)
+        post = p.postprocess.run(points, voted.point_group)
+        imap = instance_map(
+            self.scene if self.cloud is None else scene.to("cpu"),
             post.point_instance,
             merged.best.take(post.source),
             {
                 "pipeline": f"{p.name}-live",
+                "prior": self.cloud is None,
                 "num_frames": self.num_frames,
                 "num_groups": merged.num_groups,
-                "num_superpoints": self.superpoints.num_superpoints,
+                "num_superpoints": superpoints.num_superpoints,
                 "device": str(self.device),
             },
         )
+        if self.embed is not None:
+            imap.features = self._embed(imap)
+        self.latest = imap
+        return imap
+
+    def _embed(self, imap: InstanceMap) -> Tensor:
+        """(K, C) features: cached ones for (best frame, best mask) pairs seen before, the rest
+        cut from the kept frames and encoded now (as ``EmbedStage`` does offline)."""
+        stage = self.embed
+        assert stage is not None
+        k = imap.num_instances
+        keys = list(zip(imap.best_view.tolist(), imap.best_label.tolist()))
+        # a mask crop depends on the (frame, mask) alone; a points' box on the instance's points
+        cacheable = [stage.crop != "points" and lab >= 1 and f >= 0 for f, lab in keys]
+        need = [i for i in range(k) if not (cacheable[i] and keys[i] in self._features)]
+        out = torch.zeros((k, stage.encoder.dim), dtype=torch.float32)
+        if need:
+            vc = best_view_crops(
+                imap,
+                _KeptFrames(self._kept),
+                instance_ids=torch.tensor(need, dtype=torch.int64),
+                levels=stage.levels,
+                expand=stage.expand,
+                min_points=stage.min_points,
+                depth_tol=stage.depth_tol,
+                shrink=stage.encoder.shrink,
+                crop=stage.crop,
+                segmenter=lambda frame: self._kept[frame.index].masks,
+            )
+            feats = torch.nn.functional.normalize(stage.encode_crops(vc.crops), dim=-1)
+            out = torch.nn.functional.normalize(scatter_sum(feats, vc.instance, k), dim=-1)
+            self.embedded += len(need)
+        for i in range(k):
+            if cacheable[i]:
+                if keys[i] in self._features:
+                    out[i] = self._features[keys[i]]
+                else:
+                    self._features[keys[i]] = out[i].clone()
+        return out
+
+    def query(
+        self, texts: list[str], top_k: int = 5, encoder: TextEncoder | None = None
+    ) -> list[list[QueryHit]]:
+        """The instances of the latest snapshot best matching each text.
+
+        Args:
+            texts: query texts, e.g. ``["a water purifier"]``.
+            top_k: hits per text.
+            encoder: the CLIP text encoder; None = the embed stage's.
+
+        Raises:
+            InputError: no snapshot yet, or no embed stage and no encoder.
+        """
+        if self.latest is None:
+            raise InputError(f"{self.name}: no snapshot yet; call snapshot() before query()")
+        if encoder is None:
+            if self.embed is None:
+                raise InputError("LiveMapper.query needs an embed stage (embed=clip)")
+            encoder = self.embed.encoder
+        return query_map(self.latest, texts, encoder, top_k)
+
+
+def carry_to(imap: InstanceMap, scene: Scene, max_distance: float = 0.05) -> InstanceMap:
+    """The map carried onto another cloud (a grown live map onto the ground-truth mesh):
+    each of ``scene``'s points takes the instance of its nearest map point, none (-1) when that
+    point is farther than ``max_distance`` metres (a part of the room the stream never saw).
+
+    Instances keep their ids, scores, best views and features, so an instance can end up with
+    no point (its points all nearest to other instances' points).
+    """
+    from scipy.spatial import cKDTree
+
+    if not max_distance > 0:
+        raise InputError(f"max_distance must be > 0 metres; got {max_distance}")
+    target = scene.points.cpu().numpy()
+    dist, nearest = cKDTree(imap.points.cpu().numpy()).query(target, k=1, workers=-1)
+    inst = imap.point_instance[torch.from_numpy(nearest).long()]
+    inst[torch.from_numpy(dist > max_distance)] = -1
+    return InstanceMap(
+        scene_name=scene.name,
+        points=scene.points.cpu(),
+        colors=scene.colors.cpu(),
+        point_instance=inst,
+        scores=imap.scores,
+        features=imap.features,
+        best_view=imap.best_view,
+        best_label=imap.best_label,
+        config=imap.config,
+        provenance={**imap.provenance, "carried_to": scene.name, "max_distance": max_distance},
+    )
+
+
+def observed_points(scene: Scene, tolerance: float = 0.05) -> Tensor:
+    """(N,) bool: the scene's points some frame's raw depth saw (projected inside the image,
+    in front, within ``tolerance`` metres of the depth at their pixel).
+
+    A live map without a prior can only hold what the depth saw; a synthetic scene's mesh also
+    has surfaces no frame saw (under and behind objects), which the offline map reaches through
+    the mesh's superpoints. Scoring both maps on the observed points compares what both could
+    see (``experiments/live_quality.py``).
+    """
+    points = scene.points.cpu().to(torch.float64)
+    seen = torch.zeros(points.shape[0], dtype=torch.bool)
+    for frame in scene.frames:
+        pose = frame.cam_to_world.to(torch.float64)
+        if not bool(torch.isfinite(pose).all()):
+            continue
+        cam = (points - pose[:3, 3]) @ pose[:3, :3]  # world → camera: R^T (p - t)
+        K = frame.K.to(torch.float64)
+        z = cam[:, 2]
+        front = z > 1e-6
+        u = torch.round(cam[:, 0] / z.clamp_min(1e-6) * K[0, 0] + K[0, 2]).long()
+        v = torch.round(cam[:, 1] / z.clamp_min(1e-6) * K[1, 1] + K[1, 2]).long()
+        h, w = frame.image_size
+        inside = front & (u >= 0) & (u < w) & (v >= 0) & (v < h)
+        idx = inside.nonzero().squeeze(1)
+        d = frame.depth[v[idx], u[idx]].to(torch.float64)
+        ok = (d > 0) & ((d - z[idx]).abs() <= tolerance)
+        seen[idx[ok]] = True
+    return seen

@@ -33,7 +33,14 @@ LAYERS: tuple[tuple[str, ...], ...] = (
     ("ovmap.pipeline", "ovmap.live"),
     ("ovmap.export", "ovmap.viz", "ovmap.live_viz", "ovmap.semantic"),
     ("ovmap.config",),
-    ("ovmap.run_folder", "ovmap.job", "ovmap.run", "ovmap.query_cli", "ovmap.superpoints_cli"),
+    (
+        "ovmap.run_folder",
+        "ovmap.job",
+        "ovmap.run",
+        "ovmap.query_cli",
+        "ovmap.superpoints_cli",
+        "ovmap.live_cli",
+    ),
     ("ovmap.testing",),
 )
 """ovmap's import layers, bottom first: a module may import its own layer and those below.

@@ -66,3 +66,124 @@ def test_live_masks_given_and_bad_use():
     _same(live.snapshot(), offline)
     with pytest.raises(InputError, match="pipeline=ovmap"):
         LiveMapper(instantiate(_cfg("experiment=frame_baseline").pipeline), scene)
+
+
+@pytest.fixture(scope="module")
+def b32():
+    from ovmap.embed.clip import load_open_clip
+
+    return load_open_clip("ViT-B-32", pretrained=None)  # random weights: no download
+
+
+def test_live_features_equal_the_offline_embed_stage_and_are_computed_once(b32):
+    """Consistency with our offline ``EmbedStage``: the live map's CLIP features after the last
+    frame are the offline features of the offline map; a second snapshot encodes nothing."""
+    from ovmap.embed.stage import EmbedStage
+
+    cfg = _cfg()
+    scene = make_synthetic_scene("tiny", seed=0, frames=8)
+    segmenter = instantiate(cfg.segmenter)
+    segmenter.prepare(scene)
+    embed = EmbedStage(b32, views="best", crop="mask_box", batch_size=16)
+    live = LiveMapper(instantiate(cfg.pipeline), scene, embed=embed)
+    for i in range(4):
+        live.add(scene.frames[i], segmenter(scene.frames[i]))
+    mid = live.snapshot()
+    assert mid.features is not None and live.embedded == mid.num_instances
+    held = set(live._merger.best_frames().tolist())
+    assert set(live._kept) == held and live.kept_frames <= 4
+    for i in range(4, 8):
+        live.add(scene.frames[i], segmenter(scene.frames[i]))
+    before = live.embedded
+    snap = live.snapshot()
+    # only instances whose (best frame, best mask) is new were encoded
+    old_keys = set(zip(mid.best_view.tolist(), mid.best_label.tolist()))
+    new = sum(k not in old_keys for k in zip(snap.best_view.tolist(), snap.best_label.tolist()))
+    assert live.embedded - before == new < snap.num_instances
+    offline = instantiate(cfg.pipeline).run(scene, instantiate(cfg.segmenter))
+    _same(snap, offline)
+    feats = embed(offline, scene, segmenter)
+    torch.testing.assert_close(snap.features, feats, rtol=1e-4, atol=1e-5)
+    again = live.embedded
+    torch.testing.assert_close(live.snapshot().features, snap.features, rtol=0, atol=0)
+    assert live.embedded == again  # nothing new: nothing encoded
+    hits = live.query(["a chair", "a table"], top_k=3)
+    expect = offline
+    expect.features = feats
+    assert [[h.instance for h in q] for q in hits] == [
+        [h.instance for h in q] for q in expect.query(["a chair", "a table"], 3, encoder=b32)
+    ]
+
+
+def test_live_query_and_embed_misuse():
+    from ovmap.embed.stage import EmbedStage
+    from tests.embed.test_embed_stage import MeanColour
+
+    cfg = _cfg()
+    scene = make_synthetic_scene("tiny", seed=1, frames=2)
+    live = LiveMapper(instantiate(cfg.pipeline), scene, instantiate(cfg.segmenter))
+    with pytest.raises(InputError, match="no snapshot yet"):
+        live.query(["a chair"])
+    live.add(scene.frames[0])
+    live.snapshot()
+    with pytest.raises(InputError, match="needs an embed stage"):
+        live.query(["a chair"])
+    with pytest.raises(InputError, match="views=best"):
+        LiveMapper(instantiate(cfg.pipeline), scene, embed=EmbedStage(MeanColour(), views="topk"))
+    with pytest.raises(InputError, match="stream order"):
+        live.add(scene.frames[0])
+
+
+def _carried_ap(imap, scene):
+    from eval import evaluate
+    from ovmap.job import eval_scene_of
+    from ovmap.live import carry_to
+
+    carried = carry_to(imap, scene, max_distance=1e9)
+    return evaluate([eval_scene_of(carried, scene.gt.instance_ids, True)], "class_agnostic")
+
+
+def test_no_prior_cloud_grows_with_stable_ids_and_maps_the_room():
+    """Without a prior the cloud grows from the frames; masks lifted earlier keep pointing at
+    the same points, and the final map, carried to the true mesh, finds the room's objects."""
+    cfg = _cfg("superpoints=none")
+    scene = make_synthetic_scene("tiny", seed=0)
+    segmenter = instantiate(cfg.segmenter)
+    segmenter.prepare(scene)
+    live = LiveMapper(instantiate(cfg.pipeline), None, name="tiny-live")
+    sizes, first_points = [], None
+    for i, frame in enumerate(scene.frames):
+        live.add(frame, segmenter(frame))
+        sizes.append(live.cloud.num_points)
+        if i == 0:
+            first_points = live.cloud.points.clone()
+        if i in (4, 19):
+            snap = live.snapshot()
+            assert snap.points.shape[0] == live.cloud.num_points
+            assert snap.scene_name == "tiny-live" and snap.provenance["prior"] is False
+    assert sizes == sorted(sizes) and sizes[-1] > sizes[0]
+    # the first frame's points are still the first rows, moved within their voxel
+    moved = (live.cloud.points[: first_points.shape[0]] - first_points).norm(dim=1)
+    assert float(moved.max()) < live.cloud.voxel * 3**0.5
+    summary = _carried_ap(snap, scene).summary()
+    assert summary["ap25"] > 0.5 and summary["ap50"] > 0.25  # measured: 0.68 / 0.36
+
+
+def test_no_prior_needs_cloud_superpoints_and_skips_untracked_frames():
+    scene = make_synthetic_scene("tiny", seed=1, frames=3)
+    with pytest.raises(InputError, match="superpoints=felzenszwalb_cloud or none"):
+        LiveMapper(instantiate(_cfg().pipeline), None)
+    live = LiveMapper(instantiate(_cfg("superpoints=felzenszwalb_cloud").pipeline), None)
+    segmenter = instantiate(_cfg().segmenter)
+    segmenter.prepare(scene)
+    lost = dataclasses.replace(
+        scene.frames[0], cam_to_world=torch.full((4, 4), float("-inf"))
+    )  # ScanNet's untracked frames
+    live.add(lost, segmenter(scene.frames[0]))
+    assert live.skipped == [lost.name] and live.cloud.num_points == 0
+    with pytest.raises(InputError, match="no frame with valid depth and pose"):
+        live.snapshot()
+    for i in range(1, 3):
+        live.add(scene.frames[i], segmenter(scene.frames[i]))
+    snap = live.snapshot()
+    assert snap.num_instances > 0 and snap.provenance["num_superpoints"] > 1

@@ -118,6 +118,28 @@ class EvalConf:
     template: str = "a {} in a scene"
 
 
+def live_schema() -> type:
+    """The schema of ``ovmap-live``'s ``live:`` node (``conf/live.yaml``): typos and wrong types
+    fail when the config is composed. ``cloud`` is ``VoxelCloud``'s own schema."""
+    from ovmap.ops.voxelmap import VoxelCloud
+
+    cloud = schema_of(VoxelCloud)
+    optional_str, optional_int = _omegaconf_type(str | None), _omegaconf_type(int | None)
+    return dataclasses.make_dataclass(
+        "LiveConf",
+        [
+            ("scene", optional_str, field(default=None)),
+            ("prior", bool, field(default=True)),
+            ("max_frames", optional_int, field(default=None)),
+            ("snapshot_every", int, field(default=25)),
+            ("queries", list[str], field(default_factory=list)),
+            ("top_k", int, field(default=3)),
+            ("carry_distance", float, field(default=0.05)),
+            ("cloud", cloud, field(default_factory=cloud)),
+        ],
+    )
+
+
 @cache
 def register_configs() -> None:
     """Stores every schema at the root of Hydra's ConfigStore (idempotent).
@@ -173,3 +195,4 @@ def register_configs() -> None:
     cs.store(name="embed_clip_schema", node=schema_of(EmbedStage))
     cs.store(name="viz_none_schema", node=schema_of(NullLogger))
     cs.store(name="viz_rerun_schema", node=schema_of(RerunLogger))
+    cs.store(name="live_schema", node=live_schema())

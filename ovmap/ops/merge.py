@@ -271,6 +271,19 @@ class TreeMerger:
             level += 1
         self._stack.append((level, node))
 
+    def best_frames(self) -> Tensor:
+        """(B,) int64 frame indices of the best views of the groups held now (with repeats).
+
+        Every group of ``current()`` (and of ``finish()``) takes its best view from one of
+        these, so a frame outside them can no longer be any group's best view (live mapping
+        drops its crops' source then)."""
+        nodes = [node for _, node in self._stack]
+        if not nodes and self._skipped is not None:
+            nodes = [self._skipped]
+        if not nodes:
+            return torch.zeros(0, dtype=torch.int64)
+        return torch.cat([n.best.frame.long() for n in nodes])
+
     def current(self) -> Groups:
         """``merge_tree`` of the frames pushed so far, leaving the stream open (an online map)."""
         if not self._stack:

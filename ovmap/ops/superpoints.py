@@ -400,16 +400,94 @@ def cloud_normals(points: Tensor, knn: int = 16) -> Tensor:
     """
     xyz = points.detach().cpu().to(torch.float64).numpy()
     k = min(int(knn), xyz.shape[0])
-    _, nbr = cKDTree(xyz).query(xyz, k=k)  # (N, k), the point itself first
+    _, nbr = cKDTree(xyz).query(xyz, k=k, workers=-1)  # (N, k), the point itself first
     return torch.from_numpy(_pca_normals(xyz, nbr.reshape(xyz.shape[0], k))).to(points.device)
 
 
 def _pca_normals(xyz: np.ndarray, nbr: np.ndarray) -> np.ndarray:
-    """(N, 3) least-variance directions of the neighbourhoods ``nbr`` (N, k) of ``xyz``."""
-    local = xyz[nbr] - xyz[nbr].mean(axis=1, keepdims=True)  # (N, k, 3)
-    cov = np.einsum("nki,nkj->nij", local, local)  # (N, 3, 3)
-    _, vecs = np.linalg.eigh(cov)  # ascending eigenvalues
-    return np.ascontiguousarray(vecs[:, :, 0])
+    """(N, 3) least-variance directions of the neighbourhoods ``nbr`` (N, k) of ``xyz``
+    (``_pca_normals_numba``: each point's covariance and its smallest eigenvector)."""
+    return _pca_normals_numba(
+        np.ascontiguousarray(xyz, dtype=np.float64), np.ascontiguousarray(nbr, dtype=np.int64)
+    )
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def _pca_normals_numba(xyz, nbr):
+    """Per point: the 3×3 covariance of its neighbours about their mean, and the unit eigenvector
+    of its smallest eigenvalue. The eigenvalue comes from the trigonometric solution of the
+    characteristic cubic (Smith 1961); the eigenvector is the longest cross product of two rows
+    of ``C - λ I``, as ``numpy.linalg.eigh`` up to sign and rounding. A neighbourhood without
+    spread (all points alike) gets (0, 0, 1)."""
+    n, k = nbr.shape
+    out = np.empty((n, 3))
+    for p in range(n):
+        mx = my = mz = 0.0
+        for t in range(k):
+            q = nbr[p, t]
+            mx += xyz[q, 0]
+            my += xyz[q, 1]
+            mz += xyz[q, 2]
+        mx /= k
+        my /= k
+        mz /= k
+        a00 = a01 = a02 = a11 = a12 = a22 = 0.0
+        for t in range(k):
+            q = nbr[p, t]
+            dx, dy, dz = xyz[q, 0] - mx, xyz[q, 1] - my, xyz[q, 2] - mz
+            a00 += dx * dx
+            a01 += dx * dy
+            a02 += dx * dz
+            a11 += dy * dy
+            a12 += dy * dz
+            a22 += dz * dz
+        scale = a00 + a11 + a22
+        if scale <= 0.0:
+            out[p, 0], out[p, 1], out[p, 2] = 0.0, 0.0, 1.0
+            continue
+        a00 /= scale  # scaled to trace 1: the eigenvectors do not change
+        a01 /= scale
+        a02 /= scale
+        a11 /= scale
+        a12 /= scale
+        a22 /= scale
+        q3 = (a00 + a11 + a22) / 3.0
+        b00, b11, b22 = a00 - q3, a11 - q3, a22 - q3
+        p2 = (b00 * b00 + b11 * b11 + b22 * b22 + 2.0 * (a01 * a01 + a02 * a02 + a12 * a12)) / 6.0
+        pp = np.sqrt(p2)
+        if pp < 1e-15:  # isotropic: any direction
+            out[p, 0], out[p, 1], out[p, 2] = 0.0, 0.0, 1.0
+            continue
+        det = (
+            b00 * (b11 * b22 - a12 * a12)
+            - a01 * (a01 * b22 - a12 * a02)
+            + a02 * (a01 * a12 - b11 * a02)
+        )
+        r = det / (2.0 * pp * pp * pp)
+        r = min(1.0, max(-1.0, r))
+        phi = np.arccos(r) / 3.0
+        lam = q3 + 2.0 * pp * np.cos(phi + 2.0 * np.pi / 3.0)  # the smallest eigenvalue
+        r0x, r0y, r0z = a00 - lam, a01, a02
+        r1x, r1y, r1z = a01, a11 - lam, a12
+        r2x, r2y, r2z = a02, a12, a22 - lam
+        c0x, c0y, c0z = r0y * r1z - r0z * r1y, r0z * r1x - r0x * r1z, r0x * r1y - r0y * r1x
+        c1x, c1y, c1z = r0y * r2z - r0z * r2y, r0z * r2x - r0x * r2z, r0x * r2y - r0y * r2x
+        c2x, c2y, c2z = r1y * r2z - r1z * r2y, r1z * r2x - r1x * r2z, r1x * r2y - r1y * r2x
+        n0 = c0x * c0x + c0y * c0y + c0z * c0z
+        n1 = c1x * c1x + c1y * c1y + c1z * c1z
+        n2 = c2x * c2x + c2y * c2y + c2z * c2z
+        if n0 >= n1 and n0 >= n2:
+            vx, vy, vz, nn = c0x, c0y, c0z, n0
+        elif n1 >= n2:
+            vx, vy, vz, nn = c1x, c1y, c1z, n1
+        else:
+            vx, vy, vz, nn = c2x, c2y, c2z, n2
+        if nn <= 0.0:
+            out[p, 0], out[p, 1], out[p, 2] = 0.0, 0.0, 1.0
+            continue
+        nn = np.sqrt(nn)
+        out[p, 0], out[p, 1], out[p, 2] = vx / nn, vy / nn, vz / nn
+    return out
 
 
 def segment_cloud(
@@ -418,15 +496,19 @@ def segment_cloud(
     k_thresh: float = 0.05,
     seg_min_verts: int = 20,
     relabel: bool = True,
+    view_dirs: Tensor | None = None,
 ) -> Tensor:
     """Felzenszwalb superpoints of a bare cloud (no mesh): the Segmentator's graph segmentation
     on a k-nearest-neighbour graph with PCA normals (``superpoints=felzenszwalb_cloud``).
 
-    Edges join every point to its ``knn`` nearest neighbours (each pair once). Their weight is
-    ``1 - |n_i · n_j|``: PCA normals have no sign, so unlike the mesh's ``segment_mesh`` there
-    is no convexity term (the Segmentator squares the weight of convex edges). Edges are sorted
-    stably (ties keep (i, j) order) and merged exactly as ``segment_mesh`` merges them
-    (``k_thresh``, ``seg_min_verts``).
+    Edges join every point to its ``knn`` nearest neighbours (each pair once). Without
+    ``view_dirs`` their weight is ``1 - |n_i · n_j|``: PCA normals have no sign, so there is no
+    convexity term. With ``view_dirs`` (a live cloud knows where it was seen from) each normal is
+    turned to face its point's sensor, as a scanned mesh's normals face out, and the weight is
+    the Segmentator's: ``1 - n_i · n_j``, squared when ``n_j · normalize(p_j - p_i) > 0``
+    (convex folds join more readily than concave ones, so a box's faces join each other
+    before they join the floor). Edges are sorted stably (ties keep (i, j) order) and merged
+    exactly as ``segment_mesh`` merges them (``k_thresh``, ``seg_min_verts``).
 
     Args:
         points: (N, 3) float cloud, metres.
@@ -434,6 +516,8 @@ def segment_cloud(
         k_thresh: Felzenszwalb's k.
         seg_min_verts: segments smaller than this are merged into a neighbour.
         relabel: contiguous ids 0..S-1 in order of first appearance (else root point indices).
+        view_dirs: (N, 3) direction from each point towards where it was seen from (any
+            length; a zero row leaves that normal as PCA gives it); None = unoriented normals.
 
     Returns:
         (N,) int64 segment id per point, on ``points``' device.
@@ -462,14 +546,29 @@ def segment_cloud(
         return torch.zeros(n, dtype=torch.int64, device=points.device)
     xyz = points.detach().cpu().to(torch.float64).numpy()
     k = min(knn + 1, n)
-    _, nbr = cKDTree(xyz).query(xyz, k=k)  # (N, k), the point itself first
+    _, nbr = cKDTree(xyz).query(xyz, k=k, workers=-1)  # (N, k), the point itself first
     nbr = nbr.reshape(n, k)
     normals = _pca_normals(xyz, nbr[:, : min(knn, n)])  # as cloud_normals(points, knn)
     i = np.repeat(np.arange(n), k - 1)
     j = nbr[:, 1:].reshape(-1)
-    pair = np.unique(np.minimum(i, j) * n + np.maximum(i, j))  # each pair once, sorted
+    # each pair once: (i, j) from i's list when i < j, or when i > j and j's list lacks i
+    back = (nbr[j, 1:] == i[:, None]).any(axis=1)
+    once = (i < j) | ~back
+    pair = np.sort(np.minimum(i, j)[once] * n + np.maximum(i, j)[once])  # sorted, as unique
     a, b = pair // n, pair % n
-    weight = (1.0 - np.abs((normals[a] * normals[b]).sum(1))).astype(np.float32)
+    if view_dirs is None:
+        weight = (1.0 - np.abs((normals[a] * normals[b]).sum(1))).astype(np.float32)
+    else:
+        if tuple(view_dirs.shape) != (n, 3):
+            raise InputError(f"view_dirs must be (N, 3) = ({n}, 3); got {tuple(view_dirs.shape)}")
+        view = view_dirs.detach().cpu().to(torch.float64).numpy()
+        normals = np.where(((normals * view).sum(1) < 0)[:, None], -normals, normals)
+        d = xyz[b] - xyz[a]
+        with np.errstate(invalid="ignore", divide="ignore"):
+            d = d / np.linalg.norm(d, axis=1, keepdims=True)  # 0 length: NaN, never convex
+        weight = 1.0 - (normals[a] * normals[b]).sum(1)
+        weight = np.where((normals[b] * d).sum(1) > 0, weight * weight, weight)
+        weight = weight.astype(np.float32)
     order = np.argsort(weight, kind="stable")
     roots = _felzenszwalb_roots(
         n, a[order], b[order], weight[order], np.float32(k_thresh), int(seg_min_verts)

@@ -112,6 +112,17 @@ class DepthStage:
         if self.use_normals and scene.faces is not None and scene.faces.numel():
             self._normals = vertex_normals(scene.points, scene.faces)
 
+    def prepare_cloud(self, points: Tensor, spacing: float, normals: Tensor | None = None) -> None:
+        """Prepares the stage for ``points`` with a known spacing (and normals, None = flat
+        splats), as ``prepare`` does for a scene: a cloud that grows between calls (live mapping
+        without a prior, ``ovmap.live``) is prepared again for each frame, without estimating
+        its spacing. ``depth.spacing``, when set, still takes precedence."""
+        if self.mode == "raw":
+            return
+        self._points = points
+        self._spacing = float(self.spacing) if self.spacing is not None else float(spacing)
+        self._normals = normals if self.use_normals else None
+
     def cache_key(self) -> str:
         """What the synthetic depth of the prepared cloud depends on besides the cloud and the
         cameras: the spacing, the splat settings, whether normals are used (after ``prepare``)

@@ -91,13 +91,17 @@ class SuperpointStage:
         self.seg_min_verts = seg_min_verts
         self.knn = knn
 
-    def run(self, scene: Scene) -> Superpoints:
+    def run(self, scene: Scene, view_dirs: Tensor | None = None) -> Superpoints:
         """The scene's ``Superpoints`` (ids and S)."""
-        return Superpoints.of(self(scene))
+        return Superpoints.of(self(scene, view_dirs))
 
-    def __call__(self, scene: Scene) -> Tensor:
+    def __call__(self, scene: Scene, view_dirs: Tensor | None = None) -> Tensor:
         """(N,) int64 superpoint id per scene point, 0..S-1 in order of first appearance
-        (``run`` gives them with S as a ``Superpoints`` record)."""
+        (``run`` gives them with S as a ``Superpoints`` record).
+
+        ``view_dirs`` (N, 3), for ``felzenszwalb_cloud`` only: where each point was seen from
+        (a live cloud's ``VoxelCloud.view_dirs``); the normals are then oriented and convex
+        edges weighted as the Segmentator does (``segment_cloud``)."""
         if self.method == "felzenszwalb":
             if scene.faces is None or scene.faces.numel() == 0:
                 raise InputError(
@@ -110,7 +114,9 @@ class SuperpointStage:
                 scene.points, scene.faces, self.k_thresh, self.seg_min_verts, relabel=True
             )
         if self.method == "felzenszwalb_cloud":
-            return segment_cloud(scene.points, self.knn, self.k_thresh, self.seg_min_verts)
+            return segment_cloud(
+                scene.points, self.knn, self.k_thresh, self.seg_min_verts, view_dirs=view_dirs
+            )
         if self.method == "precomputed":
             if scene.superpoints is None:
                 raise InputError(

@@ -454,3 +454,21 @@ def test_cloud_superpoints_stage_and_pipeline_on_a_bare_cloud():
         cfg = compose("config", ["experiment=ovmap_paper"])
     with pytest.raises(InputError, match="felzenszwalb_cloud"):
         instantiate(cfg.superpoints)(bare)
+
+
+def test_segment_cloud_with_view_dirs_joins_convex_folds_before_concave_ones():
+    """A fold seen from its convex side (a roof ridge from above) joins into fewer segments than
+    the same fold seen from the concave side (a valley): the Segmentator's convexity rule on
+    normals oriented by ``view_dirs``; without them there is no side to tell."""
+    from ovmap.ops.superpoints import segment_cloud
+
+    g = torch.stack(torch.meshgrid(torch.arange(30.0), torch.arange(20.0), indexing="ij"), -1)
+    x, y = (g.reshape(-1, 2) * 0.02).unbind(1)
+    pts = torch.stack([x, y, -(x - 0.29).abs() * float(np.tan(np.radians(45)))], 1)  # 90° fold
+    up = torch.tensor([[0.0, 0.0, 1.0]]).expand_as(pts)
+    ridge = segment_cloud(pts, 8, 0.01, 20, view_dirs=up).unique().numel()
+    valley = segment_cloud(pts, 8, 0.01, 20, view_dirs=-up).unique().numel()
+    unoriented = segment_cloud(pts, 8, 0.01, 20).unique().numel()
+    assert ridge == 2 and valley > 2 and unoriented > 2  # measured: 2, 4, 4
+    with pytest.raises(InputError, match="view_dirs must be"):
+        segment_cloud(pts, 8, view_dirs=up[:5])

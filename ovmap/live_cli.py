@@ -1,0 +1,290 @@
+"""The `ovmap-live` entry point: streams one scene's frames through ``ovmap.live.LiveMapper``.
+
+Per frame it reads the frame, segments it, adds it (the 3D part, timed alone) and logs it to the
+viewer (``viz=``); every ``live.snapshot_every`` frames it takes a snapshot, writes it atomically
+to ``<run>/live/latest.npz`` with ``<run>/live/status.json`` (so a viewer or a script can follow
+the run) and answers ``live.queries``. At the end it writes the final map
+(``<run>/maps/<scene>.npz``), scores it when the scene has ground truth and writes
+``<run>/metrics.json``: the AP table, the per-frame latency (p50 / p95), the snapshot times and
+the peak memory.
+
+Without a prior (``live.prior=false``) the final map lives on the grown cloud; it is scored
+carried to the ground-truth mesh by nearest neighbour (``ovmap.live.carry_to``), over all the
+mesh's points and over the points some frame's depth saw (``ovmap.live.observed_points``).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import resource
+import sys
+import time
+import warnings
+from pathlib import Path
+
+import hydra
+import numpy as np
+import torch
+from hydra.core.hydra_config import HydraConfig
+from omegaconf import DictConfig, OmegaConf
+from tqdm.contrib.logging import logging_redirect_tqdm
+
+from eval import evaluate, get_benchmark
+from eval.errors import EvalInputError
+from ovmap.config import CONF_DIR, register_configs
+from ovmap.errors import InputError, OvmapError
+from ovmap.job import build, eval_scene_of
+from ovmap.live import LiveMapper, carry_to, observed_points
+from ovmap.live_viz import build_logger
+from ovmap.map import InstanceMap
+from ovmap.run import _log_warning, _os_message, _report_hydra_errors
+from ovmap.utils.cli import fail
+from ovmap.utils.io import write_json_atomic
+from ovmap.utils.progress import bar_enabled, progress
+
+log = logging.getLogger("ovmap.live")
+
+__all__ = ["latency_summary", "main", "run_live"]
+
+
+def latency_summary(seconds: list[float]) -> dict[str, float]:
+    """p50 / p95 / max / mean of per-frame times, in milliseconds (NaN for none).
+
+    Example:
+        >>> latency_summary([0.01, 0.02, 0.03])["p50_ms"]
+        20.0
+    """
+    if not seconds:
+        return {k: float("nan") for k in ("p50_ms", "p95_ms", "max_ms", "mean_ms")}
+    ms = np.asarray(seconds) * 1e3
+    return {
+        "p50_ms": round(float(np.percentile(ms, 50)), 2),
+        "p95_ms": round(float(np.percentile(ms, 95)), 2),
+        "max_ms": round(float(ms.max()), 2),
+        "mean_ms": round(float(ms.mean()), 2),
+    }
+
+
+def _peak_rss_mb() -> float:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0  # Linux: KiB
+
+
+def _viz_node(cfg: DictConfig, out: Path) -> DictConfig:
+    """The ``viz`` node with a relative ``path`` put inside the run folder."""
+    node = OmegaConf.create(OmegaConf.to_container(cfg.viz, resolve=True))
+    path = node.get("path")
+    if path and not Path(path).is_absolute():
+        node.path = str(out / path)
+    return node
+
+
+def _answers(mapper: LiveMapper, queries: list[str], top_k: int) -> dict[str, list[dict]]:
+    if not queries:
+        return {}
+    hits = mapper.query(list(queries), top_k=top_k)
+    return {
+        q: [
+            {
+                "instance": h.instance,
+                "similarity": round(float(h.similarity), 4),
+                "centre": [round(float(x), 3) for x in h.centroid.tolist()],
+                "bbox_min": [round(float(x), 3) for x in h.bbox_min.tolist()],
+                "bbox_max": [round(float(x), 3) for x in h.bbox_max.tolist()],
+            }
+            for h in qh
+        ]
+        for q, qh in zip(queries, hits)
+    }
+
+
+def _score(cfg: DictConfig, mapper: LiveMapper, imap: InstanceMap, scene) -> dict:
+    """AP of the final map against the scene's ground truth (empty without one)."""
+    if scene.gt is None:
+        return {}
+    benchmark = get_benchmark(cfg.eval.benchmark, base=cfg.eval.base)
+    uniform = bool(cfg.eval.uniform_scores)
+    if mapper.cloud is None:  # on the prior's own points
+        result = evaluate([eval_scene_of(imap, scene.gt.instance_ids, uniform)], benchmark)
+        return {"all": result.summary(), "table": result.table()}
+    carried = carry_to(imap, scene, max_distance=float("inf"))
+    result = evaluate([eval_scene_of(carried, scene.gt.instance_ids, uniform)], benchmark)
+    seen = observed_points(scene, tolerance=float(cfg.live.carry_distance))
+    sub = InstanceMap(
+        scene.name,
+        carried.points[seen],
+        carried.colors[seen],
+        carried.point_instance[seen],
+        carried.scores,
+    )
+    observed = evaluate([eval_scene_of(sub, scene.gt.instance_ids[seen], uniform)], benchmark)
+    return {
+        "all": result.summary(),
+        "observed": observed.summary(),
+        "observed_fraction": round(float(seen.float().mean()), 4),
+        "table": result.table(),
+    }
+
+
+def run_live(cfg: DictConfig, out_dir: str | Path | None = None) -> dict:
+    """Streams ``cfg.live.scene`` (or the dataset's first scene) and returns the metrics.
+
+    Args:
+        cfg: the composed ``conf/live.yaml`` and overrides.
+        out_dir: the run folder; None = Hydra's run folder of the current job.
+    """
+    torch.manual_seed(int(cfg.seed))
+    out = Path(out_dir) if out_dir is not None else Path(HydraConfig.get().runtime.output_dir)
+    lc = cfg.live
+    every = int(lc.snapshot_every)
+    if every < 0 or int(lc.top_k) < 1:
+        raise InputError(
+            f"live.snapshot_every must be >= 0 and live.top_k >= 1; got {every}, {lc.top_k}"
+        )
+    dataset = build(cfg.dataset, "dataset")
+    names = dataset.scene_names()
+    name = lc.scene if lc.scene is not None else (names[0] if names else None)
+    if name is None or name not in names:
+        raise InputError(f"live.scene={lc.scene!r} is not a scene of the dataset: {names[:10]}")
+    scene = dataset.load_scene(name)
+    segmenter = build(cfg.segmenter, "segmenter")
+    segmenter.prepare(scene)
+    pipeline = build(cfg.pipeline, "pipeline")
+    embed = build(cfg.embed, "embed") if cfg.embed and "_target_" in cfg.embed else None
+    if lc.queries and embed is None:
+        raise InputError("live.queries need CLIP features: add embed=clip")
+    cloud = None if lc.prior else build(lc.cloud, "live.cloud")
+    mapper = LiveMapper(pipeline, scene if lc.prior else None, None, embed, cloud, name=name)
+    (out / "live").mkdir(parents=True, exist_ok=True)
+    (out / "maps").mkdir(parents=True, exist_ok=True)
+    logger = build_logger(_viz_node(cfg, out))
+    n = len(scene.frames)
+    if lc.max_frames is not None:
+        n = min(n, int(lc.max_frames))
+    add_s: list[float] = []  # the 3D part of each frame (LiveMapper.add, masks given)
+    frame_s: list[float] = []  # read + segment + add
+    snap_s: list[float] = []
+    answers: dict = {}
+    status_path = out / "live" / "status.json"
+    try:
+        bar = progress(range(n), total=n, desc=f"{name} live", unit="frame")
+        for i in bar:
+            start = time.perf_counter()
+            frame = scene.frames[i]
+            masks = segmenter(frame)
+            t0 = time.perf_counter()
+            mapper.add(frame, masks)
+            now = time.perf_counter()
+            add_s.append(now - t0)
+            frame_s.append(now - start)
+            logger.log_frame(frame, masks, i)
+            if hasattr(bar, "set_postfix_str"):
+                pts = mapper.points.shape[0]
+                bar.set_postfix_str(f"add {add_s[-1] * 1e3:.0f} ms, {pts} pts")
+            if (
+                every
+                and (i + 1) % every == 0
+                and i + 1 < n
+                and mapper.num_frames > len(mapper.skipped)
+            ):
+                t0 = time.perf_counter()
+                snap = mapper.snapshot()
+                snap_s.append(time.perf_counter() - t0)
+                snap.save(out / "live" / "latest.npz")
+                answers = _answers(mapper, list(lc.queries), int(lc.top_k))
+                logger.log_map(snap, None, i)
+                write_json_atomic(
+                    status_path,
+                    {
+                        "scene": name,
+                        "frames": i + 1,
+                        "of": n,
+                        "instances": snap.num_instances,
+                        "points": int(snap.points.shape[0]),
+                        "map": "latest.npz",
+                        "answers": answers,
+                    },
+                )
+                log.info(
+                    "%s: frame %d/%d, %d instances, snapshot %.2f s",
+                    name,
+                    i + 1,
+                    n,
+                    snap.num_instances,
+                    snap_s[-1],
+                )
+        t0 = time.perf_counter()
+        final = mapper.snapshot()
+        final_s = time.perf_counter() - t0
+        final.config = OmegaConf.to_container(cfg, resolve=True)
+        final.save(out / "maps" / f"{name}.npz")
+        final.save(out / "live" / "latest.npz")
+        answers = _answers(mapper, list(lc.queries), int(lc.top_k))
+        logger.log_map(final, None, max(n - 1, 0))
+    finally:
+        logger.close()
+    scores = _score(cfg, mapper, final, scene)
+    metrics = {
+        "scene": name,
+        "prior": bool(lc.prior),
+        "frames": n,
+        "skipped": len(mapper.skipped),
+        "instances": final.num_instances,
+        "points": int(final.points.shape[0]),
+        "add": latency_summary(add_s),
+        "frame": latency_summary(frame_s),
+        "snapshot_s": [round(s, 3) for s in snap_s],
+        "final_snapshot_s": round(final_s, 3),
+        "embedded": mapper.embedded,
+        "peak_rss_mb": round(_peak_rss_mb(), 1),
+        "answers": answers,
+        **{k: v for k, v in scores.items() if k != "table"},
+    }
+    write_json_atomic(status_path, {"scene": name, "frames": n, "of": n, "done": True})
+    write_json_atomic(out / "metrics.json", metrics)
+    a, f = metrics["add"], metrics["frame"]
+    print(
+        f"{name}: {n} frames, {final.num_instances} instances, {metrics['points']} points; "
+        f"add p50 {a['p50_ms']} ms, p95 {a['p95_ms']} ms (with reading and masks: p95 "
+        f"{f['p95_ms']} ms); final snapshot {final_s:.2f} s; peak RSS {metrics['peak_rss_mb']} MB"
+    )
+    if "table" in scores:
+        print(scores["table"])
+        if "observed" in scores:
+            o = scores["observed"]
+            print(
+                f"on the {scores['observed_fraction']:.0%} of GT points the depth saw: "
+                f"AP {o['ap']:.3f}  AP50 {o['ap50']:.3f}  AP25 {o['ap25']:.3f}"
+            )
+    for q, hits in answers.items():
+        best = hits[0] if hits else None
+        where = "nothing" if best is None else f"instance {best['instance']} at {best['centre']}"
+        print(f"{q!r}: {where}")
+    print(f"run folder: {out}")
+    return metrics
+
+
+register_configs()
+
+
+@hydra.main(version_base="1.3", config_path=str(CONF_DIR), config_name="live")
+def _hydra_main(cfg: DictConfig) -> None:
+    redirect = logging_redirect_tqdm() if bar_enabled() else contextlib.nullcontext()
+    with warnings.catch_warnings(), redirect:
+        warnings.showwarning = _log_warning
+        try:
+            run_live(cfg)
+        except (OvmapError, EvalInputError) as exc:
+            sys.exit(fail("ovmap-live", str(exc)))
+        except OSError as exc:
+            sys.exit(fail("ovmap-live", _os_message(exc)))
+
+
+def main() -> None:
+    """Console entry point `ovmap-live` (Hydra parses the command line)."""
+    _report_hydra_errors()
+    _hydra_main()
+
+
+if __name__ == "__main__":
+    main()
