@@ -1,14 +1,17 @@
-"""Live mapping with a prior cloud: per-frame latency of ``LiveMapper.add`` and of snapshots.
+"""Live mapping: per-frame latency of ``LiveMapper.add``, snapshots and memory, with and without a prior.
 
-Masks are given (2D segmentation is not timed), frames are read before they are timed, and
-the prior is the scene's own mesh. Scenes: the ``scannet`` preset from ``bench_pipeline.py``'s
+Masks are given (2D segmentation is not timed), frames are read before they are timed. Two
+modes: ``prior`` (the scene's own mesh) and ``no prior`` (the cloud grown from the frames,
+``experiment=live_no_prior``). Scenes: the ``scannet`` preset from ``bench_pipeline.py``'s
 memory-mapped frame cache (147k vertices, 300 frames) and its ScanNet-format scene (98k
 vertices, 150 frames, read through ``dataset=scannet segmenter=precomputed``). Reports the
-p50 / p95 / max latency of ``add`` (depth, lift, the merge tree's push), the time of a
-``snapshot()`` every ``--every`` frames and at the end, and the process's peak RSS at every
-snapshot. Prints a table and writes JSON.
+p50 / p95 / max latency of ``add`` (no prior: cloud growth and its rendering too; depth, lift,
+the merge tree's push), the time of a ``snapshot()`` every ``--every`` frames and at the end,
+the anonymous resident memory after every frame (plotted against frames beside the JSON,
+``<out>.rss.png``; file-backed pages of the memory-mapped frame cache left out), what the mapper
+itself holds (``LiveMapper.nbytes``) and the cloud's size. Prints a table and writes JSON.
 
-    .venv/bin/python benchmarks/bench_live.py [--every 50] [--out benchmarks/results/bench_live.json]
+    .venv/bin/python benchmarks/bench_live.py [--every 50] [--device cuda] [--out benchmarks/results/bench_live.json]
 """
 
 from __future__ import annotations
@@ -59,84 +62,181 @@ def _scenes(args) -> list[tuple[str, object, object]]:
     ]
 
 
-def main() -> None:
-    from bench_pipeline import _compose
+def _rss_gb() -> float:
+    """The process's anonymous resident memory now (Linux ``RssAnon``), GB: what it allocated,
+    without the pages of memory-mapped files (the frame cache's frames, read once each)."""
+    with open("/proc/self/status") as f:
+        for line in f:
+            if line.startswith("RssAnon:"):
+                return int(line.split()[1]) / 2**20
+    return float("nan")
+
+
+def plot_rss(rows: list[dict], path: Path) -> None:
+    """A PNG of resident memory against frames, one line per row (PIL only: no matplotlib)."""
+    from PIL import Image, ImageDraw
+
+    w, h, m = 720, 360, 48
+    img = Image.new("RGB", (w, h), "white")
+    d = ImageDraw.Draw(img)
+    top = max(max(r["rss_gb"]) for r in rows) * 1.1
+    frames = max(len(r["rss_gb"]) for r in rows)
+    d.line([(m, m // 2), (m, h - m), (w - m // 2, h - m)], fill="black")
+    for t in range(5):
+        y = h - m - (h - 1.5 * m) * t / 4
+        d.text((4, y - 6), f"{top * t / 4:.1f}", fill="black")
+    d.text((m, h - m + 8), "0", fill="black")
+    d.text((w - m - 30, h - m + 8), f"{frames} frames", fill="black")
+    d.text((m + 6, 4), "anonymous resident memory (GB) against frames added", fill="black")
+    colours = ["#1f77b4", "#d62728", "#2ca02c", "#9467bd", "#ff7f0e", "#8c564b"]
+    for j, r in enumerate(rows):
+        xs = [m + (w - 1.5 * m) * i / max(frames - 1, 1) for i in range(len(r["rss_gb"]))]
+        ys = [h - m - (h - 1.5 * m) * v / top for v in r["rss_gb"]]
+        d.line(list(zip(xs, ys)), fill=colours[j % len(colours)], width=2)
+        d.text((w - 300, 20 + 14 * j), f"{r['scene']}, {r['mode']}", fill=colours[j % len(colours)])
+    path.parent.mkdir(parents=True, exist_ok=True)
+    img.save(path)
+
+
+MODES = {
+    "prior": [],
+    "no prior": ["experiment=live_no_prior"],
+}
+"""The two scene modes: the scene's mesh as the prior, or the cloud grown from the frames
+(``conf/experiment/live_no_prior.yaml``: felzenszwalb_cloud superpoints)."""
+
+
+def _stream(cfg, scene, segmenter, every: int, prior: bool, device: str) -> dict:
     from hydra.utils import instantiate
 
     from ovmap.live import LiveMapper
 
+    def mapper():
+        cloud = None if prior else instantiate(cfg.live.cloud, device=device)
+        return LiveMapper(instantiate(cfg.pipeline), scene if prior else None, cloud=cloud)
+
+    warm = mapper()  # numba kernels load once
+    for i in range(4):
+        warm.add(scene.frames[i], segmenter(scene.frames[i]))
+    warm.snapshot()
+    del warm
+    live = mapper()
+    n = len(scene.frames)
+    latency, snapshots, rss, points, held = [], [], [], [], []
+    for i in range(n):
+        frame = scene.frames[i]
+        masks = segmenter(frame)
+        if device != "cpu":
+            torch.cuda.synchronize()
+        t0 = time.perf_counter()
+        live.add(frame, masks)
+        if device != "cpu":
+            torch.cuda.synchronize()
+        latency.append(time.perf_counter() - t0)
+        rss.append(round(_rss_gb(), 3))
+        points.append(int(live.points.shape[0]))
+        held.append(round(sum(live.nbytes().values()) / 2**20, 2))
+        if (i + 1) % every == 0 or i == n - 1:
+            t0 = time.perf_counter()
+            imap = live.snapshot()
+            snapshots.append(
+                {
+                    "frames": i + 1,
+                    "seconds": round(time.perf_counter() - t0, 3),
+                    "instances": imap.num_instances,
+                    "points": int(imap.points.shape[0]),
+                    "peak_rss_gb": round(
+                        resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20, 3
+                    ),
+                }
+            )
+    ms = 1000 * np.asarray(latency)
+    return {
+        "frames": n,
+        "add_ms": {
+            "p50": round(float(np.percentile(ms, 50)), 2),
+            "p95": round(float(np.percentile(ms, 95)), 2),
+            "max": round(float(ms.max()), 2),
+            "mean": round(float(ms.mean()), 2),
+        },
+        "snapshots": snapshots,
+        "rss_gb": rss,
+        "held_mb": held,
+        "points": points,
+    }
+
+
+def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--every", type=int, default=50, help="snapshot every N frames")
     tmp = Path(tempfile.gettempdir())
     parser.add_argument("--cache", type=Path, default=tmp / "ovmap_bench_scannet_s0")
     parser.add_argument("--scene-root", type=Path, default=tmp / "ovmap_bench_scannet_format")
+    parser.add_argument("--device", default="cpu", help="cpu | cuda")
+    parser.add_argument(
+        "--modes", default="prior,no prior", help="comma-separated: prior, no prior"
+    )
     parser.add_argument(
         "--out", type=Path, default=ROOT / "benchmarks" / "results" / "bench_live.json"
     )
     args = parser.parse_args()
-    cfg = _compose("ovmap_paper", ["pictures=false"])
     rows = []
     for name, scene, segmenter in _scenes(args):
         segmenter.prepare(scene)
-        n = len(scene.frames)
-        warm = LiveMapper(instantiate(cfg.pipeline), scene)  # numba kernels load once
-        for i in range(4):
-            warm.add(scene.frames[i], segmenter(scene.frames[i]))
-        warm.snapshot()
-        live = LiveMapper(instantiate(cfg.pipeline), scene)
-        latency, snapshots = [], []
-        for i in range(n):
-            frame = scene.frames[i]
-            masks = segmenter(frame)
-            t0 = time.perf_counter()
-            live.add(frame, masks)
-            latency.append(time.perf_counter() - t0)
-            if (i + 1) % args.every == 0 or i == n - 1:
-                t0 = time.perf_counter()
-                imap = live.snapshot()
-                snapshots.append(
-                    {
-                        "frames": i + 1,
-                        "seconds": round(time.perf_counter() - t0, 3),
-                        "instances": imap.num_instances,
-                        "peak_rss_gb": round(
-                            resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20, 3
-                        ),
-                    }
-                )
-        ms = 1000 * np.asarray(latency)
-        rows.append(
-            {
-                "scene": name,
-                "frames": n,
-                "add_ms": {
-                    "p50": round(float(np.percentile(ms, 50)), 2),
-                    "p95": round(float(np.percentile(ms, 95)), 2),
-                    "max": round(float(ms.max()), 2),
-                    "mean": round(float(ms.mean()), 2),
-                },
-                "snapshots": snapshots,
-            }
-        )
-    print(f"{'scene':32} {'frames':>6} {'add p50':>8} {'p95':>7} {'max':>7}  snapshots (frames: s)")
+        for mode in [m.strip() for m in args.modes.split(",")]:
+            overrides = [f"device={args.device}", *MODES[mode]]
+            with _live_config():
+                cfg = _compose_live(overrides)
+            row = _stream(cfg, scene, segmenter, args.every, mode == "prior", args.device)
+            rows.append({"scene": name, "mode": mode, **row})
+            r = rows[-1]
+            print(f"{name}, {mode}: add p95 {r['add_ms']['p95']} ms", file=sys.stderr)
+    print(
+        f"{'scene':32} {'mode':>8} {'frames':>6} {'add p50':>8} {'p95':>7} {'max':>7} "
+        f"{'points':>8} {'RSS GB':>7} {'held MB':>8}  snapshots (frames: s)"
+    )
     for r in rows:
         a = r["add_ms"]
         snaps = ", ".join(f"{s['frames']}: {s['seconds']:.2f}" for s in r["snapshots"])
         print(
-            f"{r['scene']:32} {r['frames']:>6} {a['p50']:>8.1f} {a['p95']:>7.1f} {a['max']:>7.1f}  {snaps}"
+            f"{r['scene']:32} {r['mode']:>8} {r['frames']:>6} {a['p50']:>8.1f} {a['p95']:>7.1f} "
+            f"{a['max']:>7.1f} {r['points'][-1]:>8} {r['rss_gb'][-1]:>7.2f} "
+            f"{r['held_mb'][-1]:>8.1f}  {snaps}"
         )
     report = {
-        "benchmark": "live mapping, prior cloud, masks given (CPU)",
+        "benchmark": f"live mapping, masks given ({args.device})",
         "machine": {
             "cpu_count": os.cpu_count(),
             "torch_threads": torch.get_num_threads(),
             "python": platform.python_version(),
+            "device": torch.cuda.get_device_name() if args.device != "cpu" else "cpu",
         },
         "rows": rows,
     }
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(report, indent=2) + "\n")
-    print(f"wrote {args.out}")
+    plot = args.out.with_suffix(".rss.png")
+    plot_rss(rows, plot)
+    print(f"wrote {args.out} and {plot}")
+
+
+def _live_config():
+    from hydra import initialize_config_dir
+
+    from ovmap.config import CONF_DIR, register_configs
+
+    register_configs()
+    return initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3")
+
+
+def _compose_live(overrides: list[str]):
+    """``conf/live.yaml`` with the paper's settings (``experiment=ovmap_paper``) under the
+    mode's experiment; nothing dataset-specific (the scenes come in built)."""
+    from hydra import compose
+
+    extra = [o for o in overrides if not o.startswith("experiment=")]
+    experiments = ["ovmap_paper"] + [o.split("=", 1)[1] for o in overrides if o not in extra]
+    return compose("live", [f"experiment=[{','.join(experiments)}]", *extra])
 
 
 if __name__ == "__main__":

@@ -35,7 +35,7 @@ live:
   carry_distance: 0.05  # no prior: GT points farther than this from the grown cloud are "unseen"
   cloud:  # no prior: the cloud grown from the frames (ovmap.ops.voxelmap.VoxelCloud)
     _target_: ovmap.ops.voxelmap.VoxelCloud
-    voxel: 0.02  # metres, one point per voxel
+    voxel: 0.03  # metres, one point per voxel (2 cm: denser, snapshots twice as slow)
     stride: 2  # every n-th depth row and column is unprojected
     max_depth: 4.0  # metres
     surface_tol: 0.05  # metres: a sample this close to the surface the cloud already shows adds nothing

@@ -160,6 +160,25 @@ class LiveMapper:
         """(N, 3) the cloud the masks are lifted onto: the prior's, or the grown one so far."""
         return self._on_device.points if self.cloud is None else self.cloud.points
 
+    def nbytes(self) -> dict[str, int]:
+        """Bytes held now: the merge tree's nodes, the grown cloud, the kept frames (their
+        decoded tensors; colour still on disk counts nothing) and the cached features."""
+
+        def size(t: Tensor | None) -> int:
+            return 0 if t is None else t.element_size() * t.numel()
+
+        frames = 0
+        for kept in self._kept.values():
+            f = kept.frame
+            colour = 0 if f.colour_is_lazy else size(f.rgb)
+            frames += colour + size(f.depth) + size(kept.masks.labels)
+        return {
+            "merge": self._merger.nbytes(),
+            "cloud": 0 if self.cloud is None else self.cloud.nbytes(),
+            "kept_frames": frames,
+            "features": sum(size(t) for t in self._features.values()),
+        }
+
     @property
     def kept_frames(self) -> int:
         """Frames held for their crops now."""

@@ -271,6 +271,18 @@ class TreeMerger:
             level += 1
         self._stack.append((level, node))
 
+    def nbytes(self) -> int:
+        """Bytes of the tensors the held nodes keep."""
+
+        def size(t: Tensor) -> int:
+            return t.element_size() * t.numel()
+
+        nodes = [node for _, node in self._stack]
+        return sum(
+            size(n.point_idx) + size(n.group_idx) + size(n.votes) + sum(size(t) for t in n.best)
+            for n in nodes
+        )
+
     def best_frames(self) -> Tensor:
         """(B,) int64 frame indices of the best views of the groups held now (with repeats).
 

@@ -490,6 +490,82 @@ def _pca_normals_numba(xyz, nbr):
     return out
 
 
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def _cloud_edges(xyz, nbr, normals, oriented):
+    """The kNN graph's undirected edges, each pair (a < b) once, sorted by (a, b), and their
+    weights (float32): ``1 - |n_a · n_b|``, or with ``oriented`` normals the Segmentator's
+    ``1 - n_a · n_b``, squared when ``n_b · normalize(p_b - p_a) > 0``.
+
+    A pair comes from a's list when b is in it, else from b's (a in b's list only)."""
+    n, k = nbr.shape
+    count = np.zeros(n + 1, dtype=np.int64)
+    for i in range(n):
+        for t in range(k):
+            j = nbr[i, t]
+            if j == i:
+                continue
+            if i < j:
+                count[i + 1] += 1
+            else:
+                back = False
+                for r in range(k):
+                    if nbr[j, r] == i:
+                        back = True
+                        break
+                if not back:
+                    count[j + 1] += 1
+    for i in range(n):
+        count[i + 1] += count[i]
+    m = count[n]
+    a = np.empty(m, dtype=np.int64)
+    b = np.empty(m, dtype=np.int64)
+    fill = count[:n].copy()
+    for i in range(n):
+        for t in range(k):
+            j = nbr[i, t]
+            if j == i:
+                continue
+            if i < j:
+                a[fill[i]] = i
+                b[fill[i]] = j
+                fill[i] += 1
+            else:
+                back = False
+                for r in range(k):
+                    if nbr[j, r] == i:
+                        back = True
+                        break
+                if not back:
+                    a[fill[j]] = j
+                    b[fill[j]] = i
+                    fill[j] += 1
+    for i in range(n):  # each row's b ascending (rows are short: insertion sort)
+        for x in range(count[i] + 1, count[i + 1]):
+            v = b[x]
+            y = x - 1
+            while y >= count[i] and b[y] > v:
+                b[y + 1] = b[y]
+                y -= 1
+            b[y + 1] = v
+    weight = np.empty(m, dtype=np.float32)
+    for e in range(m):
+        u, v = a[e], b[e]
+        dot = normals[u, 0] * normals[v, 0] + normals[u, 1] * normals[v, 1]
+        dot = dot + normals[u, 2] * normals[v, 2]
+        if not oriented:
+            weight[e] = 1.0 - abs(dot)
+            continue
+        dx, dy, dz = xyz[v, 0] - xyz[u, 0], xyz[v, 1] - xyz[u, 1], xyz[v, 2] - xyz[u, 2]
+        length = np.sqrt(dx * dx + dy * dy + dz * dz)
+        w = 1.0 - dot
+        if length > 0:
+            d2 = (normals[v, 0] * dx + normals[v, 1] * dy + normals[v, 2] * dz) / length
+            if d2 > 0:
+                w = w * w
+        weight[e] = w
+    return a, b, weight
+
+
 def segment_cloud(
     points: Tensor,
     knn: int = 16,
@@ -549,26 +625,14 @@ def segment_cloud(
     _, nbr = cKDTree(xyz).query(xyz, k=k, workers=-1)  # (N, k), the point itself first
     nbr = nbr.reshape(n, k)
     normals = _pca_normals(xyz, nbr[:, : min(knn, n)])  # as cloud_normals(points, knn)
-    i = np.repeat(np.arange(n), k - 1)
-    j = nbr[:, 1:].reshape(-1)
-    # each pair once: (i, j) from i's list when i < j, or when i > j and j's list lacks i
-    back = (nbr[j, 1:] == i[:, None]).any(axis=1)
-    once = (i < j) | ~back
-    pair = np.sort(np.minimum(i, j)[once] * n + np.maximum(i, j)[once])  # sorted, as unique
-    a, b = pair // n, pair % n
-    if view_dirs is None:
-        weight = (1.0 - np.abs((normals[a] * normals[b]).sum(1))).astype(np.float32)
-    else:
+    if view_dirs is not None:
         if tuple(view_dirs.shape) != (n, 3):
             raise InputError(f"view_dirs must be (N, 3) = ({n}, 3); got {tuple(view_dirs.shape)}")
         view = view_dirs.detach().cpu().to(torch.float64).numpy()
         normals = np.where(((normals * view).sum(1) < 0)[:, None], -normals, normals)
-        d = xyz[b] - xyz[a]
-        with np.errstate(invalid="ignore", divide="ignore"):
-            d = d / np.linalg.norm(d, axis=1, keepdims=True)  # 0 length: NaN, never convex
-        weight = 1.0 - (normals[a] * normals[b]).sum(1)
-        weight = np.where((normals[b] * d).sum(1) > 0, weight * weight, weight)
-        weight = weight.astype(np.float32)
+    a, b, weight = _cloud_edges(
+        xyz, np.ascontiguousarray(nbr[:, 1:], dtype=np.int64), normals, view_dirs is not None
+    )
     order = np.argsort(weight, kind="stable")
     roots = _felzenszwalb_roots(
         n, a[order], b[order], weight[order], np.float32(k_thresh), int(seg_min_verts)

@@ -44,8 +44,10 @@ class VoxelCloud:
     """A point cloud grown from posed depth frames, one point per voxel, with stable ids.
 
     Args:
-        voxel: voxel edge in metres (the cloud's spacing; the default matches ScanNet's ~2 cm
-            mesh vertex spacing).
+        voxel: voxel edge in metres (the cloud's spacing). The default, 3 cm, is about the
+            vertex spacing of the synthetic and ScanNet-format scenes, keeps a room near 140k
+            points (a snapshot within 1 s on 2 CPU cores) and scored as 2 cm did
+            (``experiments/live_quality.py``); 2 cm is closer to ScanNet's own meshes.
         stride: every ``stride``-th depth row and column is unprojected (2 = a quarter of the
             pixels; at 640×480 and 2 cm voxels each voxel still gets several samples).
         max_depth: depth beyond this (metres) is ignored (sensor noise grows with depth).
@@ -69,7 +71,7 @@ class VoxelCloud:
 
     def __init__(
         self,
-        voxel: float = 0.02,
+        voxel: float = 0.03,
         stride: int = 2,
         max_depth: float = 4.0,
         device: torch.device | str = "cpu",

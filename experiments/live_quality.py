@@ -1,0 +1,181 @@
+"""Live maps against the offline map of the same frames (issue 14, item 7): class-agnostic AP of
+the offline OV-MAP map, the live map over the scene's mesh (prior: it must be the offline map
+exactly) and the live map without a prior (the cloud grown from the frames) with either
+superpoint choice that works on a grown cloud.
+
+A live map without a prior lives on its own cloud; it is carried to the ground-truth mesh by
+nearest neighbour (``ovmap.live.carry_to``) and scored twice: over **all** the mesh's points (the
+issue's protocol) and over the points some frame's raw depth **saw** (``observed_points``): a
+generated scene's mesh also has surfaces no frame saw (under and behind objects, in the sensor's
+holes), which the offline map reaches through the mesh's superpoints and a grown cloud cannot
+hold. Every map is scored on the same points in each column.
+
+Scenes: generated presets (in memory; their frames, masks and GT are fixed by the seed) and, with
+``--scannet-format``, the ScanNet-format scene of ``benchmarks/bench_pipeline.py`` read back
+through ``dataset=scannet segmenter=precomputed``. Masks are made once per scene and given to
+every map. Prints a markdown table and writes JSON + markdown to ``experiments/results/``.
+
+    .venv/bin/python experiments/live_quality.py --presets default scannet --scannet-format
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "benchmarks"))
+
+import torch  # noqa: E402
+from hydra import compose, initialize_config_dir  # noqa: E402
+from hydra.utils import instantiate  # noqa: E402
+
+from eval import evaluate  # noqa: E402
+from ovmap.config import CONF_DIR, register_configs  # noqa: E402
+from ovmap.job import eval_scene_of  # noqa: E402
+from ovmap.live import LiveMapper, carry_to, observed_points  # noqa: E402
+from ovmap.map import InstanceMap  # noqa: E402
+from ovmap.synthetic import make_synthetic_scene  # noqa: E402
+
+ROWS = {
+    "offline (mesh)": None,
+    "live, prior (mesh)": ["live.prior=true"],
+    "live, no prior, felzenszwalb_cloud": ["experiment=[ovmap_paper,live_no_prior]"],
+    "live, no prior, no superpoints": [
+        "experiment=[ovmap_paper,live_no_prior]",
+        "superpoints=none",
+    ],
+}
+
+
+def _cfg(overrides: list[str]):
+    if not any(o.startswith("experiment=") for o in overrides):
+        overrides = ["experiment=ovmap_paper", *overrides]
+    return compose("live", overrides)
+
+
+def _ap(imap: InstanceMap, gt: torch.Tensor, keep: torch.Tensor | None = None) -> dict:
+    if keep is not None:
+        imap = InstanceMap(
+            imap.scene_name,
+            imap.points[keep],
+            imap.colors[keep],
+            imap.point_instance[keep],
+            imap.scores,
+        )
+        gt = gt[keep]
+    s = evaluate([eval_scene_of(imap, gt, True)], "class_agnostic").summary()
+    return {k: round(100 * s[k], 1) for k in ("ap", "ap50", "ap25")}
+
+
+def _scenes(args) -> list[tuple[str, object, object]]:
+    out = []
+    for preset in args.presets:
+        scene = make_synthetic_scene(preset, seed=args.seed)
+        with initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):
+            segmenter = instantiate(_cfg([]).segmenter)
+        out.append((f"synthetic {preset} s{args.seed}", scene, segmenter))
+    if args.scannet_format:
+        from bench_pipeline import _compose, scannet_overrides, scene_folder
+        from bench_pipeline import write_scannet_format_scene as write
+
+        root = scene_folder(args.scene_root, (480, 640))
+        info = write(root, (480, 640))
+        cfg = _compose("ovmap_paper", scannet_overrides(root, info["scene"]))
+        scene = instantiate(cfg.dataset).load_scene(info["scene"])
+        out.append((f"ScanNet-format {info['scene']}", scene, instantiate(cfg.segmenter)))
+    return out
+
+
+def _rows(name: str, scene, segmenter) -> list[dict]:
+    segmenter.prepare(scene)
+    masks = [segmenter(scene.frames[i]) for i in range(len(scene.frames))]
+    seen = observed_points(scene)
+    gt = scene.gt.instance_ids
+    rows, offline = [], None
+    for label, overrides in ROWS.items():
+        cfg = _cfg(overrides or [])
+        start = time.perf_counter()
+        if overrides is None:
+            imap = instantiate(cfg.pipeline).run(scene, segmenter)
+        else:
+            prior = bool(cfg.live.prior)
+            cloud = None if prior else instantiate(cfg.live.cloud)
+            live = LiveMapper(instantiate(cfg.pipeline), scene if prior else None, cloud=cloud)
+            for i in range(len(scene.frames)):
+                live.add(scene.frames[i], masks[i])
+            imap = live.snapshot()
+            if not prior:
+                imap = carry_to(imap, scene, max_distance=float("inf"))
+        seconds = time.perf_counter() - start
+        row = {
+            "scene": name,
+            "map": label,
+            "instances": imap.num_instances,
+            "all": _ap(imap, gt),
+            "observed": _ap(imap, gt, seen),
+            "observed_fraction": round(float(seen.float().mean()), 3),
+            "seconds": round(seconds, 2),
+        }
+        if overrides is None:
+            offline = imap
+        elif label.startswith("live, prior"):
+            row["equals_offline"] = bool(
+                torch.equal(imap.point_instance, offline.point_instance)
+                and torch.equal(imap.best_view, offline.best_view)
+            )
+        rows.append(row)
+        print(f"{name}: {label}: {row['all']} {row['observed']}", file=sys.stderr, flush=True)
+    return rows
+
+
+def _markdown(rows: list[dict]) -> str:
+    head = (
+        "| scene | map | K | AP | AP50 | AP25 | AP (seen) | AP50 (seen) | AP25 (seen) | s |\n"
+        "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |\n"
+    )
+    lines = []
+    for r in rows:
+        a, o = r["all"], r["observed"]
+        extra = " (= offline)" if r.get("equals_offline") else ""
+        lines.append(
+            f"| {r['scene']} ({r['observed_fraction']:.0%} seen) | {r['map']}{extra} | "
+            f"{r['instances']} | {a['ap']} | {a['ap50']} | {a['ap25']} | {o['ap']} | "
+            f"{o['ap50']} | {o['ap25']} | {r['seconds']} |"
+        )
+    return head + "\n".join(lines) + "\n"
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--presets", nargs="*", default=["default", "scannet"])
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--scannet-format", action="store_true")
+    tmp = Path(tempfile.gettempdir())
+    parser.add_argument("--scene-root", type=Path, default=tmp / "ovmap_bench_scannet_format")
+    parser.add_argument("--out", type=Path, default=ROOT / "experiments" / "results")
+    args = parser.parse_args()
+    register_configs()
+    rows = []
+    for name, scene, segmenter in _scenes(args):
+        with initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):
+            rows.extend(_rows(name, scene, segmenter))
+    table = _markdown(rows)
+    print(table)
+    args.out.mkdir(parents=True, exist_ok=True)
+    (args.out / "live_quality.json").write_text(json.dumps(rows, indent=2) + "\n")
+    (args.out / "live_quality.md").write_text(
+        "Class-agnostic AP (%) of live maps against the offline map of the same frames and masks; "
+        "no-prior maps carried to the GT mesh by nearest neighbour; '(seen)' = over the GT "
+        "points some frame's raw depth saw.\n\n" + table
+    )
+    print(f"wrote {args.out / 'live_quality.md'}")
+
+
+if __name__ == "__main__":
+    main()
