@@ -93,7 +93,8 @@ def plot_rss(rows: list[dict], path: Path) -> None:
         xs = [m + (w - 1.5 * m) * i / max(frames - 1, 1) for i in range(len(r["rss_gb"]))]
         ys = [h - m - (h - 1.5 * m) * v / top for v in r["rss_gb"]]
         d.line(list(zip(xs, ys)), fill=colours[j % len(colours)], width=2)
-        d.text((w - 300, 20 + 14 * j), f"{r['scene']}, {r['mode']}", fill=colours[j % len(colours)])
+        y = h - m - 14 * (len(rows) - j) - 6  # the legend low on the right, under the lines
+        d.text((w - 300, y), f"{r['scene']}, {r['mode']}", fill=colours[j % len(colours)])
     path.parent.mkdir(parents=True, exist_ok=True)
     img.save(path)
 

@@ -33,6 +33,7 @@ from tqdm.contrib.logging import logging_redirect_tqdm
 from eval import evaluate, get_benchmark
 from eval.errors import EvalInputError
 from ovmap.config import CONF_DIR, register_configs
+from ovmap.data.types import Scene
 from ovmap.errors import InputError, OvmapError
 from ovmap.job import build, eval_scene_of
 from ovmap.live import LiveMapper, carry_to, observed_points
@@ -100,7 +101,7 @@ def _answers(mapper: LiveMapper, queries: list[str], top_k: int) -> dict[str, li
 
 def _score(cfg: DictConfig, mapper: LiveMapper, imap: InstanceMap, scene) -> dict:
     """AP of the final map against the scene's ground truth (empty without one)."""
-    if scene.gt is None:
+    if scene is None or scene.gt is None:
         return {}
     benchmark = get_benchmark(cfg.eval.benchmark, base=cfg.eval.base)
     uniform = bool(cfg.eval.uniform_scores)
@@ -146,9 +147,11 @@ def run_live(cfg: DictConfig, out_dir: str | Path | None = None) -> dict:
     name = lc.scene if lc.scene is not None else (names[0] if names else None)
     if name is None or name not in names:
         raise InputError(f"live.scene={lc.scene!r} is not a scene of the dataset: {names[:10]}")
-    scene = dataset.load_scene(name)
+    # no prior: a bag or folder without a mesh gives its frames alone (nothing fused first)
+    source = dataset.load_scene(name) if lc.prior else dataset.stream(name)
+    scene = source if isinstance(source, Scene) else None  # with a cloud and maybe GT
     segmenter = build(cfg.segmenter, "segmenter")
-    segmenter.prepare(scene)
+    segmenter.prepare(source)
     pipeline = build(cfg.pipeline, "pipeline")
     embed = build(cfg.embed, "embed") if cfg.embed and "_target_" in cfg.embed else None
     if lc.queries and embed is None:
@@ -158,7 +161,7 @@ def run_live(cfg: DictConfig, out_dir: str | Path | None = None) -> dict:
     (out / "live").mkdir(parents=True, exist_ok=True)
     (out / "maps").mkdir(parents=True, exist_ok=True)
     logger = build_logger(_viz_node(cfg, out))
-    n = len(scene.frames)
+    n = len(source.frames)
     if lc.max_frames is not None:
         n = min(n, int(lc.max_frames))
     add_s: list[float] = []  # the 3D part of each frame (LiveMapper.add, masks given)
@@ -170,7 +173,7 @@ def run_live(cfg: DictConfig, out_dir: str | Path | None = None) -> dict:
         bar = progress(range(n), total=n, desc=f"{name} live", unit="frame")
         for i in bar:
             start = time.perf_counter()
-            frame = scene.frames[i]
+            frame = source.frames[i]
             masks = segmenter(frame)
             t0 = time.perf_counter()
             mapper.add(frame, masks)
@@ -240,7 +243,19 @@ def run_live(cfg: DictConfig, out_dir: str | Path | None = None) -> dict:
         "answers": answers,
         **{k: v for k, v in scores.items() if k != "table"},
     }
-    write_json_atomic(status_path, {"scene": name, "frames": n, "of": n, "done": True})
+    write_json_atomic(
+        status_path,
+        {
+            "scene": name,
+            "frames": n,
+            "of": n,
+            "instances": final.num_instances,
+            "points": int(final.points.shape[0]),
+            "map": "latest.npz",
+            "answers": answers,
+            "done": True,
+        },
+    )
     write_json_atomic(out / "metrics.json", metrics)
     a, f = metrics["add"], metrics["frame"]
     print(

@@ -105,3 +105,35 @@ def test_latency_summary():
     s = latency_summary([0.001 * i for i in range(1, 101)])
     assert s["p50_ms"] == pytest.approx(50.5) and s["max_ms"] == pytest.approx(100.0)
     assert all(v != v for v in latency_summary([]).values())  # NaN
+
+
+@pytest.mark.slow
+def test_replays_a_ros_bag_without_a_prior_and_fuses_no_mesh(tmp_path):
+    """A ROS 2 bag of the synthetic room replayed live (masks precomputed beside the bag, as a
+    robot's segmenter would leave them): the map grows from the bag's frames alone."""
+    from ovmap.segment2d import write_masks2d
+    from ovmap.synthetic import SimulatedSegmenter, make_synthetic_scene
+    from ovmap.testing import write_rosbag
+
+    room = make_synthetic_scene("tiny", seed=0, frames=8)
+    bag = write_rosbag(room, tmp_path / "office", 2)
+    segmenter = SimulatedSegmenter()
+    for i in range(len(room.frames)):
+        write_masks2d(tmp_path / "office_ovmap" / "masks2d", f"{i:06d}", segmenter(room.frames[i]))
+    with initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):
+        cfg = compose(
+            "live",
+            [
+                "dataset=rosbag",
+                f"dataset.path={bag}",
+                "segmenter=precomputed",
+                "experiment=live_no_prior",
+                "live.snapshot_every=4",
+            ],
+        )
+    metrics = run_live(cfg, tmp_path / "run")
+    assert metrics["frames"] == 8 and metrics["instances"] > 3 and metrics["points"] > 10_000
+    assert "all" not in metrics  # a bag has no ground truth
+    assert not any((tmp_path / "office_ovmap").glob("*.ply"))  # no TSDF mesh was fused
+    imap = InstanceMap.load(tmp_path / "run" / "maps" / "office.npz")
+    assert imap.provenance["prior"] is False

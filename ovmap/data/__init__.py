@@ -8,6 +8,16 @@ from ovmap.data.types import (
     ListFrameSource,
     Masks2D,
     Scene,
+    SceneStream,
 )
 
-__all__ = ["Dataset", "Frame", "FrameSource", "GroundTruth", "ListFrameSource", "Masks2D", "Scene"]
+__all__ = [
+    "Dataset",
+    "Frame",
+    "FrameSource",
+    "GroundTruth",
+    "ListFrameSource",
+    "Masks2D",
+    "Scene",
+    "SceneStream",
+]

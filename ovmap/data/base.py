@@ -5,7 +5,7 @@ from __future__ import annotations
 import abc
 from collections.abc import Iterator
 
-from ovmap.data.types import Scene
+from ovmap.data.types import Scene, SceneStream
 
 
 class Dataset(abc.ABC):
@@ -20,6 +20,12 @@ class Dataset(abc.ABC):
     @abc.abstractmethod
     def load_scene(self, name: str) -> Scene:
         """Loads one scene by name; raises ``InputError`` naming the root when it is unknown."""
+
+    def stream(self, name: str) -> Scene | SceneStream:
+        """The scene's frames for live mapping without a prior: the whole ``Scene`` (with its
+        cloud and ground truth, for scoring) where loading it costs little, else a
+        ``SceneStream`` of its frames alone (datasets that would fuse a mesh first)."""
+        return self.load_scene(name)
 
     def __iter__(self) -> Iterator[Scene]:
         for name in self.scene_names():

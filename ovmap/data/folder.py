@@ -39,7 +39,7 @@ from ovmap.data.imageio import (
 )
 from ovmap.data.tsdf_cache import TSDF_MESH as TSDF_MESH  # the cache's name, for callers
 from ovmap.data.tsdf_cache import cached_tsdf_mesh
-from ovmap.data.types import Frame, FrameSource, Scene
+from ovmap.data.types import Frame, FrameSource, Scene, SceneStream
 from ovmap.errors import InputError
 
 log = logging.getLogger(__name__)
@@ -332,6 +332,14 @@ class FolderDataset(Dataset):
             reason="no mesh.ply / cloud.ply",
             log=log,
         )
+
+    def stream(self, name: str) -> Scene | SceneStream:
+        """The folder's frames alone (no TSDF mesh fused) when it has no mesh or cloud, else
+        the scene."""
+        folder = self._folder(name)
+        if (folder / "mesh.ply").is_file() or (folder / "cloud.ply").is_file():
+            return self.load_scene(name)
+        return SceneStream(name, self.frame_source(name), {"root": str(folder), "live": "no mesh"})
 
     def load_scene(self, name: str) -> Scene:
         folder = self._folder(name)

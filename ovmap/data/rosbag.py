@@ -62,7 +62,7 @@ from ovmap.data.ros_images import (
 )
 from ovmap.data.ros_tf import BODY_TO_OPTICAL, PoseTrack, TfTree
 from ovmap.data.tsdf_cache import cached_tsdf_mesh
-from ovmap.data.types import Frame, FrameSource, LazyImage, Scene
+from ovmap.data.types import Frame, FrameSource, LazyImage, Scene, SceneStream
 from ovmap.errors import InputError
 
 log = logging.getLogger(__name__)
@@ -818,6 +818,17 @@ class RosbagDataset(Dataset):
             label=f"rosbag {self.scene}",
             reason="no cloud given",
             log=log,
+        )
+
+    def stream(self, name: str) -> Scene | SceneStream:
+        """The bag's frames alone (no mesh fused) when no ``cloud`` is given, else the scene."""
+        if self.cloud is not None:
+            return self.load_scene(name)
+        frames = self.frame_source(name)
+        return SceneStream(
+            self.scene,
+            frames,
+            {"root": str(self.work_dir), "bag": str(self.path), "live": "no mesh"},
         )
 
     def load_scene(self, name: str) -> Scene:

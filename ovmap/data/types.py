@@ -425,6 +425,28 @@ class Scene:
 
 
 @dataclass
+class SceneStream:
+    """A scene's frames without its cloud: what live mapping without a prior reads
+    (``Dataset.stream``), so a bag or a folder is not fused into a mesh first.
+
+    Attributes:
+        name: scene id.
+        frames: the posed RGB-D frames, read as they are asked for.
+        meta: provenance; ``meta["root"]`` is where ``segmenter=precomputed`` looks for masks.
+    """
+
+    name: str
+    frames: FrameSource
+    meta: dict = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.frames, FrameSource):
+            raise InputError(
+                f"scene {self.name}: frames must be a FrameSource; got {type(self.frames).__name__}"
+            )
+
+
+@dataclass
 class Masks2D:
     """Class-agnostic 2D masks of one frame as a label image.
 

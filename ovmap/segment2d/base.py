@@ -5,7 +5,7 @@ from __future__ import annotations
 import abc
 from collections.abc import Mapping
 
-from ovmap.data.types import Frame, Masks2D, Scene
+from ovmap.data.types import Frame, Masks2D, Scene, SceneStream
 
 
 class Segmenter(abc.ABC):
@@ -40,8 +40,11 @@ class Segmenter(abc.ABC):
             float32, at the colour image's size.
         """
 
-    def prepare(self, scene: Scene) -> None:  # noqa: B027 - an optional hook, empty by default
-        """Called once per scene before its frames are segmented (e.g. to find its mask folder)."""
+    def prepare(self, scene: Scene | SceneStream) -> None:  # noqa: B027 - an optional hook
+        """Called once per scene before its frames are segmented (e.g. to find its mask folder).
+
+        Live mapping without a prior passes a ``SceneStream`` (name, frames and meta, no cloud):
+        a segmenter must not need more than those of the scene."""
 
     @abc.abstractmethod
     def cache_key(self) -> str:

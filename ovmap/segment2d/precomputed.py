@@ -12,7 +12,7 @@ import numpy as np
 import torch
 from PIL import Image
 
-from ovmap.data.types import Frame, Masks2D, Scene
+from ovmap.data.types import Frame, Masks2D, Scene, SceneStream
 from ovmap.errors import InputError
 from ovmap.segment2d.base import Segmenter, format_cache_key
 from ovmap.segment2d.filters import filter_masks
@@ -85,7 +85,7 @@ class PrecomputedSegmenter(Segmenter):
         self.frames_without_scores = 0
         self._lock = threading.Lock()
 
-    def mask_dir(self, scene: Scene) -> Path:
+    def mask_dir(self, scene: Scene | SceneStream) -> Path:
         """The folder holding ``scene``'s mask files (not checked)."""
         if self.root is not None:
             return Path(self.root) / scene.name / self.folder
@@ -98,7 +98,7 @@ class PrecomputedSegmenter(Segmenter):
             )
         return Path(scene_root) / self.folder
 
-    def prepare(self, scene: Scene) -> None:
+    def prepare(self, scene: Scene | SceneStream) -> None:
         """Finds and checks ``scene``'s mask folder."""
         path = self.mask_dir(scene)
         if not path.is_dir():
