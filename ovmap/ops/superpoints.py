@@ -491,10 +491,11 @@ def _pca_normals_numba(xyz, nbr):
 
 
 @numba.njit(cache=True, nogil=True, error_model="numpy")
-def _cloud_edges(xyz, nbr, normals, oriented):
+def _cloud_edges(xyz, nbr, normals, oriented, rgb, colour_weight):
     """The kNN graph's undirected edges, each pair (a < b) once, sorted by (a, b), and their
     weights (float32): ``1 - |n_a · n_b|``, or with ``oriented`` normals the Segmentator's
-    ``1 - n_a · n_b``, squared when ``n_b · normalize(p_b - p_a) > 0``.
+    ``1 - n_a · n_b``, squared when ``n_b · normalize(p_b - p_a) > 0``; plus
+    ``colour_weight · |c_a - c_b| / √3`` with colours ``rgb`` (N, 3) in [0, 1] when > 0.
 
     A pair comes from a's list when b is in it, else from b's (a in b's list only)."""
     n, k = nbr.shape
@@ -553,15 +554,18 @@ def _cloud_edges(xyz, nbr, normals, oriented):
         dot = normals[u, 0] * normals[v, 0] + normals[u, 1] * normals[v, 1]
         dot = dot + normals[u, 2] * normals[v, 2]
         if not oriented:
-            weight[e] = 1.0 - abs(dot)
-            continue
-        dx, dy, dz = xyz[v, 0] - xyz[u, 0], xyz[v, 1] - xyz[u, 1], xyz[v, 2] - xyz[u, 2]
-        length = np.sqrt(dx * dx + dy * dy + dz * dz)
-        w = 1.0 - dot
-        if length > 0:
-            d2 = (normals[v, 0] * dx + normals[v, 1] * dy + normals[v, 2] * dz) / length
-            if d2 > 0:
-                w = w * w
+            w = 1.0 - abs(dot)
+        else:
+            dx, dy, dz = xyz[v, 0] - xyz[u, 0], xyz[v, 1] - xyz[u, 1], xyz[v, 2] - xyz[u, 2]
+            length = np.sqrt(dx * dx + dy * dy + dz * dz)
+            w = 1.0 - dot
+            if length > 0:
+                d2 = (normals[v, 0] * dx + normals[v, 1] * dy + normals[v, 2] * dz) / length
+                if d2 > 0:
+                    w = w * w
+        if colour_weight > 0:
+            cr, cg, cb = rgb[u, 0] - rgb[v, 0], rgb[u, 1] - rgb[v, 1], rgb[u, 2] - rgb[v, 2]
+            w += colour_weight * np.sqrt((cr * cr + cg * cg + cb * cb) / 3.0)
         weight[e] = w
     return a, b, weight
 
@@ -573,6 +577,8 @@ def segment_cloud(
     seg_min_verts: int = 20,
     relabel: bool = True,
     view_dirs: Tensor | None = None,
+    colors: Tensor | None = None,
+    colour_weight: float = 0.0,
 ) -> Tensor:
     """Felzenszwalb superpoints of a bare cloud (no mesh): the Segmentator's graph segmentation
     on a k-nearest-neighbour graph with PCA normals (``superpoints=felzenszwalb_cloud``).
@@ -594,6 +600,11 @@ def segment_cloud(
         relabel: contiguous ids 0..S-1 in order of first appearance (else root point indices).
         view_dirs: (N, 3) direction from each point towards where it was seen from (any
             length; a zero row leaves that normal as PCA gives it); None = unoriented normals.
+        colors: (N, 3) uint8 point colours, for ``colour_weight``.
+        colour_weight: adds ``colour_weight · |c_i - c_j| / √3`` (colours in [0, 1]) to each
+            edge's weight, so a segment stops where the colour changes as well as where the
+            surface bends (an object against the wall it stands by); 0 = normals alone, as the
+            Segmentator.
 
     Returns:
         (N,) int64 segment id per point, on ``points``' device.
@@ -630,8 +641,21 @@ def segment_cloud(
             raise InputError(f"view_dirs must be (N, 3) = ({n}, 3); got {tuple(view_dirs.shape)}")
         view = view_dirs.detach().cpu().to(torch.float64).numpy()
         normals = np.where(((normals * view).sum(1) < 0)[:, None], -normals, normals)
+    if not (math.isfinite(colour_weight) and colour_weight >= 0):
+        raise InputError(f"colour_weight must be a finite number >= 0; got {colour_weight!r}")
+    rgb = np.zeros((0, 3))
+    if colour_weight > 0:
+        if colors is None or tuple(colors.shape) != (n, 3):
+            got = None if colors is None else tuple(colors.shape)
+            raise InputError(f"colour_weight > 0 needs (N, 3) = ({n}, 3) colors; got {got}")
+        rgb = colors.detach().cpu().to(torch.float64).numpy() / 255.0
     a, b, weight = _cloud_edges(
-        xyz, np.ascontiguousarray(nbr[:, 1:], dtype=np.int64), normals, view_dirs is not None
+        xyz,
+        np.ascontiguousarray(nbr[:, 1:], dtype=np.int64),
+        normals,
+        view_dirs is not None,
+        rgb,
+        float(colour_weight),
     )
     order = np.argsort(weight, kind="stable")
     roots = _felzenszwalb_roots(

@@ -48,6 +48,8 @@ class SuperpointStage:
         k_thresh: Felzenszwalb's k (``felzenszwalb`` only); OV-MAP uses 0.05.
         seg_min_verts: minimum segment size in vertices (both Felzenszwalb methods).
         knn: neighbours per point of ``felzenszwalb_cloud``'s graph and normals.
+        colour_weight: ``felzenszwalb_cloud`` only: weight of the colour difference added to
+            each edge (``segment_cloud``); 0 = normals alone.
 
     Raises:
         InputError: unknown method (the message lists the valid ones) or bad parameters.
@@ -69,6 +71,7 @@ class SuperpointStage:
         k_thresh: float = 0.05,
         seg_min_verts: int = 20,
         knn: int = 16,
+        colour_weight: float = 0.0,
     ):
         if method not in SUPERPOINT_METHODS:
             raise InputError(
@@ -86,6 +89,15 @@ class SuperpointStage:
             )
         if isinstance(knn, bool) or not isinstance(knn, int) or knn < 2:
             raise InputError(f"superpoints.knn must be an int >= 2; got {knn!r}")
+        if not (
+            isinstance(colour_weight, int | float)
+            and math.isfinite(colour_weight)
+            and colour_weight >= 0
+        ):
+            raise InputError(
+                f"superpoints.colour_weight must be a finite number >= 0; got {colour_weight!r}"
+            )
+        self.colour_weight = float(colour_weight)
         self.method = method
         self.k_thresh = float(k_thresh)
         self.seg_min_verts = seg_min_verts
@@ -115,7 +127,13 @@ class SuperpointStage:
             )
         if self.method == "felzenszwalb_cloud":
             return segment_cloud(
-                scene.points, self.knn, self.k_thresh, self.seg_min_verts, view_dirs=view_dirs
+                scene.points,
+                self.knn,
+                self.k_thresh,
+                self.seg_min_verts,
+                view_dirs=view_dirs,
+                colors=scene.colors,
+                colour_weight=self.colour_weight,
             )
         if self.method == "precomputed":
             if scene.superpoints is None:
@@ -128,5 +146,6 @@ class SuperpointStage:
     def __repr__(self) -> str:
         return (
             f"SuperpointStage(method={self.method!r}, k_thresh={self.k_thresh}, "
-            f"seg_min_verts={self.seg_min_verts}, knn={self.knn})"
+            f"seg_min_verts={self.seg_min_verts}, knn={self.knn}, "
+            f"colour_weight={self.colour_weight})"
         )

@@ -472,3 +472,22 @@ def test_segment_cloud_with_view_dirs_joins_convex_folds_before_concave_ones():
     assert ridge == 2 and valley > 2 and unoriented > 2  # measured: 2, 4, 4
     with pytest.raises(InputError, match="view_dirs must be"):
         segment_cloud(pts, 8, view_dirs=up[:5])
+
+
+def test_segment_cloud_colour_weight_cuts_a_flat_surface_where_its_colour_changes():
+    from ovmap.ops.superpoints import segment_cloud
+    from ovmap.stages.superpoints import SuperpointStage
+
+    g = torch.stack(torch.meshgrid(torch.arange(20.0), torch.arange(20.0), indexing="ij"), -1)
+    pts = torch.cat([g.reshape(-1, 2) * 0.02, torch.zeros(400, 1)], 1)  # one plane
+    colors = torch.full((400, 3), 200, dtype=torch.uint8)
+    colors[pts[:, 0] >= 0.2] = torch.tensor([30, 60, 200], dtype=torch.uint8)  # half blue
+    plain = segment_cloud(pts, 8, 0.05, 20)
+    cut = segment_cloud(pts, 8, 0.05, 20, colors=colors, colour_weight=0.5)
+    assert plain.unique().numel() == 1 and cut.unique().numel() == 2
+    left = pts[:, 0] < 0.2
+    assert cut[left].unique().numel() == 1 and cut[~left].unique().numel() == 1
+    with pytest.raises(InputError, match="needs"):
+        segment_cloud(pts, 8, colour_weight=0.5)
+    with pytest.raises(InputError, match="colour_weight"):
+        SuperpointStage("felzenszwalb_cloud", colour_weight=-1.0)
