@@ -48,18 +48,20 @@ def _scenes(args) -> list[tuple[str, object, object]]:
     from ovmap.segment2d.frame_cache import CachedFrameSource, CachedSegmenter
     from ovmap.synthetic import make_synthetic_scene
 
-    build_cache(args.cache, 0)
-    preset = make_synthetic_scene("scannet", seed=0)
-    preset = dataclasses.replace(preset, frames=CachedFrameSource(args.cache))
-    root = scene_folder(args.scene_root, (480, 640))
-    info = write_scannet_format_scene(root, (480, 640))
-    overrides = scannet_overrides(root, info["scene"])
-    cfg = _compose("ovmap_paper", overrides)
-    scannet = instantiate(cfg.dataset).load_scene(info["scene"])
-    return [
-        ("scannet preset (147k vertices)", preset, CachedSegmenter(args.cache)),
-        ("ScanNet-format (98k vertices)", scannet, instantiate(cfg.segmenter)),
-    ]
+    out = []
+    if "preset" in args.scenes:
+        build_cache(args.cache, 0)
+        preset = make_synthetic_scene("scannet", seed=0)
+        preset = dataclasses.replace(preset, frames=CachedFrameSource(args.cache))
+        out.append(("scannet preset (147k vertices)", preset, CachedSegmenter(args.cache)))
+    if "format" in args.scenes:
+        root = scene_folder(args.scene_root, (480, 640), args.scene_stride)
+        info = write_scannet_format_scene(root, (480, 640), args.scene_stride)
+        overrides = scannet_overrides(root, info["scene"])
+        cfg = _compose("ovmap_paper", overrides)
+        scannet = instantiate(cfg.dataset).load_scene(info["scene"])
+        out.append(("ScanNet-format (98k vertices)", scannet, instantiate(cfg.segmenter)))
+    return out
 
 
 def _rss_gb() -> float:
@@ -174,6 +176,10 @@ def main() -> None:
     parser.add_argument("--cache", type=Path, default=tmp / "ovmap_bench_scannet_s0")
     parser.add_argument("--scene-root", type=Path, default=tmp / "ovmap_bench_scannet_format")
     parser.add_argument("--device", default="cpu", help="cpu | cuda")
+    parser.add_argument("--scenes", default="preset,format", help="preset and/or format")
+    parser.add_argument(
+        "--scene-stride", type=int, default=2, help="frames of the ScanNet-format scan kept"
+    )
     parser.add_argument(
         "--modes", default="prior,no prior", help="comma-separated: prior, no prior"
     )

@@ -8,7 +8,9 @@ nearest neighbour (``ovmap.live.carry_to``) and scored twice: over **all** the m
 issue's protocol) and over the points some frame's raw depth **saw** (``observed_points``): a
 generated scene's mesh also has surfaces no frame saw (under and behind objects, in the sensor's
 holes), which the offline map reaches through the mesh's superpoints and a grown cloud cannot
-hold. Every map is scored on the same points in each column.
+hold. Every map is scored on the same points in each column. The last row of each scene is the
+protocol's ceiling: every grown point takes the ground-truth instance of its nearest mesh point
+and that labelling is carried back, so no live map on that cloud can score higher.
 
 Scenes: generated presets (in memory; their frames, masks and GT are fixed by the seed) and, with
 ``--scannet-format``, the ScanNet-format scene of ``benchmarks/bench_pipeline.py`` read back
@@ -34,6 +36,7 @@ sys.path.insert(0, str(ROOT / "benchmarks"))
 import torch  # noqa: E402
 from hydra import compose, initialize_config_dir  # noqa: E402
 from hydra.utils import instantiate  # noqa: E402
+from scipy.spatial import cKDTree  # noqa: E402
 
 from eval import evaluate  # noqa: E402
 from ovmap.config import CONF_DIR, register_configs  # noqa: E402
@@ -111,6 +114,7 @@ def _rows(name: str, scene, segmenter) -> list[dict]:
                 live.add(scene.frames[i], masks[i])
             imap = live.snapshot()
             if not prior:
+                grown = live.cloud
                 imap = carry_to(imap, scene, max_distance=float("inf"))
         seconds = time.perf_counter() - start
         row = {
@@ -131,6 +135,23 @@ def _rows(name: str, scene, segmenter) -> list[dict]:
             )
         rows.append(row)
         print(f"{name}: {label}: {row['all']} {row['observed']}", file=sys.stderr, flush=True)
+    # the protocol's ceiling: every grown point takes the GT instance of its nearest mesh point,
+    # and that labelling is carried back; no live map on this cloud can score higher
+    _, nearest = cKDTree(scene.points.numpy()).query(grown.points.numpy())
+    ids, inst = torch.unique(gt[torch.from_numpy(nearest)], return_inverse=True)
+    oracle = InstanceMap(name, grown.points, grown.colors, inst, torch.ones(ids.numel()))
+    oracle = carry_to(oracle, scene, max_distance=float("inf"))
+    rows.append(
+        {
+            "scene": name,
+            "map": "ceiling: GT through the grown cloud",
+            "instances": int(ids.numel()),
+            "all": _ap(oracle, gt),
+            "observed": _ap(oracle, gt, seen),
+            "observed_fraction": round(float(seen.float().mean()), 3),
+            "seconds": 0.0,
+        }
+    )
     return rows
 
 

@@ -187,3 +187,31 @@ def test_no_prior_needs_cloud_superpoints_and_skips_untracked_frames():
         live.add(scene.frames[i], segmenter(scene.frames[i]))
     snap = live.snapshot()
     assert snap.num_instances > 0 and snap.provenance["num_superpoints"] > 1
+
+
+@pytest.mark.parametrize("prior", [True, False])
+def test_live_on_a_simulated_gpu_equals_the_cpu_tensor_ops(prior):
+    """Device discipline (``ovmap.testing.fake_cuda``): with ``device=cuda`` every tensor of
+    both modes stays on the device, and the map equals the CPU run of the same tensor ops."""
+    from ovmap.ops.voxelmap import VoxelCloud
+    from ovmap.testing import fake_cuda, torch_ops
+
+    extra = [] if prior else ["superpoints=felzenszwalb_cloud"]
+    scene = make_synthetic_scene("tiny", seed=0, frames=4)
+    segmenter = instantiate(_cfg().segmenter)
+    masks = [segmenter(scene.frames[i]) for i in range(4)]
+
+    def run(device):
+        cfg = _cfg(*torch_ops([f"device={device}", *extra]))
+        cloud = None if prior else VoxelCloud(device=device)
+        live = LiveMapper(instantiate(cfg.pipeline), scene if prior else None, cloud=cloud)
+        for i in range(4):
+            live.add(scene.frames[i], masks[i])
+        return live.snapshot()
+
+    cpu = run("cpu")
+    with fake_cuda():
+        gpu = run("cuda")
+    assert gpu.point_instance.device.type == "cpu"  # maps come back to the CPU
+    assert torch.equal(gpu.points, cpu.points)
+    _same(gpu, cpu)

@@ -27,3 +27,6 @@ def test_code_cells_run(tmp_path, monkeypatch):
             exec(compile("".join(cell["source"]), str(NOTEBOOK), "exec"), namespace)
     assert namespace["imap"].num_instances > 5
     assert namespace["answer"].stat().st_size > 1000
+    live = namespace["live_map"]  # the bag replayed live, without a prior
+    assert live.num_instances > 3 and live.features is not None
+    assert live.provenance["prior"] is False
