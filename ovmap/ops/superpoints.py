@@ -490,6 +490,15 @@ def _pca_normals_numba(xyz, nbr):
     return out
 
 
+@numba.njit(cache=True, nogil=True)
+def _listed(nbr, j, i):
+    """Whether ``i`` is in ``j``'s neighbour list."""
+    for r in range(nbr.shape[1]):
+        if nbr[j, r] == i:
+            return True
+    return False
+
+
 @numba.njit(cache=True, nogil=True, error_model="numpy")
 def _cloud_edges(xyz, nbr, normals, oriented, rgb, colour_weight):
     """The kNN graph's undirected edges, each pair (a < b) once, sorted by (a, b), and their
@@ -507,14 +516,8 @@ def _cloud_edges(xyz, nbr, normals, oriented, rgb, colour_weight):
                 continue
             if i < j:
                 count[i + 1] += 1
-            else:
-                back = False
-                for r in range(k):
-                    if nbr[j, r] == i:
-                        back = True
-                        break
-                if not back:
-                    count[j + 1] += 1
+            elif not _listed(nbr, j, i):
+                count[j + 1] += 1
     for i in range(n):
         count[i + 1] += count[i]
     m = count[n]
@@ -530,16 +533,10 @@ def _cloud_edges(xyz, nbr, normals, oriented, rgb, colour_weight):
                 a[fill[i]] = i
                 b[fill[i]] = j
                 fill[i] += 1
-            else:
-                back = False
-                for r in range(k):
-                    if nbr[j, r] == i:
-                        back = True
-                        break
-                if not back:
-                    a[fill[j]] = j
-                    b[fill[j]] = i
-                    fill[j] += 1
+            elif not _listed(nbr, j, i):
+                a[fill[j]] = j
+                b[fill[j]] = i
+                fill[j] += 1
     for i in range(n):  # each row's b ascending (rows are short: insertion sort)
         for x in range(count[i] + 1, count[i + 1]):
             v = b[x]
