@@ -18,6 +18,13 @@ through ``dataset=scannet segmenter=precomputed``. Masks are made once per scene
 every map. Prints a markdown table and writes JSON + markdown to ``experiments/results/``.
 
     .venv/bin/python experiments/live_quality.py --presets default scannet --scannet-format
+
+``--diagnose`` instead swaps one thing at a time between the offline map on the mesh and the live
+map on the grown cloud, to tell where the no-prior map loses (superpoints, the grown cloud,
+growth order, the carry), with **oracle superpoints** (each ground-truth instance one superpoint,
+unannotated points keeping their Felzenszwalb segments) as the yardstick on both clouds; "seen"
+is scored at two depth tolerances (a 5 cm tolerance also counts the table under a book as seen).
+It writes ``live_quality_diagnosis.{md,json}``.
 """
 
 from __future__ import annotations
@@ -40,9 +47,12 @@ from scipy.spatial import cKDTree  # noqa: E402
 
 from eval import evaluate  # noqa: E402
 from ovmap.config import CONF_DIR, register_configs  # noqa: E402
+from ovmap.data.types import Scene  # noqa: E402
 from ovmap.job import eval_scene_of  # noqa: E402
 from ovmap.live import LiveMapper, carry_to, observed_points  # noqa: E402
 from ovmap.map import InstanceMap  # noqa: E402
+from ovmap.ops.superpoints import segment_mesh  # noqa: E402
+from ovmap.stages.superpoints import Superpoints  # noqa: E402
 from ovmap.synthetic import make_synthetic_scene  # noqa: E402
 
 ROWS = {
@@ -155,6 +165,107 @@ def _rows(name: str, scene, segmenter) -> list[dict]:
     return rows
 
 
+NO_PRIOR = ["experiment=[ovmap_paper,live_no_prior]"]
+CLOUD_SP = ["superpoints=felzenszwalb_cloud", "superpoints.knn=8", "superpoints.colour_weight=0.5"]
+
+
+class _OracleSuperpoints:
+    """A superpoint stage that hands out the oracle segments of any cloud: each point takes the
+    ground-truth instance of its nearest mesh point; unannotated points (GT 0) keep the segments
+    of the stage it wraps."""
+
+    def __init__(self, stage, scene: Scene):
+        self.stage, self.method = stage, stage.method
+        self.tree, self.gt = cKDTree(scene.points.numpy()), scene.gt.instance_ids
+
+    def run(self, scene: Scene, view_dirs=None) -> Superpoints:
+        own = self.stage.run(scene, view_dirs).superpoint.cpu()
+        _, nearest = self.tree.query(scene.points.cpu().numpy())
+        gt = self.gt[torch.from_numpy(nearest)]
+        key = torch.where(gt > 0, (gt + 1) * (own.max() + 1), own)
+        return Superpoints.of(torch.unique(key, return_inverse=True)[1].to(scene.points.device))
+
+
+def _live(scene, masks, overrides: list[str], oracle: bool = False) -> LiveMapper:
+    cfg = _cfg(overrides)
+    pipeline = instantiate(cfg.pipeline)
+    live = LiveMapper(pipeline, None, cloud=instantiate(cfg.live.cloud))
+    if oracle:
+        pipeline.superpoints = _OracleSuperpoints(pipeline.superpoints, scene)
+    for i in range(len(scene.frames)):
+        live.add(scene.frames[i], masks[i])
+    live.snapshot()
+    return live
+
+
+def _diagnosis_rows(name: str, scene, segmenter) -> list[dict]:
+    segmenter.prepare(scene)
+    masks = [segmenter(scene.frames[i]) for i in range(len(scene.frames))]
+    gt = scene.gt.instance_ids
+    seen = {tol: observed_points(scene, tol) for tol in (0.05, 0.02)}
+    felz = segment_mesh(scene.points, scene.faces, 0.05, 20, relabel=True)
+    key = torch.where(gt > 0, (gt + 1) * (felz.max() + 1), felz)
+    mesh_oracle = Scene(
+        scene.name, scene.points, scene.colors, scene.faces, scene.frames, gt=scene.gt,
+        superpoints=torch.unique(key, return_inverse=True)[1], meta=scene.meta,
+    )  # fmt: skip
+
+    def offline(on, overrides):
+        return instantiate(_cfg(overrides).pipeline).run(on, segmenter)
+
+    maps = {
+        "mesh: offline, felzenszwalb (the paper)": lambda: offline(scene, []),
+        "mesh: offline, superpoints=none": lambda: offline(scene, ["superpoints=none"]),
+        "mesh: offline, felzenszwalb_cloud on its vertices": lambda: offline(scene, CLOUD_SP),
+        "mesh: offline, oracle superpoints": lambda: offline(
+            mesh_oracle, ["superpoints=precomputed"]
+        ),
+    }
+    rows, lives = [], {}
+    lives["live"] = _live(scene, masks, NO_PRIOR)
+    grown = lives["live"].cloud
+    grown_scene = Scene(
+        scene.name, grown.points.cpu(), grown.colors.cpu(), None, scene.frames, meta=scene.meta
+    )
+    _, nearest = cKDTree(scene.points.numpy()).query(grown.points.numpy())
+    ids, inst = torch.unique(gt[torch.from_numpy(nearest)], return_inverse=True)
+    maps |= {
+        "grown: offline on the final grown cloud, felzenszwalb_cloud": lambda: offline(
+            grown_scene, NO_PRIOR
+        ),
+        "grown: live, felzenszwalb_cloud (live_no_prior)": lambda: lives["live"].latest,
+        "grown: live, oracle superpoints": lambda: _live(scene, masks, NO_PRIOR, True).latest,
+        "grown: ceiling, GT through the grown cloud": lambda: InstanceMap(
+            name, grown.points, grown.colors, inst, torch.ones(ids.numel())
+        ),
+    }
+    for label, make in maps.items():
+        imap = make()
+        if label.startswith("grown"):
+            imap = carry_to(imap, scene, max_distance=float("inf"))
+        row = {"scene": name, "map": label, "instances": imap.num_instances, "all": _ap(imap, gt)}
+        row |= {f"seen {int(t * 100)} cm": _ap(imap, gt, s) for t, s in seen.items()}
+        rows.append(row)
+        print(f"{name}: {label}: {row}", file=sys.stderr, flush=True)
+    return rows
+
+
+def _diagnosis_markdown(rows: list[dict]) -> str:
+    cols = [k for k in rows[0] if k.startswith("seen")]
+    head = "| scene | map | K | AP | " + " | ".join(f"AP ({c})" for c in cols) + " |\n"
+    head += "| --- " * (4 + len(cols)) + "|\n"
+    return (
+        head
+        + "\n".join(
+            f"| {r['scene']} | {r['map']} | {r['instances']} | {r['all']['ap']} | "
+            + " | ".join(str(r[c]["ap"]) for c in cols)
+            + " |"
+            for r in rows
+        )
+        + "\n"
+    )
+
+
 def _markdown(rows: list[dict]) -> str:
     head = (
         "| scene | map | K | AP | AP50 | AP25 | AP (seen) | AP50 (seen) | AP25 (seen) | s |\n"
@@ -180,12 +291,26 @@ def main() -> None:
     tmp = Path(tempfile.gettempdir())
     parser.add_argument("--scene-root", type=Path, default=tmp / "ovmap_bench_scannet_format")
     parser.add_argument("--out", type=Path, default=ROOT / "experiments" / "results")
+    parser.add_argument("--diagnose", action="store_true", help="swap one thing at a time")
     args = parser.parse_args()
     register_configs()
     rows = []
     for name, scene, segmenter in _scenes(args):
         with initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):
-            rows.extend(_rows(name, scene, segmenter))
+            rows.extend((_diagnosis_rows if args.diagnose else _rows)(name, scene, segmenter))
+    if args.diagnose:
+        table = _diagnosis_markdown(rows)
+        print(table)
+        args.out.mkdir(parents=True, exist_ok=True)
+        (args.out / "live_quality_diagnosis.json").write_text(json.dumps(rows, indent=2) + "\n")
+        (args.out / "live_quality_diagnosis.md").write_text(
+            "Class-agnostic AP (%) where the no-prior live map loses (issue 14, item 7): "
+            "`experiments/live_quality.py --diagnose`; grown-cloud maps carried to the GT mesh by "
+            "nearest neighbour; 'seen N cm' = over the GT points some frame's raw depth saw "
+            "within N cm.\n\n" + table
+        )
+        print(f"wrote {args.out / 'live_quality_diagnosis.md'}")
+        return
     table = _markdown(rows)
     print(table)
     args.out.mkdir(parents=True, exist_ok=True)
