@@ -22,6 +22,7 @@ from omegaconf import DictConfig, OmegaConf
 from eval import EvalScene
 from eval.io import write_ids_txt
 from ovmap.caches import cache_depth_of, cached_segmenter
+from ovmap.compare import agnostic_base
 from ovmap.data.base import Dataset
 from ovmap.data.checks import check_cameras
 from ovmap.data.types import Scene
@@ -81,6 +82,7 @@ class OutputFlags:
     export_benchmark: bool = False
     export_ply: bool = False
     uniform_scores: bool = True  # every prediction scores 1.0 (``eval.uniform_scores``)
+    agnostic_base: str = "scannet200"  # the pictures' error colours: classes that count as GT
 
     @classmethod
     def of(cls, cfg: DictConfig) -> OutputFlags:
@@ -90,6 +92,7 @@ class OutputFlags:
             export_benchmark=bool(cfg.export_benchmark),
             export_ply=bool(cfg.export_ply),
             uniform_scores=bool(cfg.eval.uniform_scores),
+            agnostic_base=agnostic_base(OmegaConf.to_container(cfg, resolve=True)),
         )
 
     def kinds(self) -> list[str]:
@@ -258,8 +261,16 @@ def write_outputs(
         gt = scene.gt.instance_ids if scene.gt is not None else None
         normals = vertex_normals(scene.points, scene.faces) if scene.faces is not None else None
         picture = out / "pictures" / f"{name}.png"
+        scores = None if outputs.uniform_scores else imap.scores  # as the AP table ranks
         save_instance_picture(
-            picture, imap.points, imap.point_instance, gt, title=name, normals=normals
+            picture,
+            imap.points,
+            imap.point_instance,
+            gt,
+            name,
+            normals=normals,
+            scores=scores,
+            base=outputs.agnostic_base,
         )
         written.kinds["picture"] = picture
     if outputs.save_maps:

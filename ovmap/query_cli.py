@@ -5,8 +5,8 @@
     ovmap-query out/maps/scene0011_00.npz "a water purifier" "shelf" --top-k 5 --out answer.png
 
 Prints, per query, the instances ranked by CLIP similarity (points, centroid, bounding box) and
-writes a PNG of the scene per query (bird's-eye and oblique): the top hit in red, the other hits in
-orange, everything else grey. The CLIP model is the one the map was made with (its
+writes a PNG with one column per query (bird's-eye and oblique): the top hit in red, the other hits
+in orange, everything else grey. The CLIP model is the one the map was made with (its
 ``config["embed"]``); ``--model`` / ``--pretrained`` / ``--checkpoint`` / ``--cache-dir`` override it.
 """
 
@@ -17,18 +17,14 @@ from collections.abc import Sequence
 from pathlib import Path
 
 import torch
-from PIL import Image, ImageDraw
 
 from ovmap.errors import OvmapError
 from ovmap.map import InstanceMap
 from ovmap.query import QueryHit, TextEncoder, query_map, require_features, text_encoder_for
 from ovmap.utils.cli import fail
-from ovmap.utils.io import atomic_path
-from ovmap.viz import render_views
+from ovmap.viz import OTHER_HIT, TOP_HIT, compose_picture, highlight_colors, render_views
 
 PROG = "ovmap-query"
-TOP_COLOR = (230, 30, 30)
-HIT_COLOR = (255, 175, 90)
 VIEW_SIZE = (300, 400)
 
 
@@ -86,42 +82,19 @@ def format_hits(hits: Sequence[QueryHit], text: str) -> str:
     return "\n".join(lines)
 
 
-def highlight_colors(imap: InstanceMap, hits: Sequence[QueryHit]) -> torch.Tensor:
-    """(N, 3) uint8: the scene in grey (its shading kept), hits orange, the top hit red."""
-    lum = imap.colors.to(torch.float32) @ torch.tensor([0.299, 0.587, 0.114])  # (N,)
-    grey = (110 + 0.45 * lum).clamp(0, 255).to(torch.uint8)
-    out = grey[:, None].expand(-1, 3).clone()
-    for rank, h in reversed(list(enumerate(hits))):
-        out[h.point_idx] = torch.tensor(TOP_COLOR if rank == 0 else HIT_COLOR, dtype=torch.uint8)
-    return out
-
-
 def save_answer_picture(
     path: Path, imap: InstanceMap, answers: Sequence[Sequence[QueryHit]], texts: Sequence[str]
 ) -> Path:
-    """Writes one row per query (bird's-eye | oblique) with the query text above it, atomically."""
-    h, w = VIEW_SIZE
-    pad = 26
-    canvas = Image.new("RGB", (2 * w, len(texts) * (h + pad)), "white")
-    draw = ImageDraw.Draw(canvas)
-    for row, (text, hits) in enumerate(zip(texts, answers)):
-        top = row * (h + pad)
-        for col, view in enumerate(
-            render_views(imap.points, highlight_colors(imap, hits), VIEW_SIZE)
-        ):
-            canvas.paste(Image.fromarray(view), (col * w, top + pad))
-        best = f"top: instance {hits[0].instance} ({hits[0].similarity:.3f})" if hits else "no hit"
-        _text(draw, (6, top + 6), f"{text!r}  {best}  [{imap.scene_name}]")
-    with atomic_path(path) as tmp:
-        canvas.save(tmp, format="PNG")
-    return path
-
-
-def _text(draw: ImageDraw.ImageDraw, xy: tuple[int, int], text: str) -> None:
-    try:
-        draw.text(xy, text, fill=(0, 0, 0))
-    except UnicodeEncodeError:  # the bitmap fallback font is latin-1 only
-        draw.text(xy, text.encode("latin-1", "replace").decode("latin-1"), fill=(0, 0, 0))
+    """Writes one column per query (bird's-eye above oblique, the query and its top hit as
+    the caption), the scene in grey, the top hit red and the other hits orange, atomically
+    (``ovmap.viz.compose_picture``, as the run's pictures are drawn)."""
+    columns = []
+    for text, hits in zip(texts, answers):
+        colors = highlight_colors(imap.colors, imap.point_instance, [h.instance for h in hits])
+        best = f"top: #{hits[0].instance} ({hits[0].similarity:.3f})" if hits else "no hit"
+        columns.append((f"{text!r}  {best}", render_views(imap.points, colors, VIEW_SIZE)))
+    legend = [(TOP_HIT, "top hit"), (OTHER_HIT, "the other hits"), ((150, 150, 150), "the rest")]
+    return compose_picture(path, columns, [f"{imap.scene_name}: {PROG}"], legend)
 
 
 def main(argv: list[str] | None = None, encoder: TextEncoder | None = None) -> int:

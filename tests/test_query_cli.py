@@ -5,7 +5,8 @@ import torch
 from PIL import Image
 
 from ovmap.map import InstanceMap
-from ovmap.query_cli import HIT_COLOR, TOP_COLOR, VIEW_SIZE, main
+from ovmap.query_cli import VIEW_SIZE, main
+from ovmap.viz import OTHER_HIT, TOP_HIT, views_top
 
 
 class TableEncoder:
@@ -66,14 +67,16 @@ def test_table_and_picture(tmp_path, capsys):
     assert f"picture: {out}" in captured.out
     img = np.asarray(Image.open(out).convert("RGB"))
     h, w = VIEW_SIZE
-    assert img.shape == (2 * (h + 26), 2 * w, 3)
+    top = views_top(1)  # one title line: the scene
+    assert img.shape[1] == 2 * w and img.shape[0] > top + 2 * h
     assert [p.name for p in out.parent.iterdir()] == ["answer.png"]  # written atomically
-    for row in (img[26 : 26 + h], img[h + 52 :]):  # one row per query, both views drawn
-        for view in (row[:, :w], row[:, w:]):
-            assert _count(view, TOP_COLOR) > 50 and _count(view, HIT_COLOR) > 50
+    for col in (img[:, :w], img[:, w:]):  # one column per query, both views drawn
+        for view in (col[top : top + h], col[top + h : top + 2 * h]):
+            assert _count(view, TOP_HIT) > 50 and _count(view, OTHER_HIT) > 50
     grey = (img[..., 0] == img[..., 1]) & (img[..., 1] == img[..., 2]) & (img[..., 0] < 250)
     assert grey.sum() > 1000  # the rest of the scene, in grey
-    assert (img[:26, :200] < 128).any()  # the caption
+    assert (img[:top, :200] < 128).any()  # the title and the captions
+    assert (img[top + 2 * h :, :200] < 128).any()  # the legend
 
 
 def test_default_out_and_lamp(tmp_path, capsys):
