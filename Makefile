@@ -2,7 +2,7 @@
 VENV ?= .venv
 PY := $(VENV)/bin/python
 
-.PHONY: setup demo test lint format bench
+.PHONY: setup demo view test lint format bench
 
 setup: $(VENV)/.setup-done
 
@@ -12,6 +12,9 @@ $(VENV)/.setup-done: pyproject.toml scripts/setup.sh
 
 demo: setup
 	$(VENV)/bin/ovmap
+
+view: setup  # the newest run under ./outputs (the demo's) in the browser: ovmap-view
+	$(VENV)/bin/ovmap-view
 
 test: setup
 	$(PY) -m pytest

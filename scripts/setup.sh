@@ -9,7 +9,10 @@ VENV=${VENV:-.venv}
 PYTHON=${PYTHON:-python3}
 
 # open3d needs libusb at import; its offscreen renderer needs Vulkan (used in a subprocess only).
+# chromium: the viewer's end-to-end test loads ovmap-view's page in it, headless (WebGL on
+# SwiftShader); SKIP_BROWSER=1 leaves it out (that test is then skipped, saying why).
 APT_PKGS="libusb-1.0-0 libgomp1 libvulkan1 mesa-vulkan-drivers"
+[ "${SKIP_BROWSER:-0}" = 1 ] || APT_PKGS="$APT_PKGS chromium"
 missing=""
 for p in $APT_PKGS; do dpkg -s "$p" >/dev/null 2>&1 || missing="$missing $p"; done
 if [ -n "$missing" ]; then
