@@ -299,28 +299,35 @@ def main() -> None:
         with initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):
             rows.extend((_diagnosis_rows if args.diagnose else _rows)(name, scene, segmenter))
     if args.diagnose:
-        table = _diagnosis_markdown(rows)
-        print(table)
-        args.out.mkdir(parents=True, exist_ok=True)
-        (args.out / "live_quality_diagnosis.json").write_text(json.dumps(rows, indent=2) + "\n")
-        (args.out / "live_quality_diagnosis.md").write_text(
+        _write(
+            args.out,
+            "live_quality_diagnosis",
+            rows,
+            _diagnosis_markdown(rows),
             "Class-agnostic AP (%) where the no-prior live map loses (issue 14, item 7): "
             "`experiments/live_quality.py --diagnose`; grown-cloud maps carried to the GT mesh by "
             "nearest neighbour; 'seen N cm' = over the GT points some frame's raw depth saw "
-            "within N cm.\n\n" + table
+            "within N cm.",
         )
-        print(f"wrote {args.out / 'live_quality_diagnosis.md'}")
-        return
-    table = _markdown(rows)
+    else:
+        _write(
+            args.out,
+            "live_quality",
+            rows,
+            _markdown(rows),
+            "Class-agnostic AP (%) of live maps against the offline map of the same frames and "
+            "masks; no-prior maps carried to the GT mesh by nearest neighbour; '(seen)' = over "
+            "the GT points some frame's raw depth saw.",
+        )
+
+
+def _write(out: Path, stem: str, rows: list[dict], table: str, caption: str) -> None:
+    """Prints the table and writes it (markdown, with its caption) and the rows (JSON)."""
     print(table)
-    args.out.mkdir(parents=True, exist_ok=True)
-    (args.out / "live_quality.json").write_text(json.dumps(rows, indent=2) + "\n")
-    (args.out / "live_quality.md").write_text(
-        "Class-agnostic AP (%) of live maps against the offline map of the same frames and masks; "
-        "no-prior maps carried to the GT mesh by nearest neighbour; '(seen)' = over the GT "
-        "points some frame's raw depth saw.\n\n" + table
-    )
-    print(f"wrote {args.out / 'live_quality.md'}")
+    out.mkdir(parents=True, exist_ok=True)
+    (out / f"{stem}.json").write_text(json.dumps(rows, indent=2) + "\n")
+    (out / f"{stem}.md").write_text(caption + "\n\n" + table)
+    print(f"wrote {out / f'{stem}.md'}")
 
 
 if __name__ == "__main__":

@@ -29,6 +29,7 @@ from torch import Tensor
 from eval import EvalScene, evaluate, get_benchmark
 from eval.protocol import INSTANCE_ID_BASE, MIN_REGION_SIZE
 from ovmap.errors import InputError
+from ovmap.utils.colour import hsv_to_rgb
 
 MATCH_IOU = 0.5
 """A prediction matches a GT instance when their IoU is strictly above this (AP50's rule)."""
@@ -270,24 +271,7 @@ def pair_palette(n: int, seed: int = 11) -> Tensor:
     hue = (0.08 + ((i * 0.618033988749895 + seed * 0.1) % 1.0) * 0.62) % 1.0  # 29°..252°
     sat = 0.55 + 0.35 * ((i * 0.37) % 1.0)
     val = 0.70 + 0.25 * ((i * 0.53) % 1.0)
-    h6 = hue * 6
-    c = val * sat
-    x = c * (1 - ((h6 % 2) - 1).abs())
-    zero = torch.zeros_like(c)
-    sector = h6.floor().long() % 6
-    rgb = (
-        torch.stack(
-            [
-                torch.stack([c, x, zero], -1),
-                torch.stack([x, c, zero], -1),
-                torch.stack([zero, c, x], -1),
-                torch.stack([zero, x, c], -1),
-                torch.stack([x, zero, c], -1),
-                torch.stack([c, zero, x], -1),
-            ]
-        )[sector, torch.arange(n)]
-        + (val - c)[:, None]
-    )
+    rgb = hsv_to_rgb(hue.float(), sat.float(), val.float())
     return (rgb * 255).round().clamp(0, 255).to(torch.uint8)
 
 

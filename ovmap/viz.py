@@ -24,6 +24,7 @@ from ovmap.compare import (
 from ovmap.errors import InputError
 from ovmap.ops.camera import look_at
 from ovmap.ops.render import render_point_depth, shade_points
+from ovmap.utils.colour import hsv_to_rgb
 from ovmap.utils.io import atomic_path
 
 
@@ -39,29 +40,11 @@ def instance_palette(ids: Tensor, seed: int = 7) -> Tensor:
     hues = torch.rand(k, generator=g)
     sat = 0.55 + 0.45 * torch.rand(k, generator=g)
     val = 0.65 + 0.35 * torch.rand(k, generator=g)
-    rgb = _hsv_to_rgb(hues, sat, val)  # (K, 3)
+    rgb = hsv_to_rgb(hues, sat, val)  # (K, 3)
     out = torch.full((ids.shape[0], 3), 200, dtype=torch.uint8)
     has = ids >= 0
     out[has] = (rgb[ids[has]] * 255).round().to(torch.uint8)
     return out
-
-
-def _hsv_to_rgb(h: Tensor, s: Tensor, v: Tensor) -> Tensor:
-    i = torch.floor(h * 6) % 6
-    f = h * 6 - torch.floor(h * 6)
-    p, q, t = v * (1 - s), v * (1 - f * s), v * (1 - (1 - f) * s)
-    table = torch.stack(
-        [
-            torch.stack([v, t, p], -1),
-            torch.stack([q, v, p], -1),
-            torch.stack([p, v, t], -1),
-            torch.stack([p, q, v], -1),
-            torch.stack([t, p, v], -1),
-            torch.stack([v, p, q], -1),
-        ],
-        0,
-    )  # (6, K, 3)
-    return table[i.long(), torch.arange(h.shape[0])]
 
 
 def overview_cameras(points: Tensor, size: tuple[int, int] = (360, 480)) -> tuple[Tensor, Tensor]:
