@@ -10,6 +10,7 @@ defaults:
   - superpoints: felzenszwalb
   - vote: dominant
   - postprocess: default
+  - score: eq5
   - pipeline: ovmap
   - embed: none
   - eval: class_agnostic

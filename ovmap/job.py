@@ -181,6 +181,13 @@ def build_job(cfg: DictConfig) -> Job:
     pipeline = cache_depth_of(build(cfg.pipeline, "pipeline"))
     embedder = build(cfg.embed, "embed") if cfg.embed and "_target_" in cfg.embed else None
     outputs = OutputFlags.of(cfg)
+    method = getattr(getattr(pipeline, "score", None), "method", "eq5")
+    if outputs.uniform_scores and method not in ("uniform", "eq5"):
+        log.warning(
+            "score=%s gives every instance a confidence, but eval.uniform_scores=true scores every "
+            "prediction 1.0 (the paper's evaluation): add eval.uniform_scores=false to rank by it",
+            method,
+        )
     encoder = embedder.encoder if embedder is not None else None
     return Job(
         dataset=dataset,

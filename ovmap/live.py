@@ -123,6 +123,12 @@ class LiveMapper:
                 f"live maps take each instance's crop from its best view (embed.views=best); "
                 f"embed.views={embed.views!r} needs every frame after the last one"
             )
+        if pipeline.score.needs_frames:
+            raise InputError(
+                f"score={pipeline.score.method} counts the frames that see each instance, which a "
+                "live map does not keep; use score=views, support, agreement, confidence, eq5 or "
+                "uniform"
+            )
         self.pipeline = pipeline
         self.scene = scene
         self.segmenter = segmenter
@@ -285,10 +291,12 @@ class LiveMapper:
         merged = p.merge.refine(self._merger.current(), points)
         voted = p.vote(superpoints.superpoint, merged, superpoints.num_superpoints)
         post = p.postprocess.run(points, voted.point_group)
+        best = merged.best.take(post.source)
+        scores = p.score(post.point_instance, best, superpoints.superpoint, voted.support)
         imap = instance_map(
             self.scene if self.cloud is None else scene.to("cpu"),
             post.point_instance,
-            merged.best.take(post.source),
+            best._replace(score=scores.to(best.score.device)),
             {
                 "pipeline": f"{p.name}-live",
                 "prior": self.cloud is None,

@@ -15,6 +15,7 @@ import time
 from collections import deque
 from collections.abc import Iterator
 from concurrent.futures import Future, ThreadPoolExecutor
+from dataclasses import dataclass
 
 import torch
 from torch import Tensor
@@ -28,11 +29,12 @@ from ovmap.ops.scatter import scatter_max
 from ovmap.segment2d.base import Segmenter
 from ovmap.stages.depth import DepthStage
 from ovmap.stages.lift import LiftStage, groups_per_frame, labels_on_depth_grid
-from ovmap.stages.merge import MergeStage
-from ovmap.stages.postprocess import PostprocessStage
+from ovmap.stages.merge import MergedGroups, MergeStage
+from ovmap.stages.postprocess import PostprocessResult, PostprocessStage
 from ovmap.stages.sam3d import SAM3DMergeStage
-from ovmap.stages.superpoints import SuperpointStage
-from ovmap.stages.vote import VoteStage
+from ovmap.stages.score import ScoreStage
+from ovmap.stages.superpoints import Superpoints, SuperpointStage
+from ovmap.stages.vote import VotedGroups, VoteStage
 from ovmap.utils.device import resolve_device
 from ovmap.utils.progress import bar_enabled, progress
 
@@ -61,6 +63,17 @@ def instance_map(
         best_label=best.label.long().cpu(),
         provenance=provenance,
     )
+
+
+@dataclass
+class PipelineTrace:
+    """The records the last ``OVMapPipeline.run`` handed between its stages (for analysis:
+    ``experiments/breakdown.py`` tells merge errors from voting and post-processing ones)."""
+
+    superpoints: Superpoints
+    merged: MergedGroups
+    voted: VotedGroups
+    post: PostprocessResult
 
 
 READ_AHEAD_WORKERS = 2
@@ -258,6 +271,8 @@ class OVMapPipeline:
             none).
         vote: dominant-group voting inside each superpoint (eq. 4).
         postprocess: DBSCAN split, small-instance removal, optional kNN smoothing.
+        score: each instance's confidence (``score=``: the best view's eq. 5 score by default;
+            ``uniform``, the paper's; or support across views, ``ovmap.stages.score``).
         batch_size: frames lifted together.
         log_every: progress line every this many frames (0 = none); on a terminal, a bar instead.
         device: where every stage runs: ``cpu``, ``cuda``, ``cuda:<i>`` or ``auto`` (CUDA when
@@ -274,6 +289,7 @@ class OVMapPipeline:
         superpoints: SuperpointStage,
         vote: VoteStage,
         postprocess: PostprocessStage,
+        score: ScoreStage | None = None,
         batch_size: int = 8,
         log_every: int = 50,
         device: str = "cpu",
@@ -291,6 +307,8 @@ class OVMapPipeline:
         self.superpoints = superpoints
         self.vote = vote
         self.postprocess = postprocess
+        self.score = score if score is not None else ScoreStage()
+        self.trace: PipelineTrace | None = None
         self.batch_size = batch_size
         self.log_every = log_every
         self.device = device
@@ -307,6 +325,7 @@ class OVMapPipeline:
         t = timer.add("depth", t)
         merger = self.merge.start()
         points = on_device.points
+        seen = self.score.start(points.shape[0])  # frames' visibility, for score=detection
         batches = iter_frame_batches(scene, segmenter, self.batch_size, self.log_every, device)
         while True:
             batch = next(batches, None)
@@ -321,17 +340,24 @@ class OVMapPipeline:
             for groups in groups_per_frame(lifted, num_frames=len(frames)):
                 merger.push(groups)
             t = timer.add("merge", t)
+            if seen is not None:
+                seen.observe(points, frames, depth)
+                t = timer.add("score", t)
         merged = self.merge.refine(merger.finish(), points)
         t = timer.add("merge", t)
         voted = self.vote(superpoints.superpoint, merged, superpoints.num_superpoints)
         t = timer.add("vote", t)
         post = self.postprocess.run(points, voted.point_group)
-        timer.add("postprocess", t)
-        # Each instance is a piece of one group: it inherits that group's score and best view.
+        t = timer.add("postprocess", t)
+        # Each instance is a piece of one group: it inherits that group's best view and support.
+        best = merged.best.take(post.source)
+        scores = self.score(post.point_instance, best, superpoints.superpoint, voted.support, seen)
+        timer.add("score", t)
+        self.trace = PipelineTrace(superpoints, merged, voted, post)
         return instance_map(
             scene,
             post.point_instance,
-            merged.best.take(post.source),
+            best._replace(score=scores.to(best.score.device)),
             {
                 "pipeline": self.name,
                 "num_frames": len(scene.frames),

@@ -1,4 +1,4 @@
-# The OV-MAP pipeline: depth → lift → tree merge → superpoint voting → post-processing.
+# The OV-MAP pipeline: depth → lift → tree merge → superpoint voting → post-processing → scores.
 defaults:
   - /pipeline_ovmap_schema@_here_
   - _self_
@@ -8,6 +8,7 @@ merge: ${merge}
 superpoints: ${superpoints}
 vote: ${vote}
 postprocess: ${postprocess}
+score: ${score}
 batch_size: 8
 log_every: 50
 device: ${device}  # cpu | cuda | cuda:<i> | auto

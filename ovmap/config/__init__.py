@@ -162,6 +162,7 @@ def register_configs() -> None:
         MergeStage,
         PostprocessStage,
         SAM3DMergeStage,
+        ScoreStage,
         SuperpointStage,
         UnprojectLiftStage,
         VoteStage,
@@ -191,6 +192,7 @@ def register_configs() -> None:
     cs.store(name="superpoints_schema", node=schema_of(SuperpointStage))
     cs.store(name="vote_schema", node=schema_of(VoteStage))
     cs.store(name="postprocess_schema", node=schema_of(PostprocessStage))
+    cs.store(name="score_schema", node=schema_of(ScoreStage))
     cs.store(name="eval_schema", node=EvalConf)
     cs.store(name="embed_clip_schema", node=schema_of(EmbedStage))
     cs.store(name="viz_none_schema", node=schema_of(NullLogger))

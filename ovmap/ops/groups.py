@@ -28,21 +28,33 @@ from ovmap.ops.scatter import scatter_sum
 
 
 class BestView(NamedTuple):
-    """Each group's best view (paper eq. 5), one record per group, carried through merging.
+    """Each group's best view (paper eq. 5), one record per group, carried through merging, with
+    the group's support across views (what ``score=`` options other than the paper's read).
 
     Attributes:
         score: (G,) float32 α · pixel count + β · point count of the group's best 2D mask.
         frame: (G,) int64 scene frame index of that mask.
         label: (G,) int64 that mask's id in its frame's label image (1..M).
+        masks: (G,) int64 2D masks merged into the group (one per frame: a frame's masks are
+            distinct groups and merging matches groups one to one), or None when unknown.
+        confidence: (G,) float32 sum of those masks' 2D confidences (``Masks2D.scores``), or
+            None when unknown.
     """
 
     score: Tensor
     frame: Tensor
     label: Tensor
+    masks: Tensor | None = None
+    confidence: Tensor | None = None
 
     @property
     def num_groups(self) -> int:
         return int(self.score.shape[0])
+
+    @property
+    def has_support(self) -> bool:
+        """Whether ``masks`` and ``confidence`` are known."""
+        return self.masks is not None and self.confidence is not None
 
     @staticmethod
     def empty(device: torch.device | str | None = None) -> BestView:
@@ -53,11 +65,14 @@ class BestView(NamedTuple):
             0
         """
         z = torch.zeros(0, dtype=torch.int64, device=device)
-        return BestView(torch.zeros(0, device=device), z, z)
+        return BestView(torch.zeros(0, device=device), z, z, z, torch.zeros(0, device=device))
+
+    def _map(self, fn) -> BestView:
+        return BestView(*(None if t is None else fn(t) for t in self))
 
     def to(self, device: torch.device | str) -> BestView:
         """The same records on ``device``."""
-        return BestView(self.score.to(device), self.frame.to(device), self.label.to(device))
+        return self._map(lambda t: t.to(device))
 
     def take(self, idx: Tensor) -> BestView:
         """The records of groups ``idx`` (G',) int64.
@@ -67,21 +82,26 @@ class BestView(NamedTuple):
             >>> bv.take(torch.tensor([1])).frame.tolist()
             [4]
         """
-        return BestView(self.score[idx], self.frame[idx], self.label[idx])
+        return self._map(lambda t: t[idx])
 
     @staticmethod
     def cat(views: Sequence[BestView]) -> BestView:
-        """The records of several group sets, one after the other."""
+        """The records of several group sets, one after the other (support only when all have
+        it)."""
+        support = all(v.has_support for v in views)
         return BestView(
             torch.cat([v.score for v in views]),
             torch.cat([v.frame for v in views]),
             torch.cat([v.label for v in views]),
+            torch.cat([v.masks for v in views]) if support else None,
+            torch.cat([v.confidence for v in views]) if support else None,
         )
 
     @staticmethod
     def better(a: BestView, b: BestView) -> BestView:
         """Element-wise the higher-scored record (``a`` on ties): a merged group keeps the higher
-        score with its frame and label (paper III-C). Missing sides score ``-inf``.
+        score with its frame and label (paper III-C). Missing sides score ``-inf``. The support
+        fields are left out (``merged`` adds them).
 
         Example:
             >>> a = BestView(torch.tensor([2.0, 1.0]), torch.tensor([0, 0]), torch.tensor([1, 1]))
@@ -94,6 +114,34 @@ class BestView(NamedTuple):
             torch.where(from_a, a.score, b.score).to(torch.float32),
             torch.where(from_a, a.frame, b.frame),
             torch.where(from_a, a.label, b.label),
+        )
+
+    @staticmethod
+    def merged(a: BestView, b: BestView, has_a: Tensor, has_b: Tensor) -> BestView:
+        """The records of groups merged from a side of ``a`` and one of ``b`` (either may be
+        missing: ``has_a`` / ``has_b`` (G,) bool): the better best view (``better``, a missing
+        side never wins) and the two sides' support added.
+
+        Example:
+            >>> t = torch.tensor
+            >>> a = BestView(t([2.0, 1.0]), t([0, 0]), t([1, 1]), t([1, 2]), t([0.5, 1.5]))
+            >>> b = BestView(t([3.0, 9.0]), t([9, 9]), t([5, 5]), t([1, 1]), t([0.25, 0.75]))
+            >>> m = BestView.merged(a, b, t([True, True]), t([True, False]))
+            >>> m.frame.tolist(), m.masks.tolist(), m.confidence.tolist()
+            ([9, 0], [2, 2], [0.75, 1.5])
+        """
+        inf = float("-inf")
+        best = BestView.better(
+            a._replace(score=torch.where(has_a, a.score, inf)),
+            b._replace(score=torch.where(has_b, b.score, inf)),
+        )
+        if not (a.has_support and b.has_support):
+            return best
+        return best._replace(
+            masks=torch.where(has_a, a.masks, 0) + torch.where(has_b, b.masks, 0),
+            confidence=(
+                torch.where(has_a, a.confidence, 0.0) + torch.where(has_b, b.confidence, 0.0)
+            ).to(torch.float32),
         )
 
 

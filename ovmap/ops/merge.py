@@ -114,11 +114,9 @@ def merge_frame_pair(
     src_b = torch.cat([match.b_idx, none_b, rest_b])  # (G',)
 
     # Best view: the higher-scored side's record (a on ties); a missing side scores -inf.
+    # Support (masks, 2D confidences): the two sides added.
     pick_a, pick_b = src_a.clamp_min(0), src_b.clamp_min(0)
-    view_a, view_b = a.best.take(pick_a), b.best.take(pick_b)
-    view_a = view_a._replace(score=torch.where(src_a >= 0, view_a.score, float("-inf")))
-    view_b = view_b._replace(score=torch.where(src_b >= 0, view_b.score, float("-inf")))
-    best = BestView.better(view_a, view_b)
+    best = BestView.merged(a.best.take(pick_a), b.best.take(pick_b), src_a >= 0, src_b >= 0)
 
     # Entries: union of the two sides' point lists, votes added on shared points.
     shared = torch.zeros(src_a.shape[0], dtype=torch.int64, device=device)
@@ -279,7 +277,10 @@ class TreeMerger:
 
         nodes = [node for _, node in self._stack]
         return sum(
-            size(n.point_idx) + size(n.group_idx) + size(n.votes) + sum(size(t) for t in n.best)
+            size(n.point_idx)
+            + size(n.group_idx)
+            + size(n.votes)
+            + sum(size(t) for t in n.best if t is not None)
             for n in nodes
         )
 

@@ -2,7 +2,7 @@
 
 Each stage's output record is a dataclass defined beside it: ``LiftResult`` (lift),
 ``MergedGroups`` (merge), ``Superpoints`` (superpoints), ``VotedGroups`` (vote),
-``PostprocessResult`` (postprocess). The depth stage and SAM3D's merge give bare (B, H, W)
+``PostprocessResult`` (postprocess), ``InstanceSupport`` (score). The depth stage and SAM3D's merge give bare (B, H, W)
 depths and (N,) labels; CLIP features are ``ovmap.embed.stage.EmbedStage``.
 """
 
@@ -11,11 +11,13 @@ from ovmap.stages.lift import LiftResult, LiftStage, UnprojectLiftStage
 from ovmap.stages.merge import MergedGroups, MergeStage
 from ovmap.stages.postprocess import PostprocessResult, PostprocessStage
 from ovmap.stages.sam3d import SAM3DMergeStage
+from ovmap.stages.score import InstanceSupport, ScoreStage, SeenFrames
 from ovmap.stages.superpoints import Superpoints, SuperpointStage
 from ovmap.stages.vote import VotedGroups, VoteStage
 
 __all__ = [
     "DepthStage",
+    "InstanceSupport",
     "LiftResult",
     "LiftStage",
     "MergeStage",
@@ -23,6 +25,8 @@ __all__ = [
     "PostprocessResult",
     "PostprocessStage",
     "SAM3DMergeStage",
+    "ScoreStage",
+    "SeenFrames",
     "SuperpointStage",
     "Superpoints",
     "UnprojectLiftStage",

@@ -64,11 +64,13 @@ class LiftResult:
             ``point_count`` (G,) int64.
         scores: (G,) float32 α · pixels + β · points (eq. 5).
         frame_index: (G,) int64 index of each mask's frame in the scene.
+        confidence: (G,) float32 each mask's 2D confidence (``Masks2D.scores``), or None.
     """
 
     lifted: LiftedMasks
     scores: Tensor
     frame_index: Tensor
+    confidence: Tensor | None = None
 
     @property
     def best(self) -> BestView:
@@ -81,8 +83,21 @@ class LiftResult:
             [2]
         """
         return BestView(
-            self.scores.to(torch.float32), self.frame_index.long(), self.lifted.mask_label.long()
+            self.scores.to(torch.float32),
+            self.frame_index.long(),
+            self.lifted.mask_label.long(),
+            None if self.confidence is None else torch.ones_like(self.frame_index.long()),
+            None if self.confidence is None else self.confidence.to(torch.float32),
         )
+
+
+def mask_confidences(masks: list[Masks2D], lifted: LiftedMasks, device) -> Tensor:
+    """(G,) float32 2D confidence of each lifted mask: ``masks[frame].scores[label - 1]``."""
+    scores = torch.cat([m.scores.to(device, torch.float32) for m in masks])
+    offsets = torch.tensor(
+        [0] + [m.num_masks for m in masks[:-1]], dtype=torch.int64, device=device
+    ).cumsum(0)
+    return scores[offsets[lifted.mask_frame.long()] + lifted.mask_label.long() - 1]
 
 
 class _BatchLift:
@@ -131,7 +146,9 @@ class _BatchLift:
             lifted = keep_masks(lifted, lifted.point_count >= self.min_points)
         scores = mask_scores(lifted.pixel_count, lifted.point_count, self.alpha, self.beta)
         index = torch.tensor([f.index for f in frames], dtype=torch.int64, device=points.device)
-        return LiftResult(lifted, scores, index[lifted.mask_frame])
+        return LiftResult(
+            lifted, scores, index[lifted.mask_frame], mask_confidences(masks, lifted, points.device)
+        )
 
 
 class LiftStage(_BatchLift):
@@ -318,7 +335,8 @@ def groups_from_lift(lift_result: LiftResult) -> Groups:
         ([3, 4, 5], [0, 0, 1], [1, 2])
     """
     lifted, best = lift_result.lifted, lift_result.best
-    return make_groups(lifted.point_idx, lifted.mask_idx, best.score, best.frame, best.label)
+    groups = make_groups(lifted.point_idx, lifted.mask_idx, best.score, best.frame, best.label)
+    return groups._replace(best=best)  # with the masks' support
 
 
 def groups_per_frame(lift_result: LiftResult, num_frames: int | None = None) -> list[Groups]:

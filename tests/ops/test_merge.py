@@ -127,7 +127,8 @@ def _assert_same(x: Groups, y: Groups):
     for f in ("point_idx", "group_idx", "votes"):
         assert torch.equal(getattr(x, f), getattr(y, f)), f
     for f in BestView._fields:
-        assert torch.equal(getattr(x.best, f), getattr(y.best, f)), f
+        u, v = getattr(x.best, f), getattr(y.best, f)
+        assert (u is None and v is None) or torch.equal(u, v), f
 
 
 def _frames(seed, t, num_points=40):
@@ -485,7 +486,7 @@ def test_merge_on_cuda_equals_cpu():
     frames = _frames(4, 9, num_points=60)
 
     def to(g, device):
-        return Groups(*[x.to(device) for x in g[:3]], BestView(*[x.to(device) for x in g.best]))
+        return Groups(*[x.to(device) for x in g[:3]], g.best.to(device))
 
     cuda = [to(f, "cuda") for f in frames]
     got = merge_tree(cuda)

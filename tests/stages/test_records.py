@@ -176,7 +176,8 @@ def test_lift_result_best_is_each_masks_eq5_record():
     assert best.score.dtype == torch.float32 and best.frame.dtype == best.label.dtype == torch.int64
     whole = groups_from_lift(res)
     for f in BestView._fields:
-        assert torch.equal(getattr(whole.best, f), getattr(best, f)), f
+        u, v = getattr(whole.best, f), getattr(best, f)
+        assert (u is None and v is None) or torch.equal(u, v), f
 
 
 def test_merged_groups_carry_the_winning_view_and_round_trip():
