@@ -23,7 +23,6 @@ legend does. Prints a table per preset and writes ``experiments/results/breakdow
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from collections import Counter
 from pathlib import Path
@@ -38,6 +37,7 @@ from hydra.utils import instantiate  # noqa: E402
 from ovmap.compare import MATCH_IOU, compare_instances, gt_instance_index  # noqa: E402
 from ovmap.config import CONF_DIR, register_configs  # noqa: E402
 from ovmap.synthetic import make_synthetic_scene  # noqa: E402
+from ovmap.utils.io import write_results  # noqa: E402
 
 STAGES = ("matched", "merge", "voting", "post-process")
 
@@ -121,15 +121,14 @@ def main() -> None:
             results.append({"scene": spec, "masks": masks, "instances": rows})
             counts = Counter((r["stage"], r["how"]) for r in rows)
             print(spec, masks, dict(counts), file=sys.stderr, flush=True)
-    table = _markdown(results)
-    print(table)
-    args.out.mkdir(parents=True, exist_ok=True)
-    (args.out / "breakdown.json").write_text(json.dumps(results, indent=2) + "\n")
-    (args.out / "breakdown.md").write_text(
+    write_results(
+        args.out,
+        "breakdown",
+        results,
+        _markdown(results),
         "Where `experiment=ovmap_paper` loses GT instances (`experiments/breakdown.py`): the "
-        "stage after which no prediction matches a GT instance at IoU 0.5, and how.\n\n" + table
+        "stage after which no prediction matches a GT instance at IoU 0.5, and how.",
     )
-    print(f"wrote {args.out / 'breakdown.md'}")
 
 
 def _markdown(results: list[dict]) -> str:

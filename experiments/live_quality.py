@@ -30,7 +30,6 @@ It writes ``live_quality_diagnosis.{md,json}``.
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import tempfile
 import time
@@ -54,6 +53,7 @@ from ovmap.map import InstanceMap  # noqa: E402
 from ovmap.ops.superpoints import segment_mesh  # noqa: E402
 from ovmap.stages.superpoints import Superpoints  # noqa: E402
 from ovmap.synthetic import make_synthetic_scene  # noqa: E402
+from ovmap.utils.io import write_results  # noqa: E402
 
 ROWS = {
     "offline (mesh)": None,
@@ -299,7 +299,7 @@ def main() -> None:
         with initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):
             rows.extend((_diagnosis_rows if args.diagnose else _rows)(name, scene, segmenter))
     if args.diagnose:
-        _write(
+        write_results(
             args.out,
             "live_quality_diagnosis",
             rows,
@@ -310,7 +310,7 @@ def main() -> None:
             "within N cm.",
         )
     else:
-        _write(
+        write_results(
             args.out,
             "live_quality",
             rows,
@@ -319,15 +319,6 @@ def main() -> None:
             "masks; no-prior maps carried to the GT mesh by nearest neighbour; '(seen)' = over "
             "the GT points some frame's raw depth saw.",
         )
-
-
-def _write(out: Path, stem: str, rows: list[dict], table: str, caption: str) -> None:
-    """Prints the table and writes it (markdown, with its caption) and the rows (JSON)."""
-    print(table)
-    out.mkdir(parents=True, exist_ok=True)
-    (out / f"{stem}.json").write_text(json.dumps(rows, indent=2) + "\n")
-    (out / f"{stem}.md").write_text(caption + "\n\n" + table)
-    print(f"wrote {out / f'{stem}.md'}")
 
 
 if __name__ == "__main__":

@@ -18,7 +18,6 @@ other scenes are held out.
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from pathlib import Path
 
@@ -33,6 +32,7 @@ from ovmap.compare import scene_ap  # noqa: E402
 from ovmap.config import CONF_DIR, register_configs  # noqa: E402
 from ovmap.stages.score import SCORE_METHODS, scores_of  # noqa: E402
 from ovmap.synthetic import make_synthetic_scene  # noqa: E402
+from ovmap.utils.io import write_results  # noqa: E402
 
 CHOSEN_ON = {"default:0", "default:1", "default:2", "tiny:0", "tiny:1"}
 
@@ -68,15 +68,14 @@ def main() -> None:
             ap = _run(preset, int(seed), perfect)
             rows.append({"scene": spec, "masks": "perfect" if perfect else "noisy", "ap": ap})
             print(spec, "perfect" if perfect else "noisy", ap, file=sys.stderr, flush=True)
-    table = _markdown(rows)
-    print(table)
-    args.out.mkdir(parents=True, exist_ok=True)
-    (args.out / "scores.json").write_text(json.dumps(rows, indent=2) + "\n")
-    (args.out / "scores.md").write_text(
+    write_results(
+        args.out,
+        "scores",
+        rows,
+        _markdown(rows),
         "Class-agnostic AP (%) of `experiment=ovmap_paper` with each `score=` method "
-        "(`experiments/scores.py`); * = a scene `support` was chosen on.\n\n" + table
+        "(`experiments/scores.py`); * = a scene `support` was chosen on.",
     )
-    print(f"wrote {args.out / 'scores.md'}")
 
 
 def _mean(rows: list[dict], method: str) -> float:

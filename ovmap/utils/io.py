@@ -65,6 +65,19 @@ def write_json_atomic(path: str | Path, obj: object) -> None:
     write_text_atomic(path, json.dumps(_nan_to_none(obj), indent=2, sort_keys=False) + "\n")
 
 
+def write_results(out: str | Path, stem: str, rows: object, table: str, caption: str) -> Path:
+    """An experiment's results: prints the markdown ``table``, writes ``<out>/<stem>.md``
+    (``caption``, then the table) and ``<out>/<stem>.json`` (``rows``), each atomically, and
+    returns the markdown file."""
+    out = Path(out)
+    print(table)
+    out.mkdir(parents=True, exist_ok=True)
+    write_json_atomic(out / f"{stem}.json", rows)
+    write_text_atomic(out / f"{stem}.md", caption + "\n\n" + table)
+    print(f"wrote {out / f'{stem}.md'}")
+    return out / f"{stem}.md"
+
+
 def _nan_to_none(obj: object) -> object:
     if isinstance(obj, float) and obj != obj:
         return None
