@@ -42,13 +42,12 @@ sys.path.insert(0, str(ROOT / "benchmarks"))
 import torch  # noqa: E402
 from hydra import compose, initialize_config_dir  # noqa: E402
 from hydra.utils import instantiate  # noqa: E402
-from scipy.spatial import cKDTree  # noqa: E402
 
 from eval import evaluate  # noqa: E402
 from ovmap.config import CONF_DIR, register_configs  # noqa: E402
 from ovmap.data.types import Scene  # noqa: E402
 from ovmap.job import eval_scene_of  # noqa: E402
-from ovmap.live import LiveMapper, carry_to, observed_points  # noqa: E402
+from ovmap.live import LiveMapper, carry_to, gt_on, observed_points  # noqa: E402
 from ovmap.map import InstanceMap  # noqa: E402
 from ovmap.ops.superpoints import segment_mesh  # noqa: E402
 from ovmap.stages.superpoints import Superpoints  # noqa: E402
@@ -147,8 +146,7 @@ def _rows(name: str, scene, segmenter) -> list[dict]:
         print(f"{name}: {label}: {row['all']} {row['observed']}", file=sys.stderr, flush=True)
     # the protocol's ceiling: every grown point takes the GT instance of its nearest mesh point,
     # and that labelling is carried back; no live map on this cloud can score higher
-    _, nearest = cKDTree(scene.points.numpy()).query(grown.points.numpy())
-    ids, inst = torch.unique(gt[torch.from_numpy(nearest)], return_inverse=True)
+    ids, inst = torch.unique(gt_on(grown.points, scene), return_inverse=True)
     oracle = InstanceMap(name, grown.points, grown.colors, inst, torch.ones(ids.numel()))
     oracle = carry_to(oracle, scene, max_distance=float("inf"))
     rows.append(
@@ -175,13 +173,11 @@ class _OracleSuperpoints:
     of the stage it wraps."""
 
     def __init__(self, stage, scene: Scene):
-        self.stage, self.method = stage, stage.method
-        self.tree, self.gt = cKDTree(scene.points.numpy()), scene.gt.instance_ids
+        self.stage, self.method, self.scene = stage, stage.method, scene
 
     def run(self, scene: Scene, view_dirs=None) -> Superpoints:
         own = self.stage.run(scene, view_dirs).superpoint.cpu()
-        _, nearest = self.tree.query(scene.points.cpu().numpy())
-        gt = self.gt[torch.from_numpy(nearest)]
+        gt = gt_on(scene.points, self.scene)
         key = torch.where(gt > 0, (gt + 1) * (own.max() + 1), own)
         return Superpoints.of(torch.unique(key, return_inverse=True)[1].to(scene.points.device))
 
@@ -227,8 +223,7 @@ def _diagnosis_rows(name: str, scene, segmenter) -> list[dict]:
     grown_scene = Scene(
         scene.name, grown.points.cpu(), grown.colors.cpu(), None, scene.frames, meta=scene.meta
     )
-    _, nearest = cKDTree(scene.points.numpy()).query(grown.points.numpy())
-    ids, inst = torch.unique(gt[torch.from_numpy(nearest)], return_inverse=True)
+    ids, inst = torch.unique(gt_on(grown.points, scene), return_inverse=True)
     maps |= {
         "grown: offline on the final grown cloud, felzenszwalb_cloud": lambda: offline(
             grown_scene, NO_PRIOR

@@ -39,6 +39,7 @@ from ovmap.embed.stage import EmbedStage
 from ovmap.embed.views import best_view_crops
 from ovmap.errors import InputError
 from ovmap.map import InstanceMap
+from ovmap.ops.lift import depth_visible
 from ovmap.ops.scatter import scatter_sum
 from ovmap.ops.voxelmap import VoxelCloud
 from ovmap.pipeline import OVMapPipeline, instance_map
@@ -398,9 +399,24 @@ def carry_to(imap: InstanceMap, scene: Scene, max_distance: float = 0.05) -> Ins
     )
 
 
+def gt_on(points: Tensor, scene: Scene) -> Tensor:
+    """(P,) int64 the scene's GT ids on the cloud ``points`` (P, 3): as they are when it is the
+    scene's own cloud; else each point's nearest scene point's id (the ground truth of a grown
+    live cloud, as the viewer shows it and the quality experiment's ceiling scores it)."""
+    gt = scene.gt.instance_ids.cpu()
+    points = points.cpu()
+    if points.shape == scene.points.shape and torch.equal(points, scene.points.cpu()):
+        return gt
+    from scipy.spatial import cKDTree
+
+    _, nearest = cKDTree(scene.points.cpu().numpy()).query(points.numpy(), workers=-1)
+    return gt[torch.from_numpy(nearest).long()]
+
+
 def observed_points(scene: Scene, tolerance: float = 0.05) -> Tensor:
     """(N,) bool: the scene's points some frame's raw depth saw (projected inside the image,
-    in front, within ``tolerance`` metres of the depth at their pixel).
+    in front, within ``tolerance`` metres of the depth at their pixel: the lift's test,
+    ``ovmap.ops.lift.depth_visible``, in float64).
 
     A live map without a prior can only hold what the depth saw; a synthetic scene's mesh also
     has surfaces no frame saw (under and behind objects), which the offline map reaches through
@@ -413,16 +429,6 @@ def observed_points(scene: Scene, tolerance: float = 0.05) -> Tensor:
         pose = frame.cam_to_world.to(torch.float64)
         if not bool(torch.isfinite(pose).all()):
             continue
-        cam = (points - pose[:3, 3]) @ pose[:3, :3]  # world → camera: R^T (p - t)
-        K = frame.K.to(torch.float64)
-        z = cam[:, 2]
-        front = z > 1e-6
-        u = torch.round(cam[:, 0] / z.clamp_min(1e-6) * K[0, 0] + K[0, 2]).long()
-        v = torch.round(cam[:, 1] / z.clamp_min(1e-6) * K[1, 1] + K[1, 2]).long()
-        h, w = frame.image_size
-        inside = front & (u >= 0) & (u < w) & (v >= 0) & (v < h)
-        idx = inside.nonzero().squeeze(1)
-        d = frame.depth[v[idx], u[idx]].to(torch.float64)
-        ok = (d > 0) & ((d - z[idx]).abs() <= tolerance)
-        seen[idx[ok]] = True
+        visible, _ = depth_visible(points, frame.K[None], pose[None], frame.depth[None], tolerance)
+        seen |= visible[0]
     return seen

@@ -147,16 +147,47 @@ def lift_masks_by_projection(
             torch.from_numpy(np.concatenate(x)) for x in (parts_f, parts_p, parts_l)
         )
         return _pack(frame, point, lab, labels)
-    proj = project_to_cameras(points, K, cam_to_world)
-    uv = torch.round(proj.uv).long()  # (B, N, 2) nearest pixel centre
+    visible, pix = depth_visible(points, K, cam_to_world, depth, depth_tolerance)
+    lab = torch.gather(labels.reshape(b, h * w).long(), 1, pix)  # (B, N)
+    frame, point = (visible & (lab > 0)).nonzero(as_tuple=True)
+    return _pack(frame, point, lab[frame, point], labels)
+
+
+def depth_visible(
+    points: Tensor, K: Tensor, cam_to_world: Tensor, depth: Tensor, depth_tolerance: float
+) -> tuple[Tensor, Tensor]:
+    """Which points each frame sees: the lift's test (``lift_masks_by_projection``), also the
+    score stage's (``ovmap.stages.score.SeenFrames``).
+
+    A point is seen when it lies in front of the camera, its nearest pixel centre is inside the
+    image, the depth there is valid (> 0) and within ``depth_tolerance`` of the point's own.
+
+    Args:
+        points: (N, 3) world points, metres (their dtype is the projection's).
+        K: (B, 3, 3) or (3, 3) intrinsics of ``depth``.
+        cam_to_world: (B, 4, 4) camera-to-world, OpenCV axes.
+        depth: (B, H, W) metres, 0 = invalid.
+        depth_tolerance: metres.
+
+    Returns:
+        ``(visible (B, N) bool, pixel (B, N) int64)``: the test, and each point's flat pixel
+        ``v · W + u`` (clamped into the image where it falls outside).
+
+    Example:
+        >>> pts = torch.tensor([[0.0, 0.0, 1.0], [0.0, 0.0, 2.0]])  # the second is occluded
+        >>> K = torch.tensor([[1.0, 0, 1], [0, 1.0, 1], [0, 0, 1]])
+        >>> depth_visible(pts, K, torch.eye(4)[None], torch.ones(1, 3, 3), 0.03)[0].tolist()
+        [[True, False]]
+    """
+    b, h, w = depth.shape
+    proj = project_to_cameras(points, K.to(points.dtype), cam_to_world.to(points.dtype))
+    # Clamped before the cast, so a point near the camera plane cannot overflow int64.
+    uv = torch.round(proj.uv.clamp(-1.0, 1e7)).long()  # (B, N, 2) nearest pixel centre
     u, v = uv[..., 0], uv[..., 1]
     inside = (proj.z > 0) & (u >= 0) & (u < w) & (v >= 0) & (v < h)  # (B, N)
-    frame, point = inside.nonzero(as_tuple=True)  # (E0,)
-    pix = v[frame, point] * w + u[frame, point]
-    d = depth.reshape(b, h * w)[frame, pix]
-    lab = labels.reshape(b, h * w)[frame, pix].long()
-    keep = (d > 0) & ((d - proj.z[frame, point]).abs() <= depth_tolerance) & (lab > 0)
-    return _pack(frame[keep], point[keep], lab[keep], labels)
+    pix = v.clamp(0, h - 1) * w + u.clamp(0, w - 1)
+    d = torch.gather(depth.reshape(b, h * w).to(points.dtype), 1, pix)
+    return inside & (d > 0) & ((d - proj.z).abs() <= depth_tolerance), pix
 
 
 def _pack(frame: Tensor, point: Tensor, lab: Tensor, labels: Tensor) -> LiftedMasks:

@@ -36,8 +36,8 @@ from torch import Tensor
 
 from ovmap.data.types import Frame
 from ovmap.errors import InputError
-from ovmap.ops.camera import project_to_cameras
 from ovmap.ops.groups import BestView
+from ovmap.ops.lift import depth_visible
 from ovmap.ops.scatter import scatter_sum
 
 SCORE_METHODS = ("uniform", "eq5", "detection", "confidence", "agreement", "views", "support")
@@ -47,8 +47,9 @@ _NEEDS_FRAMES = ("detection",)
 
 
 class SeenFrames:
-    """Which scene points each frame sees (the lift's depth test), packed one bit a point, so
-    that an instance's seen frames can be counted once the instances exist.
+    """Which scene points each frame sees (the lift's test, ``ovmap.ops.lift.depth_visible``),
+    packed one bit a point, so that an instance's seen frames can be counted once the instances
+    exist.
 
     Args:
         num_points: N.
@@ -62,16 +63,9 @@ class SeenFrames:
 
     def observe(self, points: Tensor, frames: list[Frame], depth: Tensor) -> None:
         """Records the points each of a batch's frames sees in ``depth`` (B, H, W)."""
-        K = torch.stack([f.K for f in frames]).to(points.dtype)
-        c2w = torch.stack([f.cam_to_world for f in frames]).to(points.dtype)
-        proj = project_to_cameras(points, K, c2w)
-        b, h, w = depth.shape
-        uv = torch.round(proj.uv.clamp(-1.0, 1e7)).long()
-        u, v = uv[..., 0], uv[..., 1]
-        inside = (proj.z > 0) & (u >= 0) & (u < w) & (v >= 0) & (v < h)
-        flat = v.clamp(0, h - 1) * w + u.clamp(0, w - 1)
-        d = torch.gather(depth.reshape(b, -1).to(points.dtype), 1, flat)
-        seen = inside & (d > 0) & ((d - proj.z).abs() <= self.depth_tolerance)  # (B, N)
+        K = torch.stack([f.K for f in frames])
+        c2w = torch.stack([f.cam_to_world for f in frames])
+        seen, _ = depth_visible(points, K, c2w, depth, self.depth_tolerance)  # (B, N)
         for row in seen.cpu().numpy():
             self.frames.append(np.packbits(row))
 

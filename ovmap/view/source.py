@@ -7,11 +7,11 @@ import logging
 from dataclasses import dataclass
 from pathlib import Path
 
-import torch
 import yaml
 
 from ovmap.compare import agnostic_base
 from ovmap.errors import InputError, OvmapError
+from ovmap.live import gt_on
 from ovmap.map import InstanceMap
 from ovmap.query import TextEncoder, text_encoder_for
 from ovmap.view.page import ViewData
@@ -120,7 +120,7 @@ class ViewSource:
         if scene is not None:
             frames = scene.frames
             if scene.gt is not None:
-                gt = gt_on(imap, scene)
+                gt = gt_on(imap.points, scene)
             else:
                 notes.append(f"scene {imap.scene_name} has no ground truth")
         labels, names, why = self._labels(imap, config)
@@ -177,15 +177,3 @@ class ViewSource:
         bench = get_benchmark("scannet200" if bench == "class_agnostic" else bench)
         label_ids, _ = semantic_labels(imap, bench, encoder)
         return label_ids, dict(zip(bench.class_ids, bench.class_names)), ""
-
-
-def gt_on(imap: InstanceMap, scene) -> torch.Tensor:
-    """The scene's GT ids on the map's points: as they are when the map lies on the scene's
-    cloud; else (a live map on its grown cloud) each map point's nearest scene point's id."""
-    gt = scene.gt.instance_ids.cpu()
-    if imap.points.shape == scene.points.shape and torch.equal(imap.points, scene.points.cpu()):
-        return gt
-    from scipy.spatial import cKDTree
-
-    _, nearest = cKDTree(scene.points.cpu().numpy()).query(imap.points.numpy(), workers=-1)
-    return gt[torch.from_numpy(nearest).long()]

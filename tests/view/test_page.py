@@ -9,6 +9,7 @@ from kornia.geometry.conversions import quaternion_to_rotation_matrix
 
 from ovmap.compare import FALSE_POSITIVE_COLOR, MISSED_COLOR
 from ovmap.errors import InputError
+from ovmap.live import gt_on
 from ovmap.map import InstanceMap
 from ovmap.synthetic import make_synthetic_scene
 from ovmap.view.page import (
@@ -23,7 +24,7 @@ from ovmap.view.page import (
     rows_markdown,
     visible_points,
 )
-from ovmap.view.source import LIVE_MAP, ViewSource, gt_on
+from ovmap.view.source import LIVE_MAP, ViewSource
 from ovmap.viz import instance_palette
 
 
@@ -249,5 +250,5 @@ def test_gt_on_a_grown_cloud(scene):
     _, inverse, counts = torch.unique(scene.points, dim=0, return_inverse=True, return_counts=True)
     single = counts[inverse[sub]] == 1  # vertices two touching parts share may go either way
     assert single.float().mean() > 0.98
-    got = gt_on(imap, scene)
+    got = gt_on(imap.points, scene)
     assert torch.equal(got[single], scene.gt.instance_ids[sub][single])
