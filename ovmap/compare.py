@@ -349,3 +349,16 @@ def scene_ap(
     )
     summary = evaluate([scene], get_benchmark("class_agnostic", base)).summary()
     return {key: float(summary[key]) for key in ("ap", "ap50", "ap25")}
+
+
+def ap_line(ap: dict[str, float]) -> str:
+    """The title line of a scene's ``scene_ap`` (the pictures' and the viewer's).
+
+    Example:
+        >>> ap_line({"ap": 0.5, "ap50": 0.75, "ap25": 1.0})
+        'class-agnostic AP 50.0 · AP50 75.0 · AP25 100.0'
+    """
+    return (
+        f"class-agnostic AP {100 * ap['ap']:.1f} · AP50 {100 * ap['ap50']:.1f} · "
+        f"AP25 {100 * ap['ap25']:.1f}"
+    )

@@ -17,6 +17,7 @@ from ovmap.compare import (
     MISSED_COLOR,
     NONE_COLOR,
     Comparison,
+    ap_line,
     compare_instances,
     error_colors,
     scene_ap,
@@ -243,10 +244,7 @@ def save_instance_picture(
     comparison = compare_instances(point_instance, gt_instance, num_instances=k, base=base)
     pred_colors, gt_colors = error_colors(comparison, point_instance, gt_instance)
     ap = scene_ap(point_instance, gt_instance, scores, name=title or "scene", base=base)
-    line = (
-        f"class-agnostic AP {100 * ap['ap']:.1f} · AP50 {100 * ap['ap50']:.1f} · "
-        f"AP25 {100 * ap['ap25']:.1f}"
-    )
+    line = ap_line(ap)
     columns = [
         ("prediction", render_views(points, pred_colors, size, normals)),
         ("ground truth", render_views(points, gt_colors, size, normals)),

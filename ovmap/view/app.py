@@ -11,6 +11,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from ovmap.compare import ap_line, scene_ap
 from ovmap.errors import OvmapError
 from ovmap.query import query_map
 from ovmap.view.page import (
@@ -191,13 +192,8 @@ class Viewer:
             f"**{imap.scene_name}**: {imap.num_instances} instances, {imap.points.shape[0]} points"
         ]
         if view.comparison is not None:
-            from ovmap.compare import scene_ap
-
             ap = scene_ap(imap.point_instance, view.gt, name=imap.scene_name, base=view.base)
-            lines.append(
-                f"class-agnostic AP {100 * ap['ap']:.1f} · AP50 {100 * ap['ap50']:.1f} · "
-                f"AP25 {100 * ap['ap25']:.1f}"
-            )
+            lines.append(ap_line(ap))
             self.legend.content = "\n\n".join(
                 _swatch_md(c, t) for c, t in error_legend(view.comparison)
             )
