@@ -92,7 +92,7 @@ class OutputFlags:
             export_benchmark=bool(cfg.export_benchmark),
             export_ply=bool(cfg.export_ply),
             uniform_scores=bool(cfg.eval.uniform_scores),
-            agnostic_base=agnostic_base(OmegaConf.to_container(cfg, resolve=True)),
+            agnostic_base=agnostic_base({"eval": OmegaConf.to_container(cfg.eval, resolve=True)}),
         )
 
     def kinds(self) -> list[str]:
