@@ -94,9 +94,8 @@ def write_scannet_format_scene(root: Path, colour: tuple[int, int], stride: int 
 
     from ovmap.data.imageio import scale_intrinsics
     from ovmap.data.types import Frame, FrameSource, Scene
-    from ovmap.segment2d.precomputed import write_masks2d
     from ovmap.synthetic import SimulatedSegmenter, make_synthetic_scene
-    from ovmap.testing.writers import write_scannet_scene
+    from ovmap.testing.writers import write_scannet_scene, write_scene_masks
 
     done = root / "done.json"
     if done.is_file():
@@ -125,10 +124,7 @@ def write_scannet_format_scene(root: Path, colour: tuple[int, int], stride: int 
 
     resized = Scene(scene.name, scene.points, scene.colors, scene.faces, Resized(), scene.gt)
     folder = write_scannet_scene(resized, root, stride_written=stride)
-    segmenter = SimulatedSegmenter()
-    segmenter.prepare(resized)
-    for t in range(0, len(resized.frames), stride):  # the written frames' stems are t
-        write_masks2d(folder / "masks2d", str(t), segmenter(resized.frames[t]))
+    write_scene_masks(resized, folder, SimulatedSegmenter(), stride)
     info = {
         "scene": scene.name,
         "layout": "ScanNet (SensReader export + masks2d/)",

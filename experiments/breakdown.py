@@ -17,7 +17,13 @@ Lost instances are further called merged (one final prediction holds half of it 
 or split (an unmatched GT with a fifth of it in each of two or more predictions), as the viewer's
 legend does. Prints a table per preset and writes ``experiments/results/breakdown.{md,json}``.
 
-    .venv/bin/python experiments/breakdown.py --scenes default:0 default:1 default:2 tiny:0 tiny:1
+With ``--corruptions`` it also measures which of the simulated segmenter's corruptions
+(``ovmap.synthetic.SimulatedSegmenter``: under- and over-segmentation, boundary noise, spurious
+masks, missed small objects) costs the most: the class-agnostic AP (ranked by the experiment's
+own score) with all of them, with each one switched off in turn, and with none (perfect masks).
+
+    .venv/bin/python experiments/breakdown.py --experiment ovmap_plus --corruptions \
+        --scenes default:0 default:1 default:2 tiny:0 tiny:1
 """
 
 from __future__ import annotations
@@ -34,12 +40,20 @@ import torch  # noqa: E402
 from hydra import compose, initialize_config_dir  # noqa: E402
 from hydra.utils import instantiate  # noqa: E402
 
-from ovmap.compare import MATCH_IOU, compare_instances, gt_instance_index  # noqa: E402
+from ovmap.compare import MATCH_IOU, compare_instances, gt_instance_index, scene_ap  # noqa: E402
 from ovmap.config import CONF_DIR, register_configs  # noqa: E402
 from ovmap.synthetic import make_synthetic_scene  # noqa: E402
 from ovmap.utils.io import write_results  # noqa: E402
 
 STAGES = ("matched", "merge", "voting", "post-process")
+CORRUPTIONS = {
+    "under-segmentation": "segmenter.under_prob=0",
+    "over-segmentation": "segmenter.over_prob=0",
+    "boundary noise": "segmenter.boundary_prob=0",
+    "spurious masks": "segmenter.spurious_rate=0",
+    "missed small objects": "segmenter.miss_small_prob=0",
+}
+"""Each corruption of the simulated segmenter and the override that switches it off."""
 
 
 def group_gt_iou(merged, gt_index: torch.Tensor, num_gt: int, gt_sizes: torch.Tensor):
@@ -101,9 +115,33 @@ def breakdown(pipeline, scene, segmenter) -> list[dict]:
     return rows
 
 
+def _compose(overrides: list[str]):
+    with initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):
+        return compose("config", overrides)
+
+
+def corruption_ap(experiment: str, spec: str) -> dict[str, float]:
+    """Class-agnostic AP (%) of one scene with every corruption, each one off, and none."""
+    preset, seed = spec.split(":")
+    scene = make_synthetic_scene(preset, seed=int(seed))
+    base = [f"experiment={experiment}", f"dataset.preset={preset}"]
+    runs = {"all": [], **{f"no {k}": [v] for k, v in CORRUPTIONS.items()}}
+    runs["none (perfect masks)"] = ["segmenter.noise=0"]
+    out = {}
+    for name, extra in runs.items():
+        cfg = _compose([*base, *extra])
+        imap = instantiate(cfg.pipeline).run(scene, instantiate(cfg.segmenter))
+        scores = imap.scores if not cfg.eval.uniform_scores else None
+        ap = scene_ap(imap.point_instance, scene.gt.instance_ids, scores, scene.name)["ap"]
+        out[name] = round(100 * ap, 1)
+    return out
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--scenes", nargs="+", default=["default:0", "default:1", "default:2"])
+    parser.add_argument("--experiment", default="ovmap_paper")
+    parser.add_argument("--corruptions", action="store_true", help="also the corruptions' cost")
     parser.add_argument("--out", type=Path, default=ROOT / "experiments" / "results")
     args = parser.parse_args()
     register_configs()
@@ -112,23 +150,48 @@ def main() -> None:
         preset, seed = spec.split(":")
         scene = make_synthetic_scene(preset, seed=int(seed))
         for masks in ("noisy", "perfect"):
-            overrides = ["experiment=ovmap_paper", f"dataset.preset={preset}"]
+            overrides = [f"experiment={args.experiment}", f"dataset.preset={preset}"]
             if masks == "perfect":
                 overrides.append("segmenter.noise=0")
-            with initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):
-                cfg = compose("config", overrides)
+            cfg = _compose(overrides)
             rows = breakdown(instantiate(cfg.pipeline), scene, instantiate(cfg.segmenter))
             results.append({"scene": spec, "masks": masks, "instances": rows})
             counts = Counter((r["stage"], r["how"]) for r in rows)
             print(spec, masks, dict(counts), file=sys.stderr, flush=True)
+    corruptions = {}
+    if args.corruptions:
+        for spec in args.scenes:
+            corruptions[spec] = corruption_ap(args.experiment, spec)
+            print(spec, corruptions[spec], file=sys.stderr, flush=True)
+    text = _markdown(results)
+    if corruptions:
+        text += "\n" + _corruption_markdown(corruptions, args.experiment)
     write_results(
         args.out,
         "breakdown",
-        results,
-        _markdown(results),
-        "Where `experiment=ovmap_paper` loses GT instances (`experiments/breakdown.py`): the "
-        "stage after which no prediction matches a GT instance at IoU 0.5, and how.",
+        {"experiment": args.experiment, "scenes": results, "corruptions": corruptions},
+        text,
+        f"Where `experiment={args.experiment}` loses GT instances (`experiments/breakdown.py`): "
+        "the stage after which no prediction matches a GT instance at IoU 0.5, and how.",
     )
+
+
+def _corruption_markdown(corruptions: dict[str, dict[str, float]], experiment: str) -> str:
+    """The corruptions' table: AP per scene and the mean, with the mean's gain over 'all'."""
+    names = list(next(iter(corruptions.values())))
+    head = (
+        f"Class-agnostic AP (%) of `experiment={experiment}` with the simulated segmenter's "
+        "corruptions, each switched off in turn (`--corruptions`); the last row is the mean's "
+        "gain over all corruptions on.\n\n"
+    )
+    head += "| scene | " + " | ".join(names) + " |\n" + "| --- " * (1 + len(names)) + "|\n"
+    lines = [
+        f"| {s} | " + " | ".join(str(r[n]) for n in names) + " |" for s, r in corruptions.items()
+    ]
+    mean = {n: sum(r[n] for r in corruptions.values()) / len(corruptions) for n in names}
+    lines.append("| mean | " + " | ".join(f"{mean[n]:.1f}" for n in names) + " |")
+    lines.append("| gain | " + " | ".join(f"{mean[n] - mean['all']:+.1f}" for n in names) + " |")
+    return head + "\n".join(lines) + "\n"
 
 
 def _markdown(results: list[dict]) -> str:

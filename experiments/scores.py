@@ -1,24 +1,35 @@
-"""Instance confidences (issue 16): class-agnostic AP of the paper's pipeline with each `score=`
-method, with noisy (the simulated CropFormer-like) and perfect 2D masks, over several seeds of
-the synthetic presets.
+"""Instance confidences (issue 16): class-agnostic AP of `experiment=ovmap_paper` and
+`experiment=ovmap_plus` with each `score=` method, with noisy (the simulated CropFormer-like)
+and perfect 2D masks, over several seeds of the synthetic presets and over ScanNet-format
+scenes written by the tests' writer.
 
-Every method is scored from one run's evidence per scene (``ScoreStage.last_support`` of a
-``score=detection`` run, which also collects the frames' visibility, through
-``ovmap.stages.score.scores_of``, the function the stage itself returns): the maps of the methods
-differ only in their scores, so one run gives them all. The ranking is the evaluator's
-(``eval.uniform_scores=false``); ``uniform`` is the paper's evaluation.
+Every method is scored from one run's evidence per scene and experiment
+(``ScoreStage.last_support`` of a ``score=detection`` run, which also collects the frames'
+visibility, through ``ovmap.stages.score.scores_of``, the function the stage itself returns):
+the maps of the methods differ only in their scores, so one run gives them all. The ranking is
+the evaluator's (``eval.uniform_scores=false``); ``uniform`` is the paper's evaluation.
 
-`support` was chosen on `default` seeds 0–2 and `tiny` seeds 0–1 (marked * in the table); the
-other scenes are held out.
+Scenes: ``<preset>:<seed>`` is a synthetic scene in memory (``dataset=synthetic``);
+``scannet-format:<seed>`` is the ``scannet`` preset (seed, 3.6 cm mesh, every 2nd of its 300
+frames) written in ScanNet's layout with its simulated masks — noisy and perfect — as
+precomputed masks (``ovmap.testing.writers``: ``write_scannet_scene``, ``write_scene_masks``)
+and read back through ``dataset=scannet segmenter=precomputed`` as a user's scene would be
+(GT from the written aggregation). They are written once under ``--scannet-root``.
 
-    .venv/bin/python experiments/scores.py --scenes default:0 default:1 default:2 tiny:0 tiny:1 \\
-        default:3 default:4 default:5 tiny:2 tiny:3
+`support` and ovmap_plus's merge threshold were chosen on `default` seeds 0–2 and `tiny` seeds
+0–1 (marked * in the table); every other scene is held out.
+
+    .venv/bin/python experiments/scores.py
 """
 
 from __future__ import annotations
 
 import argparse
+import json
+import statistics
 import sys
+import tempfile
+import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -34,15 +45,72 @@ from ovmap.synthetic import make_synthetic_scene  # noqa: E402
 from ovmap.utils.io import write_results  # noqa: E402
 
 CHOSEN_ON = {"default:0", "default:1", "default:2", "tiny:0", "tiny:1"}
+SYNTHETIC = [
+    *sorted(CHOSEN_ON),
+    "default:3",
+    "default:4",
+    "default:5",
+    "tiny:2",
+    "tiny:3",
+]
+SCANNET_FORMAT = ["scannet-format:0", "scannet-format:1"]
+EXPERIMENTS = ("ovmap_paper", "ovmap_plus")
+OWN_SCORE = {"ovmap_paper": "uniform", "ovmap_plus": "support"}
+"""The score each experiment ranks by itself (the paper: 1.0 each)."""
+MASK_FOLDERS = {"noisy": "masks2d", "perfect": "masks2d_perfect"}
+SCANNET_PRESET = "scannet"
+SCANNET_OVERRIDES = {"spacing": 0.036}  # ~98k vertices, as benchmarks/bench_pipeline.py's scene
+SCANNET_STRIDE = 2
 
 
-def _run(preset: str, seed: int, perfect: bool) -> dict[str, float]:
-    scene = make_synthetic_scene(preset, seed=seed)
-    overrides = ["experiment=ovmap_paper", f"dataset.preset={preset}", "score=detection"]
-    if perfect:
-        overrides.append("segmenter.noise=0")
+def write_scannet_format(root: Path, seed: int) -> str:
+    """Writes the ``scannet`` preset's scene ``seed`` in ScanNet's layout under ``root`` with
+    noisy and perfect precomputed masks, once (``<scene>.done`` marks it complete); returns the
+    scene's name."""
+    from ovmap.synthetic import SimulatedSegmenter
+    from ovmap.testing.writers import write_scannet_scene, write_scene_masks
+
+    scene = make_synthetic_scene(SCANNET_PRESET, seed=seed, **SCANNET_OVERRIDES)
+    done = root / f"{scene.name}.done"
+    if done.is_file():
+        return scene.name
+    t0 = time.perf_counter()
+    folder = write_scannet_scene(scene, root, stride_written=SCANNET_STRIDE)
+    for masks, noise in (("noisy", 1.0), ("perfect", 0.0)):
+        segmenter = SimulatedSegmenter(noise=noise)  # seed 0, as the run's default
+        write_scene_masks(scene, folder, segmenter, SCANNET_STRIDE, MASK_FOLDERS[masks])
+    done.write_text(json.dumps({"seconds": round(time.perf_counter() - t0, 1)}))
+    print(f"wrote {folder} in {time.perf_counter() - t0:.0f} s", file=sys.stderr, flush=True)
+    return scene.name
+
+
+def _compose(overrides: list[str]):
     with initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):
-        cfg = compose("config", overrides)
+        return compose("config", overrides)
+
+
+def _run(spec: str, experiment: str, masks: str, scannet_root: Path) -> dict[str, float]:
+    """Class-agnostic AP (%) of every score method on one scene."""
+    preset, seed = spec.split(":")
+    overrides = [f"experiment={experiment}", "score=detection"]
+    if preset == "scannet-format":
+        name = write_scannet_format(scannet_root, int(seed))
+        overrides += [
+            "dataset=scannet",
+            f"dataset.root={scannet_root}",
+            f"dataset.scenes=[{name}]",
+            "dataset.frame_stride=1",
+            "segmenter=precomputed",
+            f"segmenter.folder={MASK_FOLDERS[masks]}",
+        ]
+        cfg = _compose(overrides)
+        scene = instantiate(cfg.dataset).load_scene(name)
+    else:
+        overrides.append(f"dataset.preset={preset}")
+        if masks == "perfect":
+            overrides.append("segmenter.noise=0")
+        cfg = _compose(overrides)
+        scene = make_synthetic_scene(preset, seed=int(seed))
     pipeline = instantiate(cfg.pipeline)
     imap = pipeline.run(scene, instantiate(cfg.segmenter))
     support = pipeline.score.last_support
@@ -56,52 +124,117 @@ def _run(preset: str, seed: int, perfect: bool) -> dict[str, float]:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--scenes", nargs="+", default=sorted(CHOSEN_ON))
+    parser.add_argument("--scenes", nargs="+", default=[*SYNTHETIC, *SCANNET_FORMAT])
+    parser.add_argument("--experiments", nargs="+", default=list(EXPERIMENTS))
+    parser.add_argument(
+        "--scannet-root", type=Path, default=Path(tempfile.gettempdir()) / "ovmap_scores_scannet"
+    )
     parser.add_argument("--out", type=Path, default=ROOT / "experiments" / "results")
     args = parser.parse_args()
     register_configs()
     rows = []
     for spec in args.scenes:
-        preset, seed = spec.split(":")
-        for perfect in (False, True):
-            ap = _run(preset, int(seed), perfect)
-            rows.append({"scene": spec, "masks": "perfect" if perfect else "noisy", "ap": ap})
-            print(spec, "perfect" if perfect else "noisy", ap, file=sys.stderr, flush=True)
+        for experiment in args.experiments:
+            for masks in ("noisy", "perfect"):
+                ap = _run(spec, experiment, masks, args.scannet_root)
+                rows.append({"scene": spec, "experiment": experiment, "masks": masks, "ap": ap})
+                print(spec, experiment, masks, ap, file=sys.stderr, flush=True)
     write_results(
         args.out,
         "scores",
         rows,
         _markdown(rows),
-        "Class-agnostic AP (%) of `experiment=ovmap_paper` with each `score=` method "
-        "(`experiments/scores.py`); * = a scene `support` was chosen on.",
+        "Class-agnostic AP (%) of the paper's pipeline and of `experiment=ovmap_plus` with each "
+        "`score=` method (`experiments/scores.py`); * = a scene `support` and ovmap_plus were "
+        "chosen on.",
     )
 
 
-def _mean(rows: list[dict], method: str) -> float:
-    return sum(r["ap"][method] for r in rows) / max(len(rows), 1)
+def _group(spec: str) -> str:
+    if spec.startswith("scannet-format:"):
+        return "ScanNet-format"
+    return "synthetic, chosen on" if spec in CHOSEN_ON else "synthetic, held out"
+
+
+def _summary(values: list[float]) -> str:
+    """Mean ± population standard deviation [min–max] of per-scene APs."""
+    if len(values) == 1:
+        return f"{values[0]:.1f}"
+    return (
+        f"{statistics.fmean(values):.1f} ± {statistics.pstdev(values):.1f} "
+        f"[{min(values):.1f}–{max(values):.1f}]"
+    )
 
 
 def _markdown(rows: list[dict]) -> str:
-    head = "| scene | masks | " + " | ".join(SCORE_METHODS) + " |\n"
-    head += "| --- " * (2 + len(SCORE_METHODS)) + "|\n"
-    lines = []
+    experiments = list(dict.fromkeys(r["experiment"] for r in rows))
+    groups = list(dict.fromkeys(_group(r["scene"]) for r in rows))
+    out = []
+    # 1. the summary: each experiment by its own score, noisy vs perfect, per group of scenes.
+    out.append(
+        "Mean ± spread (population SD) [min–max] over the scenes of each group; each experiment "
+        "ranked by its own score (ovmap_paper: uniform 1.0, ovmap_plus: support); `share` = "
+        "noisy as a share of perfect.\n"
+    )
+    head = (
+        "| experiment (score) | scenes | noisy | perfect | share |\n| --- | --- | --- | --- | --- |"
+    )
+    lines = [head]
+    for experiment in experiments:
+        own = OWN_SCORE.get(experiment, "uniform")
+        for group in groups:
+            pick = {
+                m: [
+                    r["ap"][own]
+                    for r in rows
+                    if r["experiment"] == experiment
+                    and r["masks"] == m
+                    and _group(r["scene"]) == group
+                ]
+                for m in ("noisy", "perfect")
+            }
+            if not pick["noisy"] or not pick["perfect"]:
+                continue
+            share = 100 * statistics.fmean(pick["noisy"]) / statistics.fmean(pick["perfect"])
+            lines.append(
+                f"| {experiment} ({own}) | {group} ({len(pick['noisy'])}) | "
+                f"{_summary(pick['noisy'])} | {_summary(pick['perfect'])} | {share:.0f} % |"
+            )
+    out.append("\n".join(lines) + "\n")
+    # 2. every score method: means per experiment, masks and group of scenes.
+    out.append(
+        "\nMean AP of every score method (same runs; the maps differ only in their scores).\n"
+    )
+    head = "| experiment | masks | scenes | " + " | ".join(SCORE_METHODS) + " |\n"
+    head += "| --- " * (3 + len(SCORE_METHODS)) + "|"
+    lines = [head]
+    for experiment in experiments:
+        for masks in ("noisy", "perfect"):
+            for group in groups:
+                sel = [
+                    r
+                    for r in rows
+                    if r["experiment"] == experiment
+                    and r["masks"] == masks
+                    and _group(r["scene"]) == group
+                ]
+                if sel:
+                    cells = " | ".join(
+                        f"{statistics.fmean(r['ap'][m] for r in sel):.1f}" for m in SCORE_METHODS
+                    )
+                    lines.append(f"| {experiment} | {masks} | {group} ({len(sel)}) | {cells} |")
+    out.append("\n".join(lines) + "\n")
+    # 3. every scene.
+    out.append("\nEvery scene.\n")
+    head = "| scene | experiment | masks | " + " | ".join(SCORE_METHODS) + " |\n"
+    head += "| --- " * (3 + len(SCORE_METHODS)) + "|"
+    lines = [head]
     for r in rows:
         mark = "*" if r["scene"] in CHOSEN_ON else ""
         cells = " | ".join(str(r["ap"][m]) for m in SCORE_METHODS)
-        lines.append(f"| {r['scene']}{mark} | {r['masks']} | {cells} |")
-    for masks in ("noisy", "perfect"):
-        for label, keep in (("chosen on", True), ("held out", False)):
-            sel = [r for r in rows if r["masks"] == masks and (r["scene"] in CHOSEN_ON) == keep]
-            if sel:
-                cells = " | ".join(f"{_mean(sel, m):.1f}" for m in SCORE_METHODS)
-                lines.append(f"| mean, {label} ({len(sel)}) | {masks} | {cells} |")
-    noisy = [r for r in rows if r["masks"] == "noisy"]
-    perfect = [r for r in rows if r["masks"] == "perfect"]
-    if noisy and perfect:
-        best_perfect = max(_mean(perfect, m) for m in SCORE_METHODS)
-        cells = " | ".join(f"{100 * _mean(noisy, m) / best_perfect:.0f} %" for m in SCORE_METHODS)
-        lines.append(f"| noisy as a share of the best perfect-mask mean | all | {cells} |")
-    return head + "\n".join(lines) + "\n"
+        lines.append(f"| {r['scene']}{mark} | {r['experiment']} | {r['masks']} | {cells} |")
+    out.append("\n".join(lines) + "\n")
+    return "\n".join(out)
 
 
 if __name__ == "__main__":

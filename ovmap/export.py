@@ -24,6 +24,7 @@ def export_benchmark(
     out_dir: str | Path,
     label_ids: Tensor | None = None,
     uniform_scores: bool = False,
+    scores: Tensor | None = None,
 ) -> Path:
     """Writes the map as ScanNet benchmark predictions, one mask per instance.
 
@@ -40,6 +41,8 @@ def export_benchmark(
             prediction to its one class) but a semantic benchmark would score as wrong.
         uniform_scores: write 1.0 for every instance (as OV-MAP and OpenMask3D evaluate) instead
             of ``imap.scores``.
+        scores: (K,) scores to write instead of ``imap.scores`` (a semantic benchmark's
+            ``eval.semantic_score``); ignored with ``uniform_scores``.
 
     Returns:
         The path of ``<out_dir>/<scene>.txt``.
@@ -51,7 +54,12 @@ def export_benchmark(
         integers = (torch.int16, torch.int32, torch.int64, torch.uint8)
         check_tensor("label_ids", label_ids, (k,), integers, f"instance map {imap.scene_name}")
         labels = label_ids.cpu().numpy().astype(np.int64)
-    scores = np.ones(k) if uniform_scores else imap.scores.cpu().numpy().astype(np.float64)
+    if uniform_scores:
+        scores = np.ones(k)
+    else:
+        given = imap.scores if scores is None else scores
+        check_tensor("scores", given, (k,), None, f"instance map {imap.scene_name}")
+        scores = given.detach().cpu().numpy().astype(np.float64)
     masks = imap.masks().cpu().numpy()  # (K, N)
     try:
         return write_predictions(out_dir, imap.scene_name, masks, labels, scores)

@@ -33,7 +33,7 @@ from ovmap.ops.geometry import vertex_normals
 from ovmap.query import text_encoder_for
 from ovmap.run_folder import RunFolder, SceneOutputs, config_key, listed_masks
 from ovmap.segment2d.base import Segmenter
-from ovmap.semantic import semantic_labels
+from ovmap.semantic import SEMANTIC_SCORES, semantic_labels, semantic_scores
 from ovmap.utils.progress import progress
 from ovmap.viz import save_instance_picture
 
@@ -106,8 +106,22 @@ class OutputFlags:
         return [k for k, on in flags.items() if on]
 
 
+class SemanticPrediction(NamedTuple):
+    """A map's instances as a semantic benchmark's predictions (``Labeller``).
+
+    Attributes:
+        label_ids: (K,) int64 benchmark class id of each instance (-1 without a feature).
+        scores: (K,) float32 what each prediction is ranked by (``eval.semantic_score``) when
+            the run does not score every prediction 1.0.
+    """
+
+    label_ids: torch.Tensor
+    scores: torch.Tensor
+
+
 class Labeller:
-    """Zero-shot benchmark class ids of a map's instances, from their CLIP features.
+    """Zero-shot benchmark class ids of a map's instances, from their CLIP features, and the
+    scores their predictions rank by.
 
     The class-agnostic benchmark needs none (``__call__`` gives None). A semantic one needs the
     text encoder of the CLIP model that made the features: the embed stage's, or, for maps
@@ -117,25 +131,36 @@ class Labeller:
         benchmark: ``class_agnostic``, ``scannet200`` or ``replica`` (``eval.benchmark``).
         template: CLIP prompt, ``{}`` where the class name goes (``eval.template``).
         encoder: the text encoder; None = built from the first map's config when needed.
+        semantic_score: ``instance``, ``similarity`` or ``product``
+            (``ovmap.semantic.semantic_scores``; ``eval.semantic_score``).
     """
 
-    def __init__(self, benchmark: str, template: str, encoder=None):
+    def __init__(self, benchmark: str, template: str, encoder=None, semantic_score="instance"):
+        if semantic_score not in SEMANTIC_SCORES:
+            raise InputError(
+                f"eval.semantic_score must be one of {', '.join(SEMANTIC_SCORES)}; "
+                f"got {semantic_score!r}"
+            )
         self.benchmark = benchmark
         self.template = template
         self.encoder = encoder
+        self.semantic_score = semantic_score
 
     @property
     def semantic(self) -> bool:
         return self.benchmark != "class_agnostic"
 
-    def __call__(self, imap: InstanceMap) -> torch.Tensor | None:
-        """(K,) int64 benchmark class ids of the map's instances, or None (class-agnostic)."""
+    def __call__(self, imap: InstanceMap) -> SemanticPrediction | None:
+        """The map's instances' class ids and ranking scores, or None (class-agnostic)."""
         if not self.semantic:
             return None
         if self.encoder is None:
             self.encoder = text_encoder_for(imap.config)
-        label_ids, _ = semantic_labels(imap, self.benchmark, self.encoder, template=self.template)
-        return label_ids
+        label_ids, similarity = semantic_labels(
+            imap, self.benchmark, self.encoder, template=self.template
+        )
+        scores = semantic_scores(imap.scores, similarity, self.semantic_score)
+        return SemanticPrediction(label_ids, scores)
 
 
 @dataclass
@@ -198,7 +223,9 @@ def build_job(cfg: DictConfig) -> Job:
         config=OmegaConf.to_container(cfg, resolve=True),
         config_key=config_key(cfg),
         outputs=outputs,
-        labeller=Labeller(cfg.eval.benchmark, cfg.eval.template, encoder),
+        labeller=Labeller(
+            cfg.eval.benchmark, cfg.eval.template, encoder, str(cfg.eval.semantic_score)
+        ),
         resume=outputs.save_maps and not bool(cfg.force),
     )
 
@@ -247,15 +274,21 @@ def write_outputs(
     rf: RunFolder,
     outputs: OutputFlags,
     label_ids: torch.Tensor | None = None,
+    scores: torch.Tensor | None = None,
 ) -> SceneOutputs:
     """Writes a scene's benchmark files, PLY, picture and map (each atomically) into the run
-    folder, as ``outputs`` asks; ``label_ids`` (K,) are the instances' benchmark class ids."""
+    folder, as ``outputs`` asks; ``label_ids`` (K,) are the instances' benchmark class ids and
+    ``scores`` (K,) what the benchmark files rank them by (None = ``imap.scores``)."""
     name = imap.scene_name
     out, bench_dir = rf.root, rf.bench_dir
     written = SceneOutputs(name)
     if outputs.export_benchmark:
         written.kinds["benchmark"] = listing = export_benchmark(
-            imap, bench_dir, label_ids=label_ids, uniform_scores=outputs.uniform_scores
+            imap,
+            bench_dir,
+            label_ids=label_ids,
+            uniform_scores=outputs.uniform_scores,
+            scores=scores,
         )
         written.masks = listed_masks(listing)
         if scene.gt is not None:  # so `ovmap-eval --pred-dir B --gt-dir B/gt` scores it
@@ -290,14 +323,20 @@ def eval_scene_of(
     gt_ids: torch.Tensor,
     uniform_scores: bool,
     labels: torch.Tensor | None = None,
+    scores: torch.Tensor | None = None,
 ) -> EvalScene:
     """The evaluator's view of a map: one prediction per instance.
 
     ``labels`` (K,) are benchmark class ids (semantic evaluation); None = 0 for every instance,
-    which the class-agnostic benchmark relabels anyway.
+    which the class-agnostic benchmark relabels anyway. ``scores`` (K,) rank the predictions
+    (a semantic benchmark's ``SemanticPrediction.scores``); None = ``imap.scores``; either is
+    replaced by 1.0 each with ``uniform_scores``.
     """
     k = imap.num_instances
-    scores = torch.ones(k) if uniform_scores else imap.scores
+    if uniform_scores:
+        scores = torch.ones(k)
+    elif scores is None:
+        scores = imap.scores
     labels = torch.zeros(k, dtype=torch.int64) if labels is None else labels
     return EvalScene.from_instance_ids(
         imap.scene_name,
@@ -309,12 +348,16 @@ def eval_scene_of(
 
 
 def score_scene(
-    imap: InstanceMap, scene: Scene, uniform_scores: bool, label_ids: torch.Tensor | None
+    imap: InstanceMap,
+    scene: Scene,
+    uniform_scores: bool,
+    label_ids: torch.Tensor | None,
+    scores: torch.Tensor | None = None,
 ) -> EvalScene | None:
     """The evaluator's view of the map against the scene's ground truth; None without it."""
     if scene.gt is None:
         return None
-    return eval_scene_of(imap, scene.gt.instance_ids, uniform_scores, label_ids)
+    return eval_scene_of(imap, scene.gt.instance_ids, uniform_scores, label_ids, scores)
 
 
 class SceneDone(NamedTuple):
@@ -332,11 +375,12 @@ def run_scene(job: Job, rf: RunFolder, name: str) -> SceneDone:
     if fresh:
         imap = map_scene(job, rf, scene)
         embed_scene(job.embedder, imap, scene, job.segmenter)
-    label_ids = job.labeller(imap)
+    pred = job.labeller(imap)
+    label_ids, scores = (pred.label_ids, pred.scores) if pred is not None else (None, None)
     if fresh:
-        written = write_outputs(imap, scene, rf, job.outputs, label_ids)
+        written = write_outputs(imap, scene, rf, job.outputs, label_ids, scores)
         rf.record(written, job.config_key)  # written last: the scene's outputs are complete
-    return SceneDone(imap, score_scene(imap, scene, job.outputs.uniform_scores, label_ids))
+    return SceneDone(imap, score_scene(imap, scene, job.outputs.uniform_scores, label_ids, scores))
 
 
 def run_scenes(job: Job, rf: RunFolder, timings: dict[str, float]) -> Iterator[EvalScene]:

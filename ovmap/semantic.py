@@ -25,6 +25,9 @@ if TYPE_CHECKING:
 
 DEFAULT_TEMPLATE = "a {} in a scene"
 
+SEMANTIC_SCORES = ("instance", "similarity", "product")
+"""What a semantic prediction is ranked by (``eval.semantic_score``; see ``semantic_scores``)."""
+
 _TEXT_CACHE: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
 """encoder → {(template, classes): (L, C) text features}; dropped with the encoder."""
 
@@ -108,6 +111,45 @@ def classify_instances(
     index = torch.where(valid, index, -1).to(torch.int64)
     score = torch.where(valid, score, 0.0).to(torch.float32)
     return SemanticLabels(index, score, sims)
+
+
+def semantic_scores(instance: Tensor, similarity: Tensor, how: str = "instance") -> Tensor:
+    """(K,) float32 the score each instance's semantic prediction is ranked by.
+
+    - ``instance``: the map's own score (``score=``), whatever the class: the ranking of the
+      class-agnostic table, reused.
+    - ``similarity``: the cosine similarity of its class's prompt (OpenMask3D's released
+      ``compute_classes_per_mask``; its evaluation script itself scores every mask 1.0).
+    - ``product``: instance score × similarity (negative similarities count as 0): how sure the
+      map is of the instance times how well its class fits (ovmap's; peers that rank semantic
+      predictions combine a mask confidence with a class confidence in this way).
+
+    Args:
+        instance: (K,) the map's scores (``InstanceMap.scores``).
+        similarity: (K,) each instance's best-class cosine similarity (``semantic_labels``).
+        how: one of ``SEMANTIC_SCORES``.
+
+    Example:
+        >>> t = torch.tensor
+        >>> semantic_scores(t([2.0, 1.0]), t([0.25, -0.5]), "product").tolist()
+        [0.5, 0.0]
+    """
+    if how not in SEMANTIC_SCORES:
+        raise InputError(
+            f"eval.semantic_score must be one of {', '.join(SEMANTIC_SCORES)}; got {how!r}"
+        )
+    if instance.shape != similarity.shape:
+        raise InputError(
+            f"semantic_scores: {tuple(instance.shape)} instance scores but "
+            f"{tuple(similarity.shape)} similarities"
+        )
+    instance = instance.detach().cpu().to(torch.float32)
+    similarity = similarity.detach().cpu().to(torch.float32)
+    if how == "instance":
+        return instance
+    if how == "similarity":
+        return similarity
+    return instance * similarity.clamp_min(0.0)
 
 
 def semantic_labels(

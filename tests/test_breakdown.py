@@ -45,12 +45,54 @@ def test_breakdown_accounts_for_every_gt_instance():
     assert "| tiny:0 | noisy |" in table
 
 
-def test_scores_experiment_scores_every_method(tmp_path):
+def test_scores_experiment_scores_every_method():
     scores = _load("scores")
     register_configs()
-    ap = scores._run("tiny", 0, perfect=False)
+    ap = scores._run("tiny:0", "ovmap_paper", "noisy", Path("unused"))
     assert set(ap) == set(SCORE_METHODS)
     assert all(0 <= v <= 100 for v in ap.values())
     assert ap["uniform"] != ap["eq5"]  # the ranking matters
-    table = scores._markdown([{"scene": "tiny:0", "masks": "noisy", "ap": ap}])
-    assert "tiny:0*" in table  # a scene support was chosen on
+    perfect = scores._run("tiny:0", "ovmap_paper", "perfect", Path("unused"))
+    assert perfect["uniform"] > ap["uniform"]
+    rows = [
+        {"scene": "tiny:0", "experiment": "ovmap_paper", "masks": m, "ap": a}
+        for m, a in (("noisy", ap), ("perfect", perfect))
+    ]
+    table = scores._markdown(rows)
+    assert "| tiny:0* | ovmap_paper | noisy |" in table  # a scene support was chosen on
+    share = 100 * ap["uniform"] / perfect["uniform"]
+    assert f"| ovmap_paper (uniform) | synthetic, chosen on (1) | {ap['uniform']:.1f} |" in table
+    assert f"{share:.0f} % |" in table
+
+
+def test_scores_experiment_reads_its_scannet_format_scenes_back(tmp_path, monkeypatch):
+    """The ScanNet-format path: the scene and its noisy and perfect masks written once, read
+    back through dataset=scannet segmenter=precomputed (the tiny preset here for speed)."""
+    scores = _load("scores")
+    register_configs()
+    monkeypatch.setattr(scores, "SCANNET_PRESET", "tiny")
+    monkeypatch.setattr(scores, "SCANNET_OVERRIDES", {})
+    noisy = scores._run("scannet-format:0", "ovmap_paper", "noisy", tmp_path)
+    name = make_synthetic_scene("tiny", seed=0).name
+    folder = tmp_path / "scans" / name
+    assert (tmp_path / f"{name}.done").is_file()
+    assert len(list((folder / "masks2d").glob("*.png"))) == len(list(folder.glob("depth/*.png")))
+    perfect = scores._run("scannet-format:0", "ovmap_paper", "perfect", tmp_path)
+    assert set(noisy) == set(SCORE_METHODS)
+    assert perfect["uniform"] > noisy["uniform"]  # the two mask folders differ
+    again = scores._run("scannet-format:0", "ovmap_paper", "noisy", tmp_path)  # written once
+    assert again == noisy
+
+
+def test_breakdown_switches_each_corruption_off_by_a_real_segmenter_option():
+    breakdown = _load("breakdown")
+    register_configs()
+    for override in breakdown.CORRUPTIONS.values():
+        with initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):
+            cfg = compose("config", ["experiment=ovmap_plus", override])
+        key, value = override.removeprefix("segmenter.").split("=")
+        assert float(getattr(instantiate(cfg.segmenter), key)) == float(value)
+    table = breakdown._corruption_markdown(
+        {"a:0": {"all": 50.0, "no x": 60.0}, "a:1": {"all": 40.0, "no x": 44.0}}, "ovmap_plus"
+    )
+    assert "| mean | 45.0 | 52.0 |" in table and "| gain | +0.0 | +7.0 |" in table

@@ -210,12 +210,44 @@ def test_labeller_builds_the_text_encoder_once_and_only_for_semantic_benchmarks(
     imap.config = {"embed": {"model": "ViT-B-32"}}
     assert Labeller("class_agnostic", "{}")(imap) is None and not built
     semantic = Labeller("scannet200", "a {}")
-    assert semantic(imap).tolist() == [3, 5]
+    assert semantic(imap).label_ids.tolist() == [3, 5]
     semantic(imap)
     assert built == [imap.config]  # built from the first map's config, then kept
     assert labelled == [("room", "scannet200", "encoder", "a {}")] * 2
     Labeller("replica", "{}", encoder="given")(imap)
     assert len(built) == 1 and labelled[-1][2] == "given"
+
+
+@pytest.mark.parametrize(
+    "how, expected",
+    [("instance", [0.9, 0.6]), ("similarity", [0.5, -0.2]), ("product", [0.45, 0.0])],
+)
+def test_labeller_ranks_semantic_predictions_by_eval_semantic_score(monkeypatch, rf, how, expected):
+    monkeypatch.setattr(
+        job_module,
+        "semantic_labels",
+        lambda *a, **k: (torch.tensor([3, 5]), torch.tensor([0.5, -0.2])),
+    )
+    imap = _map(_scene())  # scores 0.9, 0.6
+    pred = Labeller("scannet200", "a {}", encoder="given", semantic_score=how)(imap)
+    assert pred.label_ids.tolist() == [3, 5]
+    assert np.allclose(pred.scores, expected)
+    # the evaluator and the benchmark files rank by the same scores; uniform overrides both
+    scored = score_scene(imap, _scene(), False, pred.label_ids, pred.scores)
+    assert np.allclose(scored.pred_scores, expected)
+    assert score_scene(imap, _scene(), True, pred.label_ids, pred.scores).pred_scores.tolist() == [
+        1.0,
+        1.0,
+    ]
+    outputs = OutputFlags(pictures=False, export_benchmark=True, uniform_scores=False)
+    write_outputs(imap, _scene(), rf, outputs, pred.label_ids, pred.scores)
+    lines = (rf.bench_dir / "room.txt").read_text().splitlines()
+    assert np.allclose([float(line.split()[2]) for line in lines], expected)
+
+
+def test_labeller_refuses_an_unknown_semantic_score():
+    with pytest.raises(InputError, match=r"eval\.semantic_score must be one of instance"):
+        Labeller("scannet200", "a {}", semantic_score="softmax")
 
 
 def test_write_outputs_writes_what_the_flags_ask_and_the_manifest_trusts_it(rf):

@@ -124,3 +124,16 @@ def test_semantic_labels_errors():
     m.features = None
     with pytest.raises(InputError, match="embed=clip"):
         semantic_labels(m, "replica", enc)
+
+
+def test_semantic_scores_combine_the_instance_score_and_the_similarity():
+    from ovmap.semantic import semantic_scores
+
+    inst, sim = torch.tensor([2.0, 1.0, 0.5]), torch.tensor([0.3, -0.1, 0.8])
+    assert semantic_scores(inst, sim, "instance").tolist() == inst.tolist()
+    assert semantic_scores(inst, sim, "similarity").tolist() == pytest.approx(sim.tolist())
+    assert semantic_scores(inst, sim, "product").tolist() == pytest.approx([0.6, 0.0, 0.4])
+    with pytest.raises(InputError, match="semantic_score must be one of"):
+        semantic_scores(inst, sim, "max")
+    with pytest.raises(InputError, match=r"\(3,\) instance scores"):
+        semantic_scores(inst, sim[:2], "product")

@@ -110,12 +110,16 @@ class EvalConf:
         base: class list whose classes count as objects for ``class_agnostic``.
         uniform_scores: score every prediction 1.0, as OV-MAP and OpenMask3D do.
         template: CLIP prompt of the semantic benchmarks (each instance takes the best class).
+        semantic_score: what a semantic prediction is ranked by when ``uniform_scores`` is
+            false: ``instance`` (the map's score), ``similarity`` (its class's CLIP similarity)
+            or ``product`` (``ovmap.semantic.semantic_scores``).
     """
 
     benchmark: str = "class_agnostic"
     base: str = "scannet200"
     uniform_scores: bool = True
     template: str = "a {} in a scene"
+    semantic_score: str = "instance"
 
 
 def live_schema() -> type:

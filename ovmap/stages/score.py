@@ -21,8 +21,8 @@ OpenTrack3D rank by multi-view consistency):
   detection fraction, the 2D confidence and their products ranked worse there (a one-view
   fragment seen once has fraction 1).
 
-Semantic evaluation ranks by the same score (combining it with the label's CLIP similarity, as
-peers do, is not wired yet).
+Semantic evaluation ranks by ``eval.semantic_score``: this score (``instance``), the instance's
+class similarity, or the two multiplied (``ovmap.semantic.semantic_scores``; ovmap_plus).
 """
 
 from __future__ import annotations

@@ -146,6 +146,37 @@ def write_scannet_scene(scene: Scene, root: str | Path, stride_written: int = 1)
     return folder
 
 
+def write_scene_masks(
+    scene: Scene,
+    folder: str | Path,
+    segmenter,
+    stride_written: int = 1,
+    subfolder: str = "masks2d",
+) -> Path:
+    """Writes ``segmenter``'s 2D masks of every ``stride_written``-th frame of ``scene`` as
+    precomputed masks (``ovmap.segment2d.write_masks2d``) under ``folder/subfolder``, named by
+    frame index as ``write_scannet_scene`` names the frames, so ``segmenter=precomputed``
+    (``segmenter.folder=<subfolder>``) reads them back for the written scene.
+
+    Args:
+        scene: the scene whose frames are segmented (the segmenter is prepared on it).
+        folder: the written scene's folder (``write_scannet_scene``'s return).
+        segmenter: an ``ovmap.segment2d.Segmenter`` (e.g. ``SimulatedSegmenter(noise=0)``).
+        stride_written: the stride the scene was written with.
+        subfolder: the masks' folder name.
+
+    Returns:
+        The masks' folder.
+    """
+    from ovmap.segment2d.precomputed import write_masks2d
+
+    out = Path(folder) / subfolder
+    segmenter.prepare(scene)
+    for t in range(0, len(scene.frames), stride_written):
+        write_masks2d(out, str(t), segmenter(scene.frames[t]))
+    return out
+
+
 def write_folder_scene(
     scene: Scene,
     folder: str | Path,
