@@ -7,7 +7,11 @@ Every method is scored from one run's evidence per scene and experiment
 (``ScoreStage.last_support`` of a ``score=detection`` run, which also collects the frames'
 visibility, through ``ovmap.stages.score.scores_of``, the function the stage itself returns):
 the maps of the methods differ only in their scores, so one run gives them all. The ranking is
-the evaluator's (``eval.uniform_scores=false``); ``uniform`` is the paper's evaluation.
+the evaluator's (``eval.uniform_scores=false``); ``uniform`` is the paper's evaluation. The
+``oracle`` column is no ``score=`` option: it ranks each instance by its IoU with its best GT
+instance, which needs the ground truth — near the best any score can do on that map, so
+``oracle`` − ``support`` is what ranking could still gain and perfect − noisy under ``oracle`` is
+what the noisy masks cost the instances themselves.
 
 Scenes: ``<preset>:<seed>`` is a synthetic scene in memory (``dataset=synthetic``);
 ``scannet-format:<seed>`` is the ``scannet`` preset (seed, 3.6 cm mesh, every 2nd of its 300
@@ -35,10 +39,11 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+import torch  # noqa: E402
 from hydra import compose, initialize_config_dir  # noqa: E402
 from hydra.utils import instantiate  # noqa: E402
 
-from ovmap.compare import scene_ap  # noqa: E402
+from ovmap.compare import compare_instances, scene_ap  # noqa: E402
 from ovmap.config import CONF_DIR, register_configs  # noqa: E402
 from ovmap.stages.score import SCORE_METHODS, scores_of  # noqa: E402
 from ovmap.synthetic import make_synthetic_scene  # noqa: E402
@@ -58,6 +63,8 @@ EXPERIMENTS = ("ovmap_paper", "ovmap_plus")
 OWN_SCORE = {"ovmap_paper": "uniform", "ovmap_plus": "support"}
 """The score each experiment ranks by itself (the paper: 1.0 each)."""
 MASK_FOLDERS = {"noisy": "masks2d", "perfect": "masks2d_perfect"}
+COLUMNS = (*SCORE_METHODS, "oracle")
+"""The table's columns: every ``score=`` method, then the GT-ranked ceiling (``oracle_scores``)."""
 SCANNET_PRESET = "scannet"
 SCANNET_OVERRIDES = {"spacing": 0.036}  # ~98k vertices, as benchmarks/bench_pipeline.py's scene
 SCANNET_STRIDE = 2
@@ -116,10 +123,24 @@ def _run(spec: str, experiment: str, masks: str, scannet_root: Path) -> dict[str
     support = pipeline.score.last_support
     gt = scene.gt.instance_ids
     out = {}
-    for method in SCORE_METHODS:
-        scores = scores_of(support, method)
+    for method in COLUMNS:
+        if method == "oracle":
+            scores = oracle_scores(imap.point_instance, gt, imap.num_instances)
+        else:
+            scores = scores_of(support, method)
         out[method] = round(100 * scene_ap(imap.point_instance, gt, scores, scene.name)["ap"], 1)
     return out
+
+
+def oracle_scores(point_instance, gt, num_instances: int):
+    """(K,) each instance's IoU with the GT instance it overlaps best (0 for none): a ranking
+    that knows the answer, the ceiling of the ``score=`` methods on one map."""
+    c = compare_instances(point_instance, gt, num_instances=num_instances)
+    if c.intersections.shape[1] == 0:
+        return torch.zeros(num_instances)
+    inter = c.intersections.double()
+    union = c.pred_sizes[:, None].double() + c.gt_sizes[None, :].double() - inter
+    return (inter / union.clamp_min(1)).max(1).values.to(torch.float32)
 
 
 def main() -> None:
@@ -205,8 +226,8 @@ def _markdown(rows: list[dict]) -> str:
     out.append(
         "\nMean AP of every score method (same runs; the maps differ only in their scores).\n"
     )
-    head = "| experiment | masks | scenes | " + " | ".join(SCORE_METHODS) + " |\n"
-    head += "| --- " * (3 + len(SCORE_METHODS)) + "|"
+    head = "| experiment | masks | scenes | " + " | ".join(COLUMNS) + " |\n"
+    head += "| --- " * (3 + len(COLUMNS)) + "|"
     lines = [head]
     for experiment in experiments:
         for masks in ("noisy", "perfect"):
@@ -220,18 +241,18 @@ def _markdown(rows: list[dict]) -> str:
                 ]
                 if sel:
                     cells = " | ".join(
-                        f"{statistics.fmean(r['ap'][m] for r in sel):.1f}" for m in SCORE_METHODS
+                        f"{statistics.fmean(r['ap'][m] for r in sel):.1f}" for m in COLUMNS
                     )
                     lines.append(f"| {experiment} | {masks} | {group} ({len(sel)}) | {cells} |")
     out.append("\n".join(lines) + "\n")
     # 3. every scene.
     out.append("\nEvery scene.\n")
-    head = "| scene | experiment | masks | " + " | ".join(SCORE_METHODS) + " |\n"
-    head += "| --- " * (3 + len(SCORE_METHODS)) + "|"
+    head = "| scene | experiment | masks | " + " | ".join(COLUMNS) + " |\n"
+    head += "| --- " * (3 + len(COLUMNS)) + "|"
     lines = [head]
     for r in rows:
         mark = "*" if r["scene"] in CHOSEN_ON else ""
-        cells = " | ".join(str(r["ap"][m]) for m in SCORE_METHODS)
+        cells = " | ".join(str(r["ap"][m]) for m in COLUMNS)
         lines.append(f"| {r['scene']}{mark} | {r['experiment']} | {r['masks']} | {cells} |")
     out.append("\n".join(lines) + "\n")
     return "\n".join(out)

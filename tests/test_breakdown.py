@@ -49,9 +49,10 @@ def test_scores_experiment_scores_every_method():
     scores = _load("scores")
     register_configs()
     ap = scores._run("tiny:0", "ovmap_paper", "noisy", Path("unused"))
-    assert set(ap) == set(SCORE_METHODS)
+    assert set(ap) == {*SCORE_METHODS, "oracle"}
     assert all(0 <= v <= 100 for v in ap.values())
     assert ap["uniform"] != ap["eq5"]  # the ranking matters
+    assert ap["oracle"] >= max(ap[m] for m in SCORE_METHODS)  # ranked by the answer
     perfect = scores._run("tiny:0", "ovmap_paper", "perfect", Path("unused"))
     assert perfect["uniform"] > ap["uniform"]
     rows = [
@@ -78,7 +79,7 @@ def test_scores_experiment_reads_its_scannet_format_scenes_back(tmp_path, monkey
     assert (tmp_path / f"{name}.done").is_file()
     assert len(list((folder / "masks2d").glob("*.png"))) == len(list(folder.glob("depth/*.png")))
     perfect = scores._run("scannet-format:0", "ovmap_paper", "perfect", tmp_path)
-    assert set(noisy) == set(SCORE_METHODS)
+    assert set(noisy) == {*SCORE_METHODS, "oracle"}
     assert perfect["uniform"] > noisy["uniform"]  # the two mask folders differ
     again = scores._run("scannet-format:0", "ovmap_paper", "noisy", tmp_path)  # written once
     assert again == noisy
