@@ -59,8 +59,8 @@ SYNTHETIC = [
     "tiny:3",
 ]
 SCANNET_FORMAT = ["scannet-format:0", "scannet-format:1"]
-EXPERIMENTS = ("ovmap_paper", "ovmap_plus")
-OWN_SCORE = {"ovmap_paper": "uniform", "ovmap_plus": "support"}
+EXPERIMENTS = ("ovmap_paper", "ovmap_plus", "ovmap_plus_consensus")
+OWN_SCORE = {"ovmap_paper": "uniform", "ovmap_plus": "support", "ovmap_plus_consensus": "support"}
 """The score each experiment ranks by itself (the paper: 1.0 each)."""
 MASK_FOLDERS = {"noisy": "masks2d", "perfect": "masks2d_perfect"}
 COLUMNS = (*SCORE_METHODS, "oracle")
@@ -151,23 +151,35 @@ def main() -> None:
         "--scannet-root", type=Path, default=Path(tempfile.gettempdir()) / "ovmap_scores_scannet"
     )
     parser.add_argument("--out", type=Path, default=ROOT / "experiments" / "results")
+    parser.add_argument(
+        "--reuse",
+        action="store_true",
+        help="keep the rows of other experiments from the existing scores.json",
+    )
     args = parser.parse_args()
     register_configs()
     rows = []
+    if args.reuse and (args.out / "scores.json").is_file():
+        old = json.loads((args.out / "scores.json").read_text())
+        rows = [r for r in old if r["experiment"] not in args.experiments]
     for spec in args.scenes:
         for experiment in args.experiments:
             for masks in ("noisy", "perfect"):
                 ap = _run(spec, experiment, masks, args.scannet_root)
                 rows.append({"scene": spec, "experiment": experiment, "masks": masks, "ap": ap})
                 print(spec, experiment, masks, ap, file=sys.stderr, flush=True)
+    _write(args.out, rows)
+
+
+def _write(out: Path, rows: list[dict]) -> None:
     write_results(
-        args.out,
+        out,
         "scores",
         rows,
         _markdown(rows),
-        "Class-agnostic AP (%) of the paper's pipeline and of `experiment=ovmap_plus` with each "
-        "`score=` method (`experiments/scores.py`); * = a scene `support` and ovmap_plus were "
-        "chosen on.",
+        "Class-agnostic AP (%) of `experiment=ovmap_paper`, `ovmap_plus` and "
+        "`ovmap_plus_consensus` with each `score=` method and the GT-ranked oracle "
+        "(`experiments/scores.py`); * = a scene `support` and ovmap_plus were chosen on.",
     )
 
 

@@ -26,7 +26,9 @@ def _same(a, b):
     assert torch.equal(a.scores, b.scores)
 
 
-@pytest.mark.parametrize("overrides", [[], ["merge.rule=min_ratio", "merge.threshold=0.5"]])
+@pytest.mark.parametrize(
+    "overrides", [[], ["merge.rule=min_ratio", "merge.threshold=0.5"], ["merge=consensus"]]
+)
 def test_live_map_equals_the_offline_map_of_the_same_frames(overrides):
     """After every frame, the snapshot is the offline map of the frames so far; the stream is
     added one frame at a time (the offline pipeline lifts batches of 8)."""

@@ -161,6 +161,7 @@ def register_configs() -> None:
     from ovmap.segment2d import PrecomputedSegmenter
     from ovmap.segment2d.sam import SamSegmenter
     from ovmap.stages import (
+        ConsensusMergeStage,
         DepthStage,
         LiftStage,
         MergeStage,
@@ -193,6 +194,7 @@ def register_configs() -> None:
     cs.store(name="lift_unproject_schema", node=schema_of(UnprojectLiftStage))
     cs.store(name="merge_schema", node=schema_of(MergeStage))
     cs.store(name="merge_sam3d_schema", node=schema_of(SAM3DMergeStage))
+    cs.store(name="merge_consensus_schema", node=schema_of(ConsensusMergeStage))
     cs.store(name="superpoints_schema", node=schema_of(SuperpointStage))
     cs.store(name="vote_schema", node=schema_of(VoteStage))
     cs.store(name="postprocess_schema", node=schema_of(PostprocessStage))

@@ -8,7 +8,7 @@ depths and (N,) labels; CLIP features are ``ovmap.embed.stage.EmbedStage``.
 
 from ovmap.stages.depth import DepthStage
 from ovmap.stages.lift import LiftResult, LiftStage, UnprojectLiftStage
-from ovmap.stages.merge import MergedGroups, MergeStage
+from ovmap.stages.merge import ConsensusMergeStage, MergedGroups, MergeStage
 from ovmap.stages.postprocess import PostprocessResult, PostprocessStage
 from ovmap.stages.sam3d import SAM3DMergeStage
 from ovmap.stages.score import InstanceSupport, ScoreStage, SeenFrames
@@ -16,6 +16,7 @@ from ovmap.stages.superpoints import Superpoints, SuperpointStage
 from ovmap.stages.vote import VotedGroups, VoteStage
 
 __all__ = [
+    "ConsensusMergeStage",
     "DepthStage",
     "InstanceSupport",
     "LiftResult",

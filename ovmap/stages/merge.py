@@ -8,6 +8,7 @@ from dataclasses import dataclass
 from torch import Tensor
 
 from ovmap.errors import InputError
+from ovmap.ops.consensus import ConsensusMerger, consensus_merge
 from ovmap.ops.groups import BestView, Groups
 from ovmap.ops.merge import TreeMerger, check_merge_args, merge_tree, refine_voxel
 
@@ -122,3 +123,72 @@ class MergeStage:
         return self.refine(
             merge_tree(frames, self.threshold, self.rule, compare=self.compare), points
         )
+
+
+class ConsensusMergeStage:
+    """MaskClustering's view-consensus clustering of every frame's masks at once
+    (``ovmap.ops.consensus``) in place of OV-MAP's pairwise tree (``merge=consensus``).
+
+    Same interface as ``MergeStage`` (``start`` / ``refine`` / ``__call__``), so the OV-MAP
+    pipeline and live mapping run it unchanged; the groups go on to OV-MAP's refinement,
+    superpoint voting and post-processing. It holds every frame's lifted masks until the end
+    (the tree holds O(log T) nodes), and live mapping re-clusters them at each snapshot.
+
+    Args:
+        visible_threshold: share of a mask's points a frame must label to see it (0.3).
+        contained_threshold: share of those one mask must hold to contain it (0.8).
+        undersegment_threshold: share of its visible frames in which a mask may be split before
+            it counts as under-segmented (0.3).
+        consensus_threshold: view consensus rate that joins two nodes (0.9).
+        disappear_points: a frame labelling this many of a mask's points sees it whatever the
+            share (the release's hard-coded 500).
+        refine_voxel: as ``MergeStage``'s (None = off).
+        skip_empty_frames: as ``MergeStage``'s (no effect on the clusters).
+    """
+
+    def __init__(
+        self,
+        visible_threshold: float = 0.3,
+        contained_threshold: float = 0.8,
+        undersegment_threshold: float = 0.3,
+        consensus_threshold: float = 0.9,
+        disappear_points: int = 500,
+        refine_voxel: float | None = None,
+        skip_empty_frames: bool = False,
+    ):
+        for name, value in (
+            ("visible_threshold", visible_threshold),
+            ("contained_threshold", contained_threshold),
+            ("undersegment_threshold", undersegment_threshold),
+        ):
+            if not 0 <= value <= 1:
+                raise InputError(f"merge.{name} must be in [0, 1]; got {value}")
+        if not 0 < consensus_threshold <= 1:
+            raise InputError(
+                f"merge.consensus_threshold must be in (0, 1]; got {consensus_threshold}"
+            )
+        if isinstance(disappear_points, bool) or not isinstance(disappear_points, int):
+            raise InputError(f"merge.disappear_points must be an int; got {disappear_points!r}")
+        if refine_voxel is not None and not refine_voxel > 0:
+            raise InputError(f"merge.refine_voxel must be > 0 metres or None; got {refine_voxel}")
+        self.args = (
+            float(visible_threshold),
+            float(contained_threshold),
+            float(undersegment_threshold),
+            float(consensus_threshold),
+            disappear_points,
+        )
+        self.refine_voxel = refine_voxel
+        self.skip_empty_frames = bool(skip_empty_frames)
+
+    def start(self) -> ConsensusMerger:
+        """A streaming merger (push one frame's groups at a time, then ``finish()``)."""
+        return ConsensusMerger(*self.args, skip_empty=self.skip_empty_frames)
+
+    refine = MergeStage.refine
+
+    def __call__(self, frames: Sequence[Groups], points: Tensor | None = None) -> MergedGroups:
+        """Clusters T frames' groups (in frame order) and refines the result."""
+        if not frames:
+            raise InputError("the consensus merge needs at least one frame's groups; got none")
+        return self.refine(consensus_merge(list(frames), *self.args), points)

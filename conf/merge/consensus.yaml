@@ -1,0 +1,19 @@
+# MaskClustering's view-consensus clustering (PKU-EPIC/MaskClustering graph/, as released) of
+# every frame's lifted masks at once, in place of OV-MAP's pairwise tree; the clusters then go
+# through OV-MAP's superpoint voting and post-processing (ovmap.ops.consensus; not the
+# MaskClustering pipeline: its back-projection and post-processing are not used). A mask is seen
+# by a frame that labels >= visible_threshold of its points (or >= disappear_points of them),
+# contained there when one mask holds > contained_threshold of those; masks split in
+# > undersegment_threshold of their views are dropped as under-segmented; nodes are joined when
+# >= consensus_threshold of the frames observing both contain both in one mask, over observer
+# thresholds from the 95th percentile down. MaskClustering's ScanNet settings.
+defaults:
+  - /merge_consensus_schema@_here_
+  - _self_
+visible_threshold: 0.3
+contained_threshold: 0.8
+undersegment_threshold: 0.3
+consensus_threshold: 0.9
+disappear_points: 500  # hard-coded in the release
+refine_voxel: null
+skip_empty_frames: false
