@@ -80,6 +80,31 @@ def _check_fraction(name: str, value: float, allow_zero: bool = True) -> float:
     return float(value)
 
 
+def check_consensus_args(
+    visible_threshold: float = 0.3,
+    contained_threshold: float = 0.8,
+    undersegment_threshold: float = 0.3,
+    consensus_threshold: float = 0.9,
+    disappear_points: int = 500,
+) -> tuple[float, float, float, float, int]:
+    """Validates the clustering's settings (``InputError`` naming the ``merge.`` option);
+    returns them in ``consensus_merge``'s order.
+
+    Example:
+        >>> check_consensus_args()
+        (0.3, 0.8, 0.3, 0.9, 500)
+    """
+    if isinstance(disappear_points, bool) or not isinstance(disappear_points, int):
+        raise InputError(f"merge.disappear_points must be an int; got {disappear_points!r}")
+    return (
+        _check_fraction("visible_threshold", visible_threshold),
+        _check_fraction("contained_threshold", contained_threshold),
+        _check_fraction("undersegment_threshold", undersegment_threshold),
+        _check_fraction("consensus_threshold", consensus_threshold, allow_zero=False),
+        disappear_points,
+    )
+
+
 def observe_masks(
     frames: Sequence[Groups],
     visible_threshold: float = 0.3,
@@ -107,11 +132,11 @@ def observe_masks(
         >>> obs.undersegmented.tolist()  # the second frame's mask holds both of the first's
         [False, False, True]
     """
-    visible_threshold = _check_fraction("visible_threshold", visible_threshold)
-    contained_threshold = _check_fraction("contained_threshold", contained_threshold)
-    undersegment_threshold = _check_fraction("undersegment_threshold", undersegment_threshold)
-    if isinstance(disappear_points, bool) or not isinstance(disappear_points, int):
-        raise InputError(f"merge.disappear_points must be an int; got {disappear_points!r}")
+    visible_threshold, contained_threshold, undersegment_threshold, _, disappear_points = (
+        check_consensus_args(
+            visible_threshold, contained_threshold, undersegment_threshold, 0.9, disappear_points
+        )
+    )
     for i, f in enumerate(frames):
         check_groups(f, f"frames[{i}]")
     num_frames = len(frames)
@@ -345,7 +370,7 @@ class ConsensusMerger:
         disappear_points: int = 500,
         skip_empty: bool = False,
     ):
-        self.args = (
+        self.args = check_consensus_args(
             visible_threshold,
             contained_threshold,
             undersegment_threshold,

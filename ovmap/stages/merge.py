@@ -8,7 +8,7 @@ from dataclasses import dataclass
 from torch import Tensor
 
 from ovmap.errors import InputError
-from ovmap.ops.consensus import ConsensusMerger, consensus_merge
+from ovmap.ops.consensus import ConsensusMerger, check_consensus_args, consensus_merge
 from ovmap.ops.groups import BestView, Groups
 from ovmap.ops.merge import TreeMerger, check_merge_args, merge_tree, refine_voxel
 
@@ -156,28 +156,15 @@ class ConsensusMergeStage:
         refine_voxel: float | None = None,
         skip_empty_frames: bool = False,
     ):
-        for name, value in (
-            ("visible_threshold", visible_threshold),
-            ("contained_threshold", contained_threshold),
-            ("undersegment_threshold", undersegment_threshold),
-        ):
-            if not 0 <= value <= 1:
-                raise InputError(f"merge.{name} must be in [0, 1]; got {value}")
-        if not 0 < consensus_threshold <= 1:
-            raise InputError(
-                f"merge.consensus_threshold must be in (0, 1]; got {consensus_threshold}"
-            )
-        if isinstance(disappear_points, bool) or not isinstance(disappear_points, int):
-            raise InputError(f"merge.disappear_points must be an int; got {disappear_points!r}")
-        if refine_voxel is not None and not refine_voxel > 0:
-            raise InputError(f"merge.refine_voxel must be > 0 metres or None; got {refine_voxel}")
-        self.args = (
-            float(visible_threshold),
-            float(contained_threshold),
-            float(undersegment_threshold),
-            float(consensus_threshold),
+        self.args = check_consensus_args(
+            visible_threshold,
+            contained_threshold,
+            undersegment_threshold,
+            consensus_threshold,
             disappear_points,
         )
+        if refine_voxel is not None and not refine_voxel > 0:
+            raise InputError(f"merge.refine_voxel must be > 0 metres or None; got {refine_voxel}")
         self.refine_voxel = refine_voxel
         self.skip_empty_frames = bool(skip_empty_frames)
 
