@@ -53,7 +53,7 @@ from scipy.sparse.csgraph import connected_components
 from torch import Tensor
 
 from ovmap.errors import InputError
-from ovmap.ops.groups import BestView, Groups, check_groups, fold_entries
+from ovmap.ops.groups import BestView, Groups, check_groups, fold_entries, groups_nbytes
 
 
 class MaskObservations(NamedTuple):
@@ -396,11 +396,7 @@ class ConsensusMerger:
 
     def nbytes(self) -> int:
         """Bytes of the tensors the held frames keep."""
-        return sum(
-            t.element_size() * t.numel()
-            for g in self._frames
-            for t in (g.point_idx, g.group_idx, g.votes, *(b for b in g.best if b is not None))
-        )
+        return groups_nbytes(self._frames)
 
     def best_frames(self) -> Tensor:
         """(B,) int64 frames of every held mask: any of them can still be a best view."""

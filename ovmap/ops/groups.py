@@ -190,6 +190,21 @@ class Groups(NamedTuple):
         return ptr[1:] - ptr[:-1]
 
 
+def groups_nbytes(nodes: Sequence[Groups]) -> int:
+    """Bytes of the tensors ``nodes`` keep (entries and best-view records): what a merger holds.
+
+    Example:
+        >>> z = torch.zeros(2, dtype=torch.int64)
+        >>> groups_nbytes([Groups(z, z, z, BestView(torch.ones(1), z[:1], z[:1]))])
+        68
+    """
+    return sum(
+        t.element_size() * t.numel()
+        for g in nodes
+        for t in (g.point_idx, g.group_idx, g.votes, *(b for b in g.best if b is not None))
+    )
+
+
 def make_groups(
     point_idx: Tensor,
     group_idx: Tensor,

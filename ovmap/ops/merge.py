@@ -25,6 +25,7 @@ from ovmap.ops.groups import (
     concat_groups,
     fold_entries,
     group_offsets,
+    groups_nbytes,
     make_groups,  # noqa: F401 - the doctests use it
 )
 from ovmap.ops.matching import greedy_match
@@ -271,18 +272,7 @@ class TreeMerger:
 
     def nbytes(self) -> int:
         """Bytes of the tensors the held nodes keep."""
-
-        def size(t: Tensor) -> int:
-            return t.element_size() * t.numel()
-
-        nodes = [node for _, node in self._stack]
-        return sum(
-            size(n.point_idx)
-            + size(n.group_idx)
-            + size(n.votes)
-            + sum(size(t) for t in n.best if t is not None)
-            for n in nodes
-        )
+        return groups_nbytes([node for _, node in self._stack])
 
     def best_frames(self) -> Tensor:
         """(B,) int64 frame indices of the best views of the groups held now (with repeats).
