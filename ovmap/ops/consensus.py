@@ -158,18 +158,12 @@ def observe_masks(
     pts, mask = np.concatenate(pts_l), np.concatenate(mask_l)  # (E,) entries, sorted by mask
     frame = np.concatenate(frame_l)
     num_points = int(pts.max()) + 1
-    # Step 1: each frame's labels; points in two masks of a frame are boundary points.
-    labels, boundary = [], np.zeros(num_points, dtype=bool)
+    # Step 1: frame t's entries are one run (masks are numbered in frame order); a point in two
+    # masks of a frame is a boundary point. Labels are made one frame at a time (below).
+    cut = np.searchsorted(frame[mask], np.arange(num_frames + 1))
+    boundary = np.zeros(num_points, dtype=bool)
     for t in range(num_frames):
-        sel = frame[mask] == t
-        lab = np.zeros(num_points, dtype=np.int64)
-        if sel.any():
-            p = pts[sel]
-            twice = np.bincount(p, minlength=num_points) > 1
-            boundary |= twice
-            lab[p] = mask[sel] + 1
-            lab[twice] = 0
-        labels.append(lab)
+        boundary |= np.bincount(pts[cut[t] : cut[t + 1]], minlength=num_points) > 1
     valid = ~boundary[pts]
     pts_v, mask_v = pts[valid], mask[valid]
     total = np.bincount(mask_v, minlength=m)  # (M,) valid points of each mask
@@ -178,8 +172,11 @@ def observe_masks(
     visible_num = np.zeros(m, dtype=np.int64)
     split_num = np.zeros(m, dtype=np.int64)
     rows, cols = [], []
+    labels = np.zeros(num_points, dtype=np.int64)  # frame t's: mask id + 1, 0 = none
     for t in range(num_frames):
-        lab = labels[t][pts_v]  # (E_v,) mask id + 1 of each entry's point in frame t
+        labels[:] = 0
+        labels[pts[cut[t] : cut[t + 1]]] = mask[cut[t] : cut[t + 1]] + 1
+        lab = labels[pts_v]  # (E_v,) the frame-t mask of each entry's point (boundary ones unread)
         hit = lab > 0
         labelled = np.bincount(mask_v[hit], minlength=m)  # (M,)
         seen = (labelled > 0) & (
