@@ -135,12 +135,8 @@ def _run(spec: str, experiment: str, masks: str, scannet_root: Path) -> dict[str
 def oracle_scores(point_instance, gt, num_instances: int):
     """(K,) each instance's IoU with the GT instance it overlaps best (0 for none): a ranking
     that knows the answer, the ceiling of the ``score=`` methods on one map."""
-    c = compare_instances(point_instance, gt, num_instances=num_instances)
-    if c.intersections.shape[1] == 0:
-        return torch.zeros(num_instances)
-    inter = c.intersections.double()
-    union = c.pred_sizes[:, None].double() + c.gt_sizes[None, :].double() - inter
-    return (inter / union.clamp_min(1)).max(1).values.to(torch.float32)
+    iou = compare_instances(point_instance, gt, num_instances=num_instances).iou  # (K, G)
+    return iou.max(1).values if iou.shape[1] else torch.zeros(num_instances)
 
 
 def main() -> None:
