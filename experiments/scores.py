@@ -38,6 +38,7 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "benchmarks"))
 
 import torch  # noqa: E402
 from hydra import compose, initialize_config_dir  # noqa: E402
@@ -102,12 +103,10 @@ def _run(spec: str, experiment: str, masks: str, scannet_root: Path) -> dict[str
     overrides = [f"experiment={experiment}", "score=detection"]
     if preset == "scannet-format":
         name = write_scannet_format(scannet_root, int(seed))
+        from bench_pipeline import scannet_overrides  # a user's scene: every frame, its masks
+
         overrides += [
-            "dataset=scannet",
-            f"dataset.root={scannet_root}",
-            f"dataset.scenes=[{name}]",
-            "dataset.frame_stride=1",
-            "segmenter=precomputed",
+            *scannet_overrides(scannet_root, name),
             f"segmenter.folder={MASK_FOLDERS[masks]}",
         ]
         cfg = _compose(overrides)

@@ -34,10 +34,11 @@ from eval import evaluate, get_benchmark  # noqa: E402
 from ovmap.config import CONF_DIR, register_configs  # noqa: E402
 from ovmap.data.scannet import ScanNetDataset  # noqa: E402
 from ovmap.run import eval_scene_of  # noqa: E402
-from ovmap.segment2d import PrecomputedSegmenter, write_masks2d  # noqa: E402
+from ovmap.segment2d import PrecomputedSegmenter  # noqa: E402
 from ovmap.segment2d.frame_cache import CachedFrameSource, CachedSegmenter, write_frame_cache  # noqa: E402
 from ovmap.synthetic import make_synthetic_scene  # noqa: E402
 from ovmap.testing import upscale_colour, write_scannet_scene  # noqa: E402
+from ovmap.testing.writers import write_scene_masks  # noqa: E402
 
 # name → (Hydra overrides, what the row is)
 CONFIGS: dict[str, tuple[list[str], str]] = {
@@ -129,9 +130,7 @@ def _scannet_scenes(preset: str, seeds: list[int], cache_root: Path):
         t0 = time.perf_counter()
         big = upscale_colour(scene, 2)
         write_scannet_scene(big, root)
-        for i in range(len(big.frames)):
-            frame = big.frames[i]
-            write_masks2d(folder / "masks2d", str(frame.index), segmenter(frame))
+        write_scene_masks(big, folder, segmenter)
         (folder / "masks2d" / "done").write_text("")
         print(
             f"wrote {scene.name} (ScanNet layout): {len(big.frames)} frames in {time.perf_counter() - t0:.1f} s"
