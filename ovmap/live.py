@@ -289,7 +289,7 @@ class LiveMapper:
             scene = self._cloud_scene()
             superpoints = p.superpoints.run(scene, view_dirs=self.cloud.view_dirs)
         points = scene.points
-        merged = p.merge.refine(self._merger.current(), points)
+        merged = p.merge.refine(self._merger.current(superpoints.superpoint), points)
         voted = p.vote(superpoints.superpoint, merged, superpoints.num_superpoints)
         post = p.postprocess.run(points, voted.point_group)
         best = merged.best.take(post.source)

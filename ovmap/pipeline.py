@@ -343,7 +343,7 @@ class OVMapPipeline:
             if seen is not None:
                 seen.observe(points, frames, depth)
                 t = timer.add("score", t)
-        merged = self.merge.refine(merger.finish(), points)
+        merged = self.merge.refine(merger.finish(superpoints.superpoint), points)
         t = timer.add("merge", t)
         voted = self.vote(superpoints.superpoint, merged, superpoints.num_superpoints)
         t = timer.add("vote", t)

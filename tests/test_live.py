@@ -27,7 +27,12 @@ def _same(a, b):
 
 
 @pytest.mark.parametrize(
-    "overrides", [[], ["merge.rule=min_ratio", "merge.threshold=0.5"], ["merge=consensus"]]
+    "overrides",
+    [
+        [],
+        ["merge.rule=min_ratio", "merge.threshold=0.5"],
+        ["merge=consensus", "merge.evidence=superpoint"],
+    ],
 )
 def test_live_map_equals_the_offline_map_of_the_same_frames(overrides):
     """After every frame, the snapshot is the offline map of the frames so far; the stream is

@@ -7,6 +7,10 @@
 # > undersegment_threshold of their views are dropped as under-segmented; nodes are joined when
 # >= consensus_threshold of the frames observing both contain both in one mask, over observer
 # thresholds from the 95th percentile down. MaskClustering's ScanNet settings.
+# evidence: which of a mask's points the observations read — all (the release) or superpoint
+# (only those in superpoints where the mask holds the most of its frame's labelled points, so a
+# thin object's depth-test spill onto the surface it touches does not make it look split;
+# beyond the release, docs/fidelity.md; experiment=ovmap_plus_consensus sets it).
 defaults:
   - /merge_consensus_schema@_here_
   - _self_
@@ -17,3 +21,4 @@ consensus_threshold: 0.9
 disappear_points: 500  # hard-coded in the release
 refine_voxel: null
 skip_empty_frames: false
+evidence: all

@@ -105,6 +105,17 @@ def check_consensus_args(
     )
 
 
+EVIDENCE = ("all", "superpoint")
+"""``merge.evidence`` options: which of a mask's points its observations read."""
+
+
+def check_evidence(evidence: str) -> str:
+    """``evidence`` if it is one of ``EVIDENCE``; else an ``InputError`` naming the option."""
+    if evidence not in EVIDENCE:
+        raise InputError(f"merge.evidence must be one of {', '.join(EVIDENCE)}; got {evidence!r}")
+    return evidence
+
+
 def observe_masks(
     frames: Sequence[Groups],
     visible_threshold: float = 0.3,
@@ -217,6 +228,64 @@ def observe_masks(
     return MaskObservations(frame, visible_frame, contained_mask, under)
 
 
+def superpoint_evidence(frames: Sequence[Groups], superpoint: Tensor) -> list[Groups]:
+    """Each frame's masks cut to the points that count as their evidence under
+    ``merge.evidence=superpoint`` (not in the release, ``docs/fidelity.md``).
+
+    OV-MAP's lift keeps every scene point that projects into a mask within its depth tolerance,
+    so a thin object's mask also takes the points of the surface it touches (a book's mask, a
+    strip of its shelf board): the release's containment test then finds the mask split in
+    other views and drops it as under-segmented. Here a mask's points count in a superpoint only
+    when the mask holds the most of that frame's labelled points in it (ties: the lowest mask),
+    so the strip, a minority of the board's superpoint, is no evidence; a mask that holds the
+    most of no superpoint keeps all its points. Only the observations (steps 1–3) read the cut
+    masks: the groups are made of the masks' every point.
+
+    Args:
+        frames: T canonical ``Groups``, one per frame.
+        superpoint: (N,) int64 superpoint of each scene point (every point index of the frames
+            below N).
+
+    Returns:
+        T canonical ``Groups`` (each a subset of its frame's entries, every mask kept).
+
+    Example:
+        >>> t = torch.tensor
+        >>> f = Groups(t([0, 1, 2, 3, 4, 5]), t([0, 0, 0, 1, 1, 1]), torch.ones(6, dtype=torch.long),
+        ...            BestView(torch.ones(2), t([0, 0]), t([1, 2])))
+        >>> cut = superpoint_evidence([f], t([0, 0, 1, 1, 1, 1]))[0]  # mask 0 spills onto sp 1
+        >>> cut.point_idx.tolist(), cut.group_idx.tolist()
+        ([0, 1, 3, 4, 5], [0, 0, 1, 1, 1])
+    """
+    sp_np = superpoint.cpu().numpy().astype(np.int64)
+    out: list[Groups] = []
+    for i, f in enumerate(frames):
+        if f.num_groups == 0:
+            out.append(f)
+            continue
+        pts = f.point_idx.cpu().numpy()
+        if pts.max() >= sp_np.size:
+            raise InputError(
+                f"frames[{i}] holds point {int(pts.max())} but the superpoints cover "
+                f"{sp_np.size} points"
+            )
+        grp = f.group_idx.cpu().numpy()
+        seg = sp_np[pts]
+        key = seg * f.num_groups + grp  # (superpoint, mask) pairs of the frame
+        uniq, inv, count = np.unique(key, return_inverse=True, return_counts=True)
+        u_seg, u_grp = uniq // f.num_groups, uniq % f.num_groups
+        order = np.lexsort((u_grp, -count, u_seg))  # per superpoint: most points, lowest mask
+        first = np.ones(order.size, dtype=bool)
+        first[1:] = u_seg[order][1:] != u_seg[order][:-1]
+        winner = np.zeros(uniq.size, dtype=bool)
+        winner[order[first]] = True
+        keep = winner[inv.ravel()]
+        keep |= ~(np.bincount(grp[keep], minlength=f.num_groups) > 0)[grp]
+        k = torch.from_numpy(keep).to(f.point_idx.device)
+        out.append(f._replace(point_idx=f.point_idx[k], group_idx=f.group_idx[k], votes=f.votes[k]))
+    return out
+
+
 def observer_thresholds(visible_frame: np.ndarray) -> list[float]:
     """Step 4's thresholds: percentiles 95, 90, ..., 0 of the positive observer counts
     (``visible_frame · visible_frameᵀ``, diagonal included).
@@ -286,6 +355,7 @@ def consensus_merge(
     undersegment_threshold: float = 0.3,
     consensus_threshold: float = 0.9,
     disappear_points: int = 500,
+    evidence_superpoint: Tensor | None = None,
 ) -> Groups:
     """The scene's groups by view consensus (steps 1–5 of the module doc).
 
@@ -294,6 +364,9 @@ def consensus_merge(
         visible_threshold, contained_threshold, undersegment_threshold, disappear_points: see
             ``observe_masks`` (MaskClustering's ScanNet settings 0.3, 0.8, 0.3 and 500).
         consensus_threshold: view consensus rate that joins two nodes (0.9).
+        evidence_superpoint: (N,) superpoint of each scene point: the observations read each
+            mask's ``superpoint_evidence`` instead of all its points (``merge.evidence=
+            superpoint``); None = all its points (the release).
 
     Returns:
         Canonical ``Groups`` on the frames' device.
@@ -310,8 +383,11 @@ def consensus_merge(
         >>> out.num_groups, out.votes.tolist(), out.best.masks.tolist()
         (2, [3, 3, 3, 3], [3, 3])
     """
+    evidence = (
+        frames if evidence_superpoint is None else superpoint_evidence(frames, evidence_superpoint)
+    )
     obs = observe_masks(
-        frames, visible_threshold, contained_threshold, undersegment_threshold, disappear_points
+        evidence, visible_threshold, contained_threshold, undersegment_threshold, disappear_points
     )
     members = cluster_masks(obs, consensus_threshold)
     device = frames[0].point_idx.device if len(frames) else torch.device("cpu")
@@ -356,6 +432,8 @@ class ConsensusMerger:
         disappear_points: see ``consensus_merge``.
         skip_empty: frames without groups are left out (as ``TreeMerger``'s); they change
             nothing here either way but the frame count.
+        evidence: ``all`` (each mask's every point, the release) or ``superpoint`` (its
+            ``superpoint_evidence``: ``current`` and ``finish`` then need the superpoints).
     """
 
     def __init__(
@@ -366,7 +444,9 @@ class ConsensusMerger:
         consensus_threshold: float = 0.9,
         disappear_points: int = 500,
         skip_empty: bool = False,
+        evidence: str = "all",
     ):
+        self.evidence = check_evidence(evidence)
         self.args = check_consensus_args(
             visible_threshold,
             contained_threshold,
@@ -401,18 +481,28 @@ class ConsensusMerger:
             return torch.zeros(0, dtype=torch.int64)
         return torch.cat([g.best.frame.long().cpu() for g in self._frames])
 
-    def current(self) -> Groups:
-        """``consensus_merge`` of the frames pushed so far."""
+    def current(self, superpoint: Tensor | None = None) -> Groups:
+        """``consensus_merge`` of the frames pushed so far.
+
+        Args:
+            superpoint: (N,) superpoint of each scene point; needed with
+                ``evidence="superpoint"``, unread otherwise.
+        """
         if self.num_frames == 0:
             raise InputError("ConsensusMerger: no frame was pushed")
+        if self.evidence == "superpoint" and superpoint is None:
+            raise InputError(
+                "merge.evidence=superpoint reads the scene's superpoints, but none were given"
+            )
         if not self._frames:
             z = torch.zeros(0, dtype=torch.int64)
             return Groups(z, z, z, BestView.empty())
-        return consensus_merge(self._frames, *self.args)
+        sp = superpoint if self.evidence == "superpoint" else None
+        return consensus_merge(self._frames, *self.args, evidence_superpoint=sp)
 
-    def finish(self) -> Groups:
-        """The scene's groups; resets the merger."""
-        out = self.current()
+    def finish(self, superpoint: Tensor | None = None) -> Groups:
+        """The scene's groups (``superpoint`` as ``current``'s); resets the merger."""
+        out = self.current(superpoint)
         self._frames = []
         self.num_frames = 0
         return out

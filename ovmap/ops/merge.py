@@ -287,8 +287,11 @@ class TreeMerger:
             return torch.zeros(0, dtype=torch.int64)
         return torch.cat([n.best.frame.long() for n in nodes])
 
-    def current(self) -> Groups:
-        """``merge_tree`` of the frames pushed so far, leaving the stream open (an online map)."""
+    def current(self, superpoint: Tensor | None = None) -> Groups:
+        """``merge_tree`` of the frames pushed so far, leaving the stream open (an online map).
+
+        ``superpoint`` is unread (the tree reads no superpoints; ``ConsensusMerger``'s
+        interface, which can, is the same)."""
         if not self._stack:
             if self._skipped is not None:
                 return self._skipped
@@ -298,8 +301,9 @@ class TreeMerger:
             carry = node if carry is None else self._merge(node, carry)
         return carry
 
-    def finish(self) -> Groups:
-        """Merges what is held into the scene's groups (same as ``merge_tree``) and resets."""
+    def finish(self, superpoint: Tensor | None = None) -> Groups:
+        """Merges what is held into the scene's groups (same as ``merge_tree``) and resets
+        (``superpoint`` unread, as ``current``'s)."""
         out = self.current()
         self._stack = []
         self._skipped = None

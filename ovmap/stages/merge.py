@@ -8,7 +8,11 @@ from dataclasses import dataclass
 from torch import Tensor
 
 from ovmap.errors import InputError
-from ovmap.ops.consensus import ConsensusMerger, check_consensus_args, consensus_merge
+from ovmap.ops.consensus import (
+    ConsensusMerger,
+    check_consensus_args,
+    check_evidence,
+)
 from ovmap.ops.groups import BestView, Groups
 from ovmap.ops.merge import TreeMerger, check_merge_args, merge_tree, refine_voxel
 
@@ -111,12 +115,19 @@ class MergeStage:
             raise InputError("merge.refine_voxel is set, so the merge stage needs the points")
         return MergedGroups.from_groups(refine_voxel(groups, points, self.refine_voxel))
 
-    def __call__(self, frames: Sequence[Groups], points: Tensor | None = None) -> MergedGroups:
+    def __call__(
+        self,
+        frames: Sequence[Groups],
+        points: Tensor | None = None,
+        superpoint: Tensor | None = None,
+    ) -> MergedGroups:
         """Merges T frames' groups (in frame order) and refines the result.
 
         Args:
             frames: T canonical ``Groups``, one per frame (``ovmap.stages.lift.groups_per_frame``).
             points: (N, 3) scene cloud, needed only with ``refine_voxel``.
+            superpoint: unread (the tree reads no superpoints; the interface is
+                ``ConsensusMergeStage``'s).
         """
         if self.skip_empty_frames and any(f.num_groups for f in frames):
             frames = [f for f in frames if f.num_groups]
@@ -144,6 +155,10 @@ class ConsensusMergeStage:
             share (the release's hard-coded 500).
         refine_voxel: as ``MergeStage``'s (None = off).
         skip_empty_frames: as ``MergeStage``'s (no effect on the clusters).
+        evidence: which of a mask's points the observations read: ``all`` (the release) or
+            ``superpoint`` (only those in superpoints where the mask holds the most of its
+            frame's labelled points: ``ovmap.ops.consensus.superpoint_evidence``; the merger's
+            ``finish`` and the stage's call then take the superpoints).
     """
 
     def __init__(
@@ -155,7 +170,9 @@ class ConsensusMergeStage:
         disappear_points: int = 500,
         refine_voxel: float | None = None,
         skip_empty_frames: bool = False,
+        evidence: str = "all",
     ):
+        self.evidence = check_evidence(evidence)
         self.args = check_consensus_args(
             visible_threshold,
             contained_threshold,
@@ -170,12 +187,23 @@ class ConsensusMergeStage:
 
     def start(self) -> ConsensusMerger:
         """A streaming merger (push one frame's groups at a time, then ``finish()``)."""
-        return ConsensusMerger(*self.args, skip_empty=self.skip_empty_frames)
+        return ConsensusMerger(
+            *self.args, skip_empty=self.skip_empty_frames, evidence=self.evidence
+        )
 
     refine = MergeStage.refine
 
-    def __call__(self, frames: Sequence[Groups], points: Tensor | None = None) -> MergedGroups:
-        """Clusters T frames' groups (in frame order) and refines the result."""
+    def __call__(
+        self,
+        frames: Sequence[Groups],
+        points: Tensor | None = None,
+        superpoint: Tensor | None = None,
+    ) -> MergedGroups:
+        """Clusters T frames' groups (in frame order) and refines the result
+        (``superpoint``: (N,) superpoint ids, needed with ``evidence="superpoint"``)."""
         if not frames:
             raise InputError("the consensus merge needs at least one frame's groups; got none")
-        return self.refine(consensus_merge(list(frames), *self.args), points)
+        merger = self.start()
+        for f in frames:
+            merger.push(f)
+        return self.refine(merger.finish(superpoint), points)

@@ -20,6 +20,7 @@ from ovmap.ops.consensus import (
     consensus_merge,
     observe_masks,
     observer_thresholds,
+    superpoint_evidence,
 )
 from ovmap.ops.groups import BestView, Groups, check_groups, fold_entries
 from ovmap.ops.merge import merge_tree
@@ -76,6 +77,88 @@ def test_a_point_in_two_masks_of_a_frame_is_a_boundary_point_left_out_of_the_evi
     obs = observe_masks(frames, contained_threshold=0.99, disappear_points=10**9)
     assert not obs.undersegmented.any()
     assert obs.visible_frame.all()
+
+
+def _spilled_frames() -> list[Groups]:
+    """A thin object T (points 0-9, superpoint 0) on a board (10-59, superpoint 1): in frames 0-1
+    T's mask spills onto 3 board points (the lift's depth test takes them) beside the board's
+    mask of the rest; frames 2-3 mask both cleanly, frame 4 sees T alone."""
+    t_obj, board = list(range(10)), list(range(10, 60))
+    return [
+        *[_frame([[*t_obj, 10, 11, 12], board[3:]], t) for t in range(2)],
+        *[_frame([t_obj, board], t) for t in range(2, 4)],
+        _frame([t_obj], 4),
+    ]
+
+
+SPILL_SUPERPOINTS = torch.tensor([0] * 10 + [1] * 50)
+
+
+def test_superpoint_evidence_keeps_the_points_of_superpoints_a_mask_holds_most_of():
+    frames = _spilled_frames()
+    cut = superpoint_evidence(frames, SPILL_SUPERPOINTS)
+    for f in cut:
+        check_groups(f)
+    # frames 0-1: the board mask holds 47 of superpoint 1's 50 labelled points: T's 3 are cut
+    assert cut[0].point_idx[cut[0].group_idx == 0].tolist() == list(range(10))
+    assert cut[0].point_idx[cut[0].group_idx == 1].tolist() == list(range(13, 60))
+    assert all(torch.equal(c.point_idx, f.point_idx) for c, f in zip(cut[2:], frames[2:]))
+    # a mask holding 3 of a superpoint's 5 labelled points keeps them (the other, holding the
+    # most of no superpoint, keeps its 2); holding 2 of 5 it loses them; a mask holding the
+    # most of no superpoint keeps all its points
+    major = _frame([[*range(10), 10, 11, 12], [13, 14]], 0)
+    assert torch.equal(
+        superpoint_evidence([major], SPILL_SUPERPOINTS)[0].point_idx, major.point_idx
+    )
+    minority = _frame([[*range(10), 10, 11], [12, 13, 14]], 0)
+    cut_m = superpoint_evidence([minority], SPILL_SUPERPOINTS)[0]
+    assert cut_m.point_idx[cut_m.group_idx == 0].tolist() == list(range(10))
+    lost = _frame([[10, 11], [12, 13, 14]], 0)
+    cut_l = superpoint_evidence([lost], SPILL_SUPERPOINTS)[0]
+    assert cut_l.point_idx[cut_l.group_idx == 0].tolist() == [10, 11]
+    with pytest.raises(
+        InputError, match=r"frames\[0\] holds point 59 but the superpoints cover 10 points"
+    ):
+        superpoint_evidence(frames, SPILL_SUPERPOINTS[:10])
+
+
+def test_superpoint_evidence_keeps_a_spilled_thin_mask_the_release_drops():
+    frames = _spilled_frames()
+    # the release's evidence: frames 2-3 hold 10 of a spilled mask's 13 points in T's mask
+    # (< 0.8), so it is split in 2 of its 4 views (> 0.3) and dropped as under-segmented
+    obs = observe_masks(frames, disappear_points=10**9)
+    assert obs.undersegmented.tolist() == [
+        True,
+        False,
+        True,
+        False,
+        False,
+        False,
+        False,
+        False,
+        False,
+    ]
+    # on the superpoint evidence the spilled masks are T's points only: none is dropped, and
+    # T's five masks make one group
+    cut = superpoint_evidence(frames, SPILL_SUPERPOINTS)
+    assert not observe_masks(cut, disappear_points=10**9).undersegmented.any()
+    out = consensus_merge(frames, disappear_points=10**9, evidence_superpoint=SPILL_SUPERPOINTS)
+    check_groups(out)
+    sets = [set(out.point_idx[out.group_idx == g].tolist()) for g in range(out.num_groups)]
+    assert sets == [set(range(13)), set(range(10, 60))]
+    assert out.best.masks.tolist() == [5, 4]
+    # the groups keep every point of their masks: the spill, in T's group from frames 0-1
+    assert out.votes[(out.group_idx == 0) & (out.point_idx >= 10)].tolist() == [2, 2, 2]
+    merger = ConsensusMerger(disappear_points=10**9, evidence="superpoint")
+    for f in frames:
+        merger.push(f)
+    with pytest.raises(InputError, match=r"merge\.evidence=superpoint reads the scene"):
+        merger.current()
+    assert torch.equal(merger.finish(SPILL_SUPERPOINTS).point_idx, out.point_idx)
+    stage = ConsensusMergeStage(disappear_points=10**9, evidence="superpoint")
+    assert torch.equal(stage(frames, superpoint=SPILL_SUPERPOINTS).point_idx, out.point_idx)
+    with pytest.raises(InputError, match=r"merge\.evidence must be one of all, superpoint"):
+        ConsensusMergeStage(evidence="core")
 
 
 def test_observer_thresholds_follow_the_release_percentiles():
