@@ -24,6 +24,8 @@ own score) with all of them, with each one switched off in turn, and with none (
 
     .venv/bin/python experiments/breakdown.py --experiment ovmap_plus --corruptions \
         --scenes default:0 default:1 default:2 tiny:0 tiny:1
+    .venv/bin/python experiments/breakdown.py --experiment ovmap_plus_consensus --corruptions \
+        --scenes default:0 default:1 default:2 tiny:0 tiny:1 --stem breakdown_ovmap_plus_consensus
 """
 
 from __future__ import annotations
@@ -143,6 +145,7 @@ def main() -> None:
     parser.add_argument("--experiment", default="ovmap_paper")
     parser.add_argument("--corruptions", action="store_true", help="also the corruptions' cost")
     parser.add_argument("--out", type=Path, default=ROOT / "experiments" / "results")
+    parser.add_argument("--stem", default="breakdown", help="results file name, without suffix")
     args = parser.parse_args()
     register_configs()
     results = []
@@ -168,7 +171,7 @@ def main() -> None:
         text += "\n" + _corruption_markdown(corruptions, args.experiment)
     write_results(
         args.out,
-        "breakdown",
+        args.stem,
         {"experiment": args.experiment, "scenes": results, "corruptions": corruptions},
         text,
         f"Where `experiment={args.experiment}` loses GT instances (`experiments/breakdown.py`): "
