@@ -35,7 +35,9 @@ Departures from the release (``docs/fidelity.md``): the masks are OV-MAP's lifte
 depth test) rather than MaskClustering's back-projection with a ball query; the clusters go on to
 OV-MAP's refinement, superpoint voting and post-processing instead of MaskClustering's point
 filter and DBSCAN; the view consensus rate is evaluated only on node pairs that some mask
-contains both of (elsewhere it is 0, below any threshold), which gives the same graph.
+contains both of (elsewhere it is 0, below any threshold), which gives the same graph. Beyond the
+release, ``merge.evidence=superpoint`` runs steps 1–3 on each mask's ``superpoint_evidence``
+(its points in superpoints it holds the most of in its frame) rather than on all its points.
 
 Memory: every frame's lifted masks are held until the end (not the tree's O(log T) nodes), plus
 (M, T) observations and the sparse (M, M) containment of the M masks.
