@@ -293,7 +293,13 @@ class LiveMapper:
         voted = p.vote(superpoints.superpoint, merged, superpoints.num_superpoints)
         post = p.postprocess.run(points, voted.point_group)
         best = merged.best.take(post.source)
-        scores = p.score(post.point_instance, best, superpoints.superpoint, voted.support)
+        scores = p.score(
+            post.point_instance,
+            best,
+            superpoints.superpoint,
+            voted.support,
+            group_points=merged.group_points()[post.source.to(merged.group_idx.device)],
+        )
         imap = instance_map(
             self.scene if self.cloud is None else scene.to("cpu"),
             post.point_instance,

@@ -351,7 +351,14 @@ class OVMapPipeline:
         t = timer.add("postprocess", t)
         # Each instance is a piece of one group: it inherits that group's best view and support.
         best = merged.best.take(post.source)
-        scores = self.score(post.point_instance, best, superpoints.superpoint, voted.support, seen)
+        scores = self.score(
+            post.point_instance,
+            best,
+            superpoints.superpoint,
+            voted.support,
+            seen,
+            merged.group_points()[post.source.to(merged.group_idx.device)],
+        )
         timer.add("score", t)
         self.trace = PipelineTrace(superpoints, merged, voted, post)
         return instance_map(

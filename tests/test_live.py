@@ -31,7 +31,7 @@ def _same(a, b):
     [
         [],
         ["merge.rule=min_ratio", "merge.threshold=0.5"],
-        ["merge=consensus", "merge.evidence=superpoint"],
+        ["merge=consensus", "merge.evidence=superpoint", "score=support_retention"],
     ],
 )
 def test_live_map_equals_the_offline_map_of_the_same_frames(overrides):

@@ -8,4 +8,4 @@ hydra:
   sweeper:
     params:
       merge.threshold: 0.2,0.3,0.4,0.5
-      score: uniform,eq5,views,support
+      score: uniform,eq5,views,support,support_retention

@@ -8,4 +8,4 @@ hydra:
   mode: MULTIRUN
   sweeper:
     params:
-      score: uniform,eq5,detection,confidence,agreement,views,support
+      score: uniform,eq5,detection,confidence,agreement,views,support,retention,support_retention

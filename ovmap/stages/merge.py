@@ -5,6 +5,7 @@ from __future__ import annotations
 from collections.abc import Sequence
 from dataclasses import dataclass
 
+import torch
 from torch import Tensor
 
 from ovmap.errors import InputError
@@ -54,6 +55,10 @@ class MergedGroups:
     def num_groups(self) -> int:
         """G."""
         return self.best.num_groups
+
+    def group_points(self) -> Tensor:
+        """(G,) int64 points of each group (entries: no point repeats within a group)."""
+        return torch.bincount(self.group_idx, minlength=self.num_groups)
 
 
 class MergeStage:

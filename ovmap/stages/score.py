@@ -20,6 +20,13 @@ OpenTrack3D rank by multi-view consistency):
   seeds 0–2 and `tiny` 0–1, and checked on held-out scenes (`experiments/scores.py`); the
   detection fraction, the 2D confidence and their products ranked worse there (a one-view
   fragment seen once has fraction 1).
+- ``retention``: the share of its merged group's points the instance still holds after voting
+  and post-processing (at most 1). A group that lost the vote on most of its superpoints to
+  another group (a duplicate of an object merged apart), or a piece the post-process split off,
+  keeps little of its group, however many views detected the group.
+- ``support_retention``: √views · agreement · √retention (ovmap_plus): ``support`` discounted
+  for instances that are what is left of a group. Chosen, like ``support``, on the chosen-on
+  scenes and checked on the held-out and ScanNet-format ones (`experiments/scores.py`).
 
 Semantic evaluation ranks by ``eval.semantic_score``: this score (``instance``), the instance's
 class similarity, or the two multiplied (``ovmap.semantic.semantic_scores``; ovmap_plus).
@@ -40,7 +47,17 @@ from ovmap.ops.groups import BestView
 from ovmap.ops.lift import depth_visible
 from ovmap.ops.scatter import scatter_sum
 
-SCORE_METHODS = ("uniform", "eq5", "detection", "confidence", "agreement", "views", "support")
+SCORE_METHODS = (
+    "uniform",
+    "eq5",
+    "detection",
+    "confidence",
+    "agreement",
+    "views",
+    "support",
+    "retention",
+    "support_retention",
+)
 """The ``score=`` options (``ScoreStage.method``)."""
 
 _NEEDS_FRAMES = ("detection",)
@@ -90,6 +107,8 @@ class InstanceSupport:
         seen: (K,) int64 frames that see it (-1 unknown: no frames observed).
         confidence: (K,) float32 mean 2D confidence of its masks (NaN unknown).
         agreement: (K,) float32 mean vote share of its points' superpoints (NaN unknown).
+        retention: (K,) float32 share of its merged group's points it holds, in [0, 1] (NaN
+            unknown; None = unknown for every instance).
     """
 
     eq5: Tensor
@@ -97,6 +116,7 @@ class InstanceSupport:
     seen: Tensor
     confidence: Tensor
     agreement: Tensor
+    retention: Tensor | None = None
 
     @property
     def detection(self) -> Tensor:
@@ -159,6 +179,7 @@ class ScoreStage:
         superpoint: Tensor | None = None,
         vote_support: Tensor | None = None,
         seen: SeenFrames | None = None,
+        group_points: Tensor | None = None,
     ) -> InstanceSupport:
         """Each instance's ``InstanceSupport``.
 
@@ -169,6 +190,8 @@ class ScoreStage:
             superpoint: (N,) int64 superpoint of each point, for ``agreement``.
             vote_support: (S,) float32 share of each superpoint's votes its group won.
             seen: the frames' visibility (``start`` / ``SeenFrames.observe``).
+            group_points: (K,) int64 points of the merged group each instance comes from (before
+                voting), for ``retention``.
         """
         k = best.num_groups
         nan = torch.full((k,), math.nan)
@@ -194,8 +217,17 @@ class ScoreStage:
                 min=self.min_seen_points,
             )
             seen_frames = (counts >= need[None, :]).sum(0)
+        retention = nan.clone()
+        if group_points is not None and k:
+            if group_points.shape != (k,):
+                raise InputError(
+                    f"group_points must be ({k},), one per instance; got {tuple(group_points.shape)}"
+                )
+            size = torch.bincount(pi[pi >= 0], minlength=k).to(torch.float32)
+            total = group_points.cpu().to(torch.float32)
+            retention = torch.where(total > 0, (size / total.clamp_min(1)).clamp(max=1), nan)
         return InstanceSupport(
-            best.score.cpu().to(torch.float32), masks, seen_frames, conf, agreement
+            best.score.cpu().to(torch.float32), masks, seen_frames, conf, agreement, retention
         )
 
     def __call__(
@@ -205,8 +237,9 @@ class ScoreStage:
         superpoint: Tensor | None = None,
         vote_support: Tensor | None = None,
         seen: SeenFrames | None = None,
+        group_points: Tensor | None = None,
     ) -> Tensor:
-        """(K,) float32 confidence of each instance by ``method``.
+        """(K,) float32 confidence of each instance by ``method`` (arguments as ``support``'s).
 
         Raises:
             InputError: the method needs evidence that was not given (the 2D masks' support, the
@@ -216,7 +249,9 @@ class ScoreStage:
             return torch.ones(best.num_groups)
         if self.method == "eq5":
             return best.score.cpu().to(torch.float32)
-        self.last_support = self.support(point_instance, best, superpoint, vote_support, seen)
+        self.last_support = self.support(
+            point_instance, best, superpoint, vote_support, seen, group_points
+        )
         return scores_of(self.last_support, self.method)
 
 
@@ -241,17 +276,20 @@ def scores_of(support: InstanceSupport, method: str) -> Tensor:
     if method == "eq5":
         return support.eq5.to(torch.float32)
     views = torch.where(support.masks >= 0, support.masks.to(torch.float32), math.nan)
+    retention = torch.full((k,), math.nan) if support.retention is None else support.retention
     out = {
         "detection": support.detection,
         "confidence": support.confidence,
         "agreement": support.agreement,
         "views": views,
         "support": views.sqrt() * support.agreement,
+        "retention": retention,
+        "support_retention": views.sqrt() * support.agreement * retention.sqrt(),
     }[method]
     if k and bool(torch.isnan(out).all()):
         raise InputError(
-            f"score={method} has no evidence to work with here (the masks' support, the votes or "
-            "the frames' visibility are missing: this pipeline or mode does not provide them); "
+            f"score={method} has no evidence to work with here (the masks' support, the votes, the "
+            "merged groups' sizes or the frames' visibility are missing: this pipeline or mode does not provide them); "
             "use score=eq5 or uniform"
         )
     return torch.nan_to_num(out, nan=0.0).to(torch.float32)

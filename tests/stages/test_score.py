@@ -8,7 +8,7 @@ from hydra.utils import instantiate
 from ovmap.config import CONF_DIR, register_configs
 from ovmap.data.types import Frame, Masks2D
 from ovmap.errors import InputError
-from ovmap.ops.groups import make_groups
+from ovmap.ops.groups import BestView, make_groups
 from ovmap.ops.lift import LiftedMasks
 from ovmap.ops.merge import merge_frame_pair
 from ovmap.stages.lift import mask_confidences
@@ -60,6 +60,11 @@ def test_scores_of_each_method():
     assert scores_of(s, "detection").tolist() == pytest.approx([0.8, 1.0, 0.0])  # unseen: 0
     assert scores_of(s, "views").tolist() == [4.0, 1.0, 9.0]
     assert scores_of(s, "support").tolist() == pytest.approx([2.0, 0.5, 0.75])
+    with pytest.raises(InputError, match="no evidence"):  # no retention known
+        scores_of(s, "support_retention")
+    s.retention = t([0.25, 1.0, float("nan")])
+    assert scores_of(s, "retention").tolist() == pytest.approx([0.25, 1.0, 0.0])  # unknown: 0
+    assert scores_of(s, "support_retention").tolist() == pytest.approx([1.0, 0.5, 0.0])
     unknown = InstanceSupport(t([1.0]), t([-1]), t([-1]), t([float("nan")]), t([float("nan")]))
     with pytest.raises(InputError, match="no evidence"):
         scores_of(unknown, "views")
@@ -104,6 +109,27 @@ def test_pipeline_scores(tiny):
     agreement = maps["agreement"].scores
     assert bool(((agreement > 0) & (agreement <= 1)).all())
     assert torch.allclose(maps["support"].scores, views.sqrt() * agreement)
+    retention = maps["retention"].scores
+    assert bool(((retention > 0) & (retention <= 1)).all()) and bool((retention < 1).any())
+    assert torch.allclose(
+        maps["support_retention"].scores, views.sqrt() * agreement * retention.sqrt()
+    )
+
+
+def test_retention_is_the_share_of_the_source_group_the_instance_keeps(tiny):
+    scene, segmenter, cfgs = tiny
+    pipeline = instantiate(cfgs["retention"].pipeline)
+    imap = pipeline.run(scene, segmenter)
+    merged, post = pipeline.trace.merged, pipeline.trace.post
+    for k in range(imap.num_instances):
+        group = int(post.source[k])
+        group_points = int((merged.group_idx == group).sum())
+        kept = int((imap.point_instance == k).sum())
+        assert float(imap.scores[k]) == pytest.approx(min(kept / group_points, 1.0))
+    with pytest.raises(InputError, match=r"group_points must be \(2,\)"):
+        ScoreStage("retention").support(
+            t([0, 1]), BestView(t([1.0, 1.0]), t([0, 0]), t([1, 2])), group_points=t([3])
+        )
 
 
 def test_live_refuses_frame_counting_scores(tiny):
