@@ -10,7 +10,7 @@ the maps of the methods differ only in their scores, so one run gives them all. 
 the evaluator's (``eval.uniform_scores=false``); ``uniform`` is the paper's evaluation. The
 ``oracle`` column is no ``score=`` option: it ranks each instance by its IoU with its best GT
 instance, which needs the ground truth — near the best any score can do on that map, so
-``oracle`` − ``support`` is what ranking could still gain and perfect − noisy under ``oracle`` is
+``oracle`` − ``support_retention`` is what ranking could still gain and perfect − noisy under ``oracle`` is
 what the noisy masks cost the instances themselves.
 
 Scenes: ``<preset>:<seed>`` is a synthetic scene in memory (``dataset=synthetic``);
@@ -20,8 +20,8 @@ precomputed masks (``ovmap.testing.writers``: ``write_scannet_scene``, ``write_s
 and read back through ``dataset=scannet segmenter=precomputed`` as a user's scene would be
 (GT from the written aggregation). They are written once under ``--scannet-root``.
 
-`support` and ovmap_plus's merge threshold were chosen on `default` seeds 0–2 and `tiny` seeds
-0–1 (marked * in the table); every other scene is held out.
+`support`, `support_retention` and ovmap_plus's merge threshold were chosen on `default` seeds
+0–2 and `tiny` seeds 0–1 (marked * in the table); every other scene is held out.
 
     .venv/bin/python experiments/scores.py
 """
@@ -61,7 +61,11 @@ SYNTHETIC = [
 ]
 SCANNET_FORMAT = ["scannet-format:0", "scannet-format:1"]
 EXPERIMENTS = ("ovmap_paper", "ovmap_plus", "ovmap_plus_consensus")
-OWN_SCORE = {"ovmap_paper": "uniform", "ovmap_plus": "support", "ovmap_plus_consensus": "support"}
+OWN_SCORE = {
+    "ovmap_paper": "uniform",
+    "ovmap_plus": "support_retention",
+    "ovmap_plus_consensus": "support_retention",
+}
 """The score each experiment ranks by itself (the paper: 1.0 each)."""
 MASK_FOLDERS = {"noisy": "masks2d", "perfect": "masks2d_perfect"}
 COLUMNS = (*SCORE_METHODS, "oracle")
@@ -174,7 +178,7 @@ def _write(out: Path, rows: list[dict]) -> None:
         _markdown(rows),
         "Class-agnostic AP (%) of `experiment=ovmap_paper`, `ovmap_plus` and "
         "`ovmap_plus_consensus` with each `score=` method and the GT-ranked oracle "
-        "(`experiments/scores.py`); * = a scene `support` and ovmap_plus were chosen on.",
+        "(`experiments/scores.py`); * = a scene the scores and ovmap_plus were chosen on.",
     )
 
 
@@ -201,7 +205,7 @@ def _markdown(rows: list[dict]) -> str:
     # 1. the summary: each experiment by its own score, noisy vs perfect, per group of scenes.
     out.append(
         "Mean ± spread (population SD) [min–max] over the scenes of each group; each experiment "
-        "ranked by its own score (ovmap_paper: uniform 1.0, ovmap_plus: support); `share` = "
+        "ranked by its own score (ovmap_paper: uniform 1.0, ovmap_plus and ovmap_plus_consensus: support_retention); `share` = "
         "noisy as a share of perfect.\n"
     )
     head = (

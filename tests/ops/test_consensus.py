@@ -340,7 +340,8 @@ def test_ovmap_plus_consensus_maps_the_tiny_scene():
     register_configs()
     with initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):
         cfg = compose("config", ["experiment=ovmap_plus_consensus", "dataset.preset=tiny"])
-    assert cfg.merge._target_.endswith("ConsensusMergeStage") and cfg.score.method == "support"
+    assert cfg.merge._target_.endswith("ConsensusMergeStage") and cfg.merge.evidence == "superpoint"
+    assert cfg.score.method == "support_retention"
     scene = make_synthetic_scene("tiny", seed=0)
     pipeline = instantiate(cfg.pipeline)
     imap = pipeline.run(scene, instantiate(cfg.segmenter))
