@@ -298,7 +298,7 @@ class LiveMapper:
             best,
             superpoints.superpoint,
             voted.support,
-            group_points=merged.group_points()[post.source.to(merged.group_idx.device)],
+            group_points=merged.group_points(post.source),
         )
         imap = instance_map(
             self.scene if self.cloud is None else scene.to("cpu"),

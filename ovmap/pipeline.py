@@ -357,7 +357,7 @@ class OVMapPipeline:
             superpoints.superpoint,
             voted.support,
             seen,
-            merged.group_points()[post.source.to(merged.group_idx.device)],
+            merged.group_points(post.source),
         )
         timer.add("score", t)
         self.trace = PipelineTrace(superpoints, merged, voted, post)

@@ -56,9 +56,11 @@ class MergedGroups:
         """G."""
         return self.best.num_groups
 
-    def group_points(self) -> Tensor:
-        """(G,) int64 points of each group (entries: no point repeats within a group)."""
-        return torch.bincount(self.group_idx, minlength=self.num_groups)
+    def group_points(self, groups: Tensor | None = None) -> Tensor:
+        """Points of each group (entries: no point repeats within a group): (G,) int64, or those
+        of ``groups`` (any shape of group ids, e.g. the post-process's ``source``)."""
+        counts = torch.bincount(self.group_idx, minlength=self.num_groups)
+        return counts if groups is None else counts[groups.to(counts.device)]
 
 
 class MergeStage:

@@ -202,12 +202,12 @@ class ScoreStage:
             if best.has_support
             else nan.clone()
         )
+        has = pi >= 0
+        size = torch.bincount(pi[has], minlength=k).to(torch.float32)  # (K,) points of each
         agreement = nan.clone()
         if superpoint is not None and vote_support is not None and k:
-            has = pi >= 0
             share = vote_support.cpu().to(torch.float32)[superpoint.cpu()[has]]
             total = scatter_sum(share, pi[has], k)
-            size = torch.bincount(pi[has], minlength=k).to(torch.float32)
             agreement = torch.where(size > 0, total / size.clamp_min(1), nan)
         seen_frames = torch.full((k,), -1, dtype=torch.int64)
         if seen is not None and seen.frames and k:
@@ -223,7 +223,6 @@ class ScoreStage:
                 raise InputError(
                     f"group_points must be ({k},), one per instance; got {tuple(group_points.shape)}"
                 )
-            size = torch.bincount(pi[pi >= 0], minlength=k).to(torch.float32)
             total = group_points.cpu().to(torch.float32)
             retention = torch.where(total > 0, (size / total.clamp_min(1)).clamp(max=1), nan)
         return InstanceSupport(
@@ -288,8 +287,8 @@ def scores_of(support: InstanceSupport, method: str) -> Tensor:
     }[method]
     if k and bool(torch.isnan(out).all()):
         raise InputError(
-            f"score={method} has no evidence to work with here (the masks' support, the votes, the "
-            "merged groups' sizes or the frames' visibility are missing: this pipeline or mode does not provide them); "
-            "use score=eq5 or uniform"
+            f"score={method} has no evidence to work with here (the masks' support, the votes, "
+            "the merged groups' sizes or the frames' visibility are missing: this pipeline or "
+            "mode does not provide them); use score=eq5 or uniform"
         )
     return torch.nan_to_num(out, nan=0.0).to(torch.float32)
