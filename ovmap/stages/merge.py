@@ -63,6 +63,13 @@ class MergedGroups:
         return counts if groups is None else counts[groups.to(counts.device)]
 
 
+def _check_refine_voxel(refine_voxel: float | None) -> float | None:
+    """``refine_voxel`` if it is None or > 0 metres; else an ``InputError`` naming the option."""
+    if refine_voxel is not None and not refine_voxel > 0:
+        raise InputError(f"merge.refine_voxel must be > 0 metres or None; got {refine_voxel}")
+    return refine_voxel
+
+
 class MergeStage:
     """Merges frames' groups pairwise (2t, 2t+1) level by level, then optionally refines them.
 
@@ -98,9 +105,7 @@ class MergeStage:
         self.rule = rule
         self.compare = compare
         self.skip_empty_frames = bool(skip_empty_frames)
-        if refine_voxel is not None and not refine_voxel > 0:
-            raise InputError(f"merge.refine_voxel must be > 0 metres or None; got {refine_voxel}")
-        self.refine_voxel = refine_voxel
+        self.refine_voxel = _check_refine_voxel(refine_voxel)
 
     def start(self) -> TreeMerger:
         """A streaming merger (push one frame's groups at a time, then ``finish()``)."""
@@ -187,9 +192,7 @@ class ConsensusMergeStage:
             consensus_threshold,
             disappear_points,
         )
-        if refine_voxel is not None and not refine_voxel > 0:
-            raise InputError(f"merge.refine_voxel must be > 0 metres or None; got {refine_voxel}")
-        self.refine_voxel = refine_voxel
+        self.refine_voxel = _check_refine_voxel(refine_voxel)
         self.skip_empty_frames = bool(skip_empty_frames)
 
     def start(self) -> ConsensusMerger:
