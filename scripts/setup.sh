@@ -22,6 +22,19 @@ if [ -n "$missing" ]; then
   DEBIAN_FRONTEND=noninteractive $SUDO apt-get install -y -qq $missing >/dev/null
 fi
 
+# A new venv takes about 8 GB (torch's CUDA build from this disk): refuse early, naming the place,
+# rather than fail half-installed with pip's "No space left on device".
+if ! "$VENV/bin/python" -c "import torch" 2>/dev/null; then
+  mkdir -p "$(dirname "$VENV")"
+  free_kb=$(df -Pk "$(dirname "$VENV")" | awk 'NR==2 {print $4}')
+  tmp_kb=$(df -Pk "${TMPDIR:-/tmp}" | awk 'NR==2 {print $4}')
+  need_kb=$((10 * 1024 * 1024))
+  if [ "$free_kb" -lt "$need_kb" ] || [ "$tmp_kb" -lt $((2 * 1024 * 1024)) ]; then
+    echo "setup: not enough disk: $((free_kb / 1024)) MB free for $VENV (needs about 10 GB)," \
+      "$((tmp_kb / 1024)) MB free in ${TMPDIR:-/tmp} (needs 2 GB); free some space and rerun" >&2
+    exit 1
+  fi
+fi
 [ -x "$VENV/bin/python" ] || "$PYTHON" -m venv "$VENV"
 PIP="$VENV/bin/python -m pip"
 $PIP install -q --upgrade pip
