@@ -22,14 +22,19 @@ if [ -n "$missing" ]; then
   DEBIAN_FRONTEND=noninteractive $SUDO apt-get install -y -qq $missing >/dev/null
 fi
 
-# A new venv takes about 8 GB (torch's CUDA build from this disk): refuse early, naming the place,
-# rather than fail half-installed with pip's "No space left on device".
-if ! "$VENV/bin/python" -c "import torch" 2>/dev/null; then
+# torch and torchvision at the pinned version, probed once: the disk check and the install read it.
+has_torch=0
+"$VENV/bin/python" -c "import torch, torchvision; assert torch.__version__.startswith('2.14.1')" \
+  2>/dev/null && has_torch=1
+
+# Installing torch takes about 8 GB (its CUDA build from this disk): refuse early, naming the
+# place, rather than fail half-installed with pip's "No space left on device".
+if [ "$has_torch" = 0 ]; then
   mkdir -p "$(dirname "$VENV")"
   free_kb=$(df -Pk "$(dirname "$VENV")" | awk 'NR==2 {print $4}')
   tmp_kb=$(df -Pk "${TMPDIR:-/tmp}" | awk 'NR==2 {print $4}')
-  need_kb=$((10 * 1024 * 1024))
-  if [ "$free_kb" -lt "$need_kb" ] || [ "$tmp_kb" -lt $((2 * 1024 * 1024)) ]; then
+  need_kb=$((10 * 1024 * 1024)) need_tmp_kb=$((2 * 1024 * 1024))
+  if [ "$free_kb" -lt "$need_kb" ] || [ "$tmp_kb" -lt "$need_tmp_kb" ]; then
     echo "setup: not enough disk: $((free_kb / 1024)) MB free for $VENV (needs about 10 GB)," \
       "$((tmp_kb / 1024)) MB free in ${TMPDIR:-/tmp} (needs 2 GB); free some space and rerun" >&2
     exit 1
@@ -38,8 +43,7 @@ fi
 [ -x "$VENV/bin/python" ] || "$PYTHON" -m venv "$VENV"
 PIP="$VENV/bin/python -m pip"
 $PIP install -q --upgrade pip
-$VENV/bin/python -c "import torch, torchvision; assert torch.__version__.startswith('2.14.1')" 2>/dev/null \
-  || $PIP install -q torch==2.14.1 torchvision==0.29.1
+[ "$has_torch" = 1 ] || $PIP install -q torch==2.14.1 torchvision==0.29.1
 $VENV/bin/python -c "import torch_scatter" 2>/dev/null \
   || { echo "setup: building torch-scatter (about 6.5 min the first time)"; \
        $PIP install -q torch-scatter --no-build-isolation; }
