@@ -18,12 +18,16 @@ or split (an unmatched GT with a fifth of it in each of two or more predictions)
 legend does. Prints a table per preset and writes ``experiments/results/breakdown.{md,json}``.
 
 With ``--corruptions`` it also measures which of the simulated segmenter's corruptions
-(``ovmap.synthetic.SimulatedSegmenter``: under- and over-segmentation, boundary noise, spurious
-masks, missed small objects) costs the most: the class-agnostic AP (ranked by the experiment's
+(``ovmap.synthetic.SimulatedSegmenter``; ``--errors iid``: under- and over-segmentation,
+boundary noise, spurious masks, missed small objects; ``--errors consistent``, the default:
+held merges and splits, their view flips, misses, boundary noise, spurious masks, score noise)
+costs the most: the class-agnostic AP (ranked by the experiment's
 own score) with all of them, with each one switched off in turn, and with none (perfect masks).
 
     .venv/bin/python experiments/breakdown.py --experiment ovmap_plus --corruptions \
-        --scenes default:0 default:1 default:2 tiny:0 tiny:1
+        --scenes default:0 default:1 default:2 tiny:0 tiny:1 --stem breakdown_consistent
+    .venv/bin/python experiments/breakdown.py --experiment ovmap_plus --corruptions \
+        --scenes default:0 default:1 default:2 tiny:0 tiny:1 --mesh exact --errors iid  # issue 16
     .venv/bin/python experiments/breakdown.py --experiment ovmap_plus_consensus --corruptions \
         --scenes default:0 default:1 default:2 tiny:0 tiny:1 --stem breakdown_ovmap_plus_consensus
 """
@@ -49,13 +53,29 @@ from ovmap.utils.io import write_results  # noqa: E402
 
 STAGES = ("matched", "merge", "voting", "post-process")
 CORRUPTIONS = {
-    "under-segmentation": "segmenter.under_prob=0",
-    "over-segmentation": "segmenter.over_prob=0",
-    "boundary noise": "segmenter.boundary_prob=0",
-    "spurious masks": "segmenter.spurious_rate=0",
-    "missed small objects": "segmenter.miss_small_prob=0",
+    "iid": {
+        "under-segmentation": ["segmenter.under_prob=0"],
+        "over-segmentation": ["segmenter.over_prob=0"],
+        "boundary noise": ["segmenter.boundary_prob=0"],
+        "spurious masks": ["segmenter.spurious_rate=0"],
+        "missed small objects": ["segmenter.miss_small_prob=0"],
+    },
+    "consistent": {
+        "held merges": ["segmenter.merge_neighbour_prob=0", "segmenter.merge_support_prob=0"],
+        "held splits": ["segmenter.split_prob=0"],
+        "view flips": [
+            "segmenter.flip_base=0",
+            "segmenter.flip_angle=0",
+            "segmenter.flip_distance=0",
+            "segmenter.flip_occlusion=0",
+        ],
+        "misses": ["segmenter.miss_max=0"],
+        "boundary noise": ["segmenter.boundary_prob=0"],
+        "spurious masks": ["segmenter.spurious_rate=0"],
+        "score noise": ["segmenter.score_sigma=0"],
+    },
 }
-"""Each corruption of the simulated segmenter and the override that switches it off."""
+"""Each error model's corruptions (``segmenter.errors``) and the overrides that switch one off."""
 
 
 def group_gt_iou(merged, gt_index: torch.Tensor, num_gt: int, gt_sizes: torch.Tensor):
@@ -122,12 +142,12 @@ def _compose(overrides: list[str]):
         return compose("config", overrides)
 
 
-def corruption_ap(experiment: str, spec: str) -> dict[str, float]:
+def corruption_ap(experiment: str, spec: str, mesh: str, errors: str) -> dict[str, float]:
     """Class-agnostic AP (%) of one scene with every corruption, each one off, and none."""
     preset, seed = spec.split(":")
-    scene = make_synthetic_scene(preset, seed=int(seed))
-    base = [f"experiment={experiment}", f"dataset.preset={preset}"]
-    runs = {"all": [], **{f"no {k}": [v] for k, v in CORRUPTIONS.items()}}
+    scene = make_synthetic_scene(preset, seed=int(seed), mesh=mesh)
+    base = [f"experiment={experiment}", f"dataset.preset={preset}", f"segmenter.errors={errors}"]
+    runs = {"all": [], **{f"no {k}": v for k, v in CORRUPTIONS[errors].items()}}
     runs["none (perfect masks)"] = ["segmenter.noise=0"]
     out = {}
     for name, extra in runs.items():
@@ -146,14 +166,20 @@ def main() -> None:
     parser.add_argument("--corruptions", action="store_true", help="also the corruptions' cost")
     parser.add_argument("--out", type=Path, default=ROOT / "experiments" / "results")
     parser.add_argument("--stem", default="breakdown", help="results file name, without suffix")
+    parser.add_argument("--mesh", default="reconstructed", choices=("reconstructed", "exact"))
+    parser.add_argument("--errors", default="consistent", choices=("consistent", "iid"))
     args = parser.parse_args()
     register_configs()
     results = []
     for spec in args.scenes:
         preset, seed = spec.split(":")
-        scene = make_synthetic_scene(preset, seed=int(seed))
+        scene = make_synthetic_scene(preset, seed=int(seed), mesh=args.mesh)
         for masks in ("noisy", "perfect"):
-            overrides = [f"experiment={args.experiment}", f"dataset.preset={preset}"]
+            overrides = [
+                f"experiment={args.experiment}",
+                f"dataset.preset={preset}",
+                f"segmenter.errors={args.errors}",
+            ]
             if masks == "perfect":
                 overrides.append("segmenter.noise=0")
             cfg = _compose(overrides)
@@ -164,7 +190,7 @@ def main() -> None:
     corruptions = {}
     if args.corruptions:
         for spec in args.scenes:
-            corruptions[spec] = corruption_ap(args.experiment, spec)
+            corruptions[spec] = corruption_ap(args.experiment, spec, args.mesh, args.errors)
             print(spec, corruptions[spec], file=sys.stderr, flush=True)
     text = _markdown(results)
     if corruptions:
@@ -172,10 +198,17 @@ def main() -> None:
     write_results(
         args.out,
         args.stem,
-        {"experiment": args.experiment, "scenes": results, "corruptions": corruptions},
+        {
+            "experiment": args.experiment,
+            "mesh": args.mesh,
+            "errors": args.errors,
+            "scenes": results,
+            "corruptions": corruptions,
+        },
         text,
-        f"Where `experiment={args.experiment}` loses GT instances (`experiments/breakdown.py`): "
-        "the stage after which no prediction matches a GT instance at IoU 0.5, and how.",
+        f"Where `experiment={args.experiment}` loses GT instances (`experiments/breakdown.py`), "
+        f"`dataset.mesh={args.mesh}`, `segmenter.errors={args.errors}`: the stage after which no "
+        "prediction matches a GT instance at IoU 0.5, and how.",
     )
 
 

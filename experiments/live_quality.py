@@ -88,9 +88,9 @@ def _ap(imap: InstanceMap, gt: torch.Tensor, keep: torch.Tensor | None = None) -
 def _scenes(args) -> list[tuple[str, object, object]]:
     out = []
     for preset in args.presets:
-        scene = make_synthetic_scene(preset, seed=args.seed)
+        scene = make_synthetic_scene(preset, seed=args.seed, mesh=args.mesh)
         with initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):
-            segmenter = instantiate(_cfg([]).segmenter)
+            segmenter = instantiate(_cfg([f"segmenter.errors={args.errors}"]).segmenter)
         out.append((f"synthetic {preset} s{args.seed}", scene, segmenter))
     if args.scannet_format:
         from bench_pipeline import _compose, scannet_overrides, scene_folder
@@ -287,6 +287,12 @@ def main() -> None:
     parser.add_argument("--scene-root", type=Path, default=tmp / "ovmap_bench_scannet_format")
     parser.add_argument("--out", type=Path, default=ROOT / "experiments" / "results")
     parser.add_argument("--diagnose", action="store_true", help="swap one thing at a time")
+    parser.add_argument(
+        "--mesh", default="exact", choices=("reconstructed", "exact"), help="synthetic scenes'"
+    )
+    parser.add_argument(
+        "--errors", default="iid", choices=("consistent", "iid"), help="synthetic scenes' masks"
+    )
     args = parser.parse_args()
     register_configs()
     rows = []

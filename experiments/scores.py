@@ -23,7 +23,11 @@ and read back through ``dataset=scannet segmenter=precomputed`` as a user's scen
 `support`, `support_retention` and ovmap_plus's merge threshold were chosen on `default` seeds
 0–2 and `tiny` seeds 0–1 (marked * in the table); every other scene is held out.
 
-    .venv/bin/python experiments/scores.py
+    .venv/bin/python experiments/scores.py                        # reconstructed, consistent
+    .venv/bin/python experiments/scores.py --errors iid           # per-frame errors
+    .venv/bin/python experiments/scores.py --mesh exact --errors iid --stem scores   # issue 16's
+
+Results go to ``experiments/results/<stem>.{md,json}``, by default ``scores_<mesh>_<errors>``.
 """
 
 from __future__ import annotations
@@ -75,21 +79,22 @@ SCANNET_OVERRIDES = {"spacing": 0.036}  # ~98k vertices, as benchmarks/bench_pip
 SCANNET_STRIDE = 2
 
 
-def write_scannet_format(root: Path, seed: int) -> str:
-    """Writes the ``scannet`` preset's scene ``seed`` in ScanNet's layout under ``root`` with
-    noisy and perfect precomputed masks, once (``<scene>.done`` marks it complete); returns the
-    scene's name."""
+def write_scannet_format(root: Path, seed: int, mesh: str, errors: str) -> str:
+    """Writes the ``scannet`` preset's scene ``seed`` (with the ``mesh`` kind) in ScanNet's
+    layout under ``root`` with noisy and perfect precomputed masks of the ``errors`` model,
+    once (``<scene>.done`` marks it complete); returns the scene's name."""
     from ovmap.synthetic import SimulatedSegmenter
     from ovmap.testing.writers import write_scannet_scene, write_scene_masks
 
-    scene = make_synthetic_scene(SCANNET_PRESET, seed=seed, **SCANNET_OVERRIDES)
+    root = root / f"{mesh}_{errors}"
+    scene = make_synthetic_scene(SCANNET_PRESET, seed=seed, mesh=mesh, **SCANNET_OVERRIDES)
     done = root / f"{scene.name}.done"
     if done.is_file():
         return scene.name
     t0 = time.perf_counter()
     folder = write_scannet_scene(scene, root, stride_written=SCANNET_STRIDE)
     for masks, noise in (("noisy", 1.0), ("perfect", 0.0)):
-        segmenter = SimulatedSegmenter(noise=noise)  # seed 0, as the run's default
+        segmenter = SimulatedSegmenter(noise=noise, errors=errors)  # seed 0, the run's default
         write_scene_masks(scene, folder, segmenter, SCANNET_STRIDE, MASK_FOLDERS[masks])
     done.write_text(json.dumps({"seconds": round(time.perf_counter() - t0, 1)}))
     print(f"wrote {folder} in {time.perf_counter() - t0:.0f} s", file=sys.stderr, flush=True)
@@ -101,26 +106,28 @@ def _compose(overrides: list[str]):
         return compose("config", overrides)
 
 
-def _run(spec: str, experiment: str, masks: str, scannet_root: Path) -> dict[str, float]:
+def _run(
+    spec: str, experiment: str, masks: str, scannet_root: Path, mesh: str, errors: str
+) -> dict[str, float]:
     """Class-agnostic AP (%) of every score method on one scene."""
     preset, seed = spec.split(":")
     overrides = [f"experiment={experiment}", "score=detection"]
     if preset == "scannet-format":
-        name = write_scannet_format(scannet_root, int(seed))
+        name = write_scannet_format(scannet_root, int(seed), mesh, errors)
         from bench_pipeline import scannet_overrides  # a user's scene: every frame, its masks
 
         overrides += [
-            *scannet_overrides(scannet_root, name),
+            *scannet_overrides(scannet_root / f"{mesh}_{errors}", name),
             f"segmenter.folder={MASK_FOLDERS[masks]}",
         ]
         cfg = _compose(overrides)
         scene = instantiate(cfg.dataset).load_scene(name)
     else:
-        overrides.append(f"dataset.preset={preset}")
+        overrides += [f"dataset.preset={preset}", f"segmenter.errors={errors}"]
         if masks == "perfect":
             overrides.append("segmenter.noise=0")
         cfg = _compose(overrides)
-        scene = make_synthetic_scene(preset, seed=int(seed))
+        scene = make_synthetic_scene(preset, seed=int(seed), mesh=mesh)
     pipeline = instantiate(cfg.pipeline)
     imap = pipeline.run(scene, instantiate(cfg.segmenter))
     support = pipeline.score.last_support
@@ -150,6 +157,11 @@ def main() -> None:
         "--scannet-root", type=Path, default=Path(tempfile.gettempdir()) / "ovmap_scores_scannet"
     )
     parser.add_argument("--out", type=Path, default=ROOT / "experiments" / "results")
+    parser.add_argument("--mesh", default="reconstructed", choices=("reconstructed", "exact"))
+    parser.add_argument("--errors", default="consistent", choices=("consistent", "iid"))
+    parser.add_argument(
+        "--stem", default=None, help="results file name (default scores_<mesh>_<errors>)"
+    )
     parser.add_argument(
         "--reuse",
         action="store_true",
@@ -157,28 +169,39 @@ def main() -> None:
     )
     args = parser.parse_args()
     register_configs()
+    stem = args.stem or f"scores_{args.mesh}_{args.errors}"
     rows = []
-    if args.reuse and (args.out / "scores.json").is_file():
-        old = json.loads((args.out / "scores.json").read_text())
+    if args.reuse and (args.out / f"{stem}.json").is_file():
+        old = json.loads((args.out / f"{stem}.json").read_text())
         rows = [r for r in old if r["experiment"] not in args.experiments]
     for spec in args.scenes:
         for experiment in args.experiments:
             for masks in ("noisy", "perfect"):
-                ap = _run(spec, experiment, masks, args.scannet_root)
-                rows.append({"scene": spec, "experiment": experiment, "masks": masks, "ap": ap})
+                ap = _run(spec, experiment, masks, args.scannet_root, args.mesh, args.errors)
+                rows.append(
+                    {
+                        "scene": spec,
+                        "experiment": experiment,
+                        "masks": masks,
+                        "mesh": args.mesh,
+                        "errors": args.errors,
+                        "ap": ap,
+                    }
+                )
                 print(spec, experiment, masks, ap, file=sys.stderr, flush=True)
-    _write(args.out, rows)
+    _write(args.out, stem, rows, f"`dataset.mesh={args.mesh}`, `segmenter.errors={args.errors}`")
 
 
-def _write(out: Path, rows: list[dict]) -> None:
+def _write(out: Path, stem: str, rows: list[dict], setting: str) -> None:
     write_results(
         out,
-        "scores",
+        stem,
         rows,
         _markdown(rows),
         "Class-agnostic AP (%) of `experiment=ovmap_paper`, `ovmap_plus` and "
         "`ovmap_plus_consensus` with each `score=` method and the GT-ranked oracle "
-        "(`experiments/scores.py`); * = a scene the scores and ovmap_plus were chosen on.",
+        f"(`experiments/scores.py`), {setting}; * = a scene the scores and ovmap_plus were "
+        "chosen on (issue 16).",
     )
 
 

@@ -11,6 +11,10 @@ markdown tables (AP, AP50, AP25 and seconds per scene) and writes JSON + markdow
 
     .venv/bin/python experiments/synthetic_quality.py --preset default --seeds 0 1 2
     .venv/bin/python experiments/synthetic_quality.py --format scannet --preset default --seeds 0 1
+
+The scenes' mesh and the masks' error model are the job's defaults (``--mesh reconstructed
+--errors consistent``, issue 26); ``--mesh exact --errors iid`` gives the scenes before it.
+Results go to ``quality_<format>_<preset>[_<mesh>_<errors>]`` (no suffix for exact / iid).
 """
 
 from __future__ import annotations
@@ -94,14 +98,18 @@ def _compose(overrides: list[str]):
         return compose("config", overrides)
 
 
-def _synthetic_scenes(preset: str, seeds: list[int], cache_root: Path):
+def _segmenter(errors: str):
+    return instantiate(_compose([f"segmenter.errors={errors}"]).segmenter)
+
+
+def _synthetic_scenes(preset: str, seeds: list[int], cache_root: Path, mesh: str, errors: str):
     """(scene, segmenter) pairs read from a frame cache (the masks simulated once)."""
-    segmenter = instantiate(_compose([]).segmenter)
+    segmenter = _segmenter(errors)
     out = []
     for seed in seeds:
-        scene = make_synthetic_scene(preset, seed=seed)
+        scene = make_synthetic_scene(preset, seed=seed, mesh=mesh)
         key = hashlib.sha1(segmenter.cache_key().encode()).hexdigest()[:10]
-        folder = cache_root / f"{scene.name}_{key}"
+        folder = cache_root / f"{scene.name}_{mesh}_{key}"
         if not (folder / "meta.json").is_file():
             t0 = time.perf_counter()
             write_frame_cache(scene, folder, segmenter)
@@ -114,15 +122,15 @@ def _synthetic_scenes(preset: str, seeds: list[int], cache_root: Path):
     return out
 
 
-def _scannet_scenes(preset: str, seeds: list[int], cache_root: Path):
+def _scannet_scenes(preset: str, seeds: list[int], cache_root: Path, mesh: str, errors: str):
     """(scene, segmenter) pairs read back through ScanNetDataset and PrecomputedSegmenter from a
     ScanNet-layout root (colour 2× depth; masks as 16-bit PNGs at colour resolution)."""
-    segmenter = instantiate(_compose([]).segmenter)
+    segmenter = _segmenter(errors)
     key = hashlib.sha1(segmenter.cache_key().encode()).hexdigest()[:10]
-    root = cache_root / f"scannet_{preset}_{key}"
+    root = cache_root / f"scannet_{preset}_{mesh}_{key}"
     names = []
     for seed in seeds:
-        scene = make_synthetic_scene(preset, seed=seed)
+        scene = make_synthetic_scene(preset, seed=seed, mesh=mesh)
         names.append(scene.name)
         folder = root / "scans" / scene.name
         if (folder / "masks2d" / "done").is_file():
@@ -179,14 +187,18 @@ def main() -> None:
     )
     parser.add_argument("--out", type=Path, default=ROOT / "experiments" / "results")
     parser.add_argument("--no-sweep", action="store_true")
+    parser.add_argument("--mesh", default="reconstructed", choices=("reconstructed", "exact"))
+    parser.add_argument("--errors", default="consistent", choices=("consistent", "iid"))
     args = parser.parse_args()
     register_configs()
     make = _synthetic_scenes if args.format == "synthetic" else _scannet_scenes
-    scenes = make(args.preset, args.seeds, args.cache)
+    scenes = make(args.preset, args.seeds, args.cache, args.mesh, args.errors)
     results = {
         "preset": args.preset,
         "seeds": args.seeds,
         "format": args.format,
+        "mesh": args.mesh,
+        "errors": args.errors,
         "configs": {},
         "merge_threshold": {},
     }
@@ -196,7 +208,8 @@ def main() -> None:
         else "ScanNet layout, `dataset=scannet segmenter=precomputed`"
     )
     lines = [
-        f"Synthetic `{args.preset}` scenes, seeds {args.seeds}, {source}; class-agnostic AP (%), "
+        f"Synthetic `{args.preset}` scenes, seeds {args.seeds}, {source}, "
+        f"`dataset.mesh={args.mesh}`, `segmenter.errors={args.errors}`; class-agnostic AP (%), "
         "every prediction scored 1.0.",
         "",
         "| config | AP | AP50 | AP25 | s / scene | what |",
@@ -223,6 +236,8 @@ def main() -> None:
             print(lines[-1], flush=True)
     args.out.mkdir(parents=True, exist_ok=True)
     stem = f"quality_{args.format}_{args.preset}"
+    if (args.mesh, args.errors) != ("exact", "iid"):
+        stem += f"_{args.mesh}_{args.errors}"
     (args.out / f"{stem}.json").write_text(json.dumps(results, indent=2) + "\n")
     (args.out / f"{stem}.md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))

@@ -48,12 +48,16 @@ def test_breakdown_accounts_for_every_gt_instance():
 def test_scores_experiment_scores_every_method():
     scores = _load("scores")
     register_configs()
-    ap = scores._run("tiny:0", "ovmap_paper", "noisy", Path("unused"))
+    ap = scores._run(
+        "tiny:0", "ovmap_paper", "noisy", Path("unused"), "reconstructed", "consistent"
+    )
     assert set(ap) == {*SCORE_METHODS, "oracle"}
     assert all(0 <= v <= 100 for v in ap.values())
     assert ap["uniform"] != ap["eq5"]  # the ranking matters
     assert ap["oracle"] >= max(ap[m] for m in SCORE_METHODS)  # ranked by the answer
-    perfect = scores._run("tiny:0", "ovmap_paper", "perfect", Path("unused"))
+    perfect = scores._run(
+        "tiny:0", "ovmap_paper", "perfect", Path("unused"), "reconstructed", "consistent"
+    )
     assert perfect["uniform"] > ap["uniform"]
     rows = [
         {"scene": "tiny:0", "experiment": "ovmap_paper", "masks": m, "ap": a}
@@ -73,26 +77,34 @@ def test_scores_experiment_reads_its_scannet_format_scenes_back(tmp_path, monkey
     register_configs()
     monkeypatch.setattr(scores, "SCANNET_PRESET", "tiny")
     monkeypatch.setattr(scores, "SCANNET_OVERRIDES", {})
-    noisy = scores._run("scannet-format:0", "ovmap_paper", "noisy", tmp_path)
+    setting = ("reconstructed", "consistent")
+    noisy = scores._run("scannet-format:0", "ovmap_paper", "noisy", tmp_path, *setting)
     name = make_synthetic_scene("tiny", seed=0).name
-    folder = tmp_path / "scans" / name
-    assert (tmp_path / f"{name}.done").is_file()
+    root = tmp_path / "reconstructed_consistent"  # one folder of scenes per setting
+    folder = root / "scans" / name
+    assert (root / f"{name}.done").is_file()
     assert len(list((folder / "masks2d").glob("*.png"))) == len(list(folder.glob("depth/*.png")))
-    perfect = scores._run("scannet-format:0", "ovmap_paper", "perfect", tmp_path)
+    perfect = scores._run("scannet-format:0", "ovmap_paper", "perfect", tmp_path, *setting)
     assert set(noisy) == {*SCORE_METHODS, "oracle"}
     assert perfect["uniform"] > noisy["uniform"]  # the two mask folders differ
-    again = scores._run("scannet-format:0", "ovmap_paper", "noisy", tmp_path)  # written once
-    assert again == noisy
+    again = scores._run("scannet-format:0", "ovmap_paper", "noisy", tmp_path, *setting)
+    assert again == noisy  # written once
 
 
 def test_breakdown_switches_each_corruption_off_by_a_real_segmenter_option():
     breakdown = _load("breakdown")
     register_configs()
-    for override in breakdown.CORRUPTIONS.values():
-        with initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):
-            cfg = compose("config", ["experiment=ovmap_plus", override])
-        key, value = override.removeprefix("segmenter.").split("=")
-        assert float(getattr(instantiate(cfg.segmenter), key)) == float(value)
+    assert set(breakdown.CORRUPTIONS) == {"iid", "consistent"}
+    for errors, corruptions in breakdown.CORRUPTIONS.items():
+        for overrides in corruptions.values():
+            with initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):
+                cfg = compose(
+                    "config", ["experiment=ovmap_plus", f"segmenter.errors={errors}", *overrides]
+                )
+            segmenter = instantiate(cfg.segmenter)
+            for override in overrides:
+                key, value = override.removeprefix("segmenter.").split("=")
+                assert float(getattr(segmenter, key)) == float(value)
     table = breakdown._corruption_markdown(
         {"a:0": {"all": 50.0, "no x": 60.0}, "a:1": {"all": 40.0, "no x": 44.0}}, "ovmap_plus"
     )

@@ -206,6 +206,7 @@ def test_live_on_a_simulated_gpu_equals_the_cpu_tensor_ops(prior):
     extra = [] if prior else ["superpoints=felzenszwalb_cloud"]
     scene = make_synthetic_scene("tiny", seed=0, frames=4)
     segmenter = instantiate(_cfg().segmenter)
+    segmenter.prepare(scene)
     masks = [segmenter(scene.frames[i]) for i in range(4)]
 
     def run(device):

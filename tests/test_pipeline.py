@@ -83,6 +83,9 @@ class _DropMasks(Segmenter):
             return Masks2D(torch.zeros(h, w, dtype=torch.int32), torch.zeros(0))
         return self.inner(frame)
 
+    def prepare(self, scene) -> None:
+        self.inner.prepare(scene)
+
     def cache_key(self) -> str:
         return f"drop({self.inner.cache_key()},{sorted(self.empty)})"
 

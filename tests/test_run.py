@@ -41,7 +41,7 @@ def test_ovmap_console_script_writes_run_folder(tmp_path, scripts):
     assert (out / "pictures" / "synthetic_tiny_s0.png").stat().st_size > 1000
     assert (out / "ply" / "synthetic_tiny_s0.ply").stat().st_size > 1000
     # The exported ScanNet benchmark files score the same with ovmap-eval.
-    scene = make_synthetic_scene("tiny", seed=0)
+    scene = make_synthetic_scene("tiny", seed=0, mesh="reconstructed")  # the job's default
     write_ids_txt(tmp_path / "gt" / "synthetic_tiny_s0.txt", scene.gt.instance_ids.numpy())
     again = scripts.eval_class_agnostic(out / "benchmark", tmp_path / "gt", tmp_path / "m.json")
     assert again["ap"] == pytest.approx(metrics["ap"]) and again["ap25"] == pytest.approx(

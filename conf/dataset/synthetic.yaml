@@ -7,12 +7,13 @@ defaults:
 preset: default
 seeds: [0]
 preset_overrides: {}
-# exact: every object's complete gridded primitives (surfaces no frame sees included).
-# reconstructed: the mesh a scan has, TSDF-fused from the frames' raw depth (2 cm voxels, only
-# observed surfaces, touching objects one surface; fused with the preset's fuse_drift, 2 cm in
+# reconstructed (the default since issue 26): the mesh a scan has, TSDF-fused from the frames'
+# raw depth (2 cm voxels, only observed surfaces, touching objects one surface; fused with the preset's fuse_drift, 2 cm in
 # `scannet`), GT aggregated over its Segmentator segments (kThresh 0.01, segMinVerts 20), which
 # also come as the scene's superpoints (superpoints=precomputed). Frames are the same either way.
-mesh: exact
+# exact: every object's complete gridded primitives (surfaces no frame sees included), the
+# default before issue 26 (make_synthetic_scene's own default stays exact).
+mesh: reconstructed
 artefacts:
   reflective_holes: true
   depth_noise: true

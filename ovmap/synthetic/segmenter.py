@@ -20,6 +20,14 @@ from ovmap.synthetic.dataset import make_synthetic_layout
 from ovmap.synthetic.objects import class_ids, part_pieces
 from ovmap.synthetic.presets import SyntheticPreset
 
+PER_FRAME_DEFAULTS = {
+    "iid": {"spurious_rate": 1.0, "boundary_prob": 0.5, "boundary_px_max": 3},
+    "consistent": {"spurious_rate": 2.0, "boundary_prob": 0.75, "boundary_px_max": 4},
+}
+"""Each error model's own per-frame rates (used where the argument is ``None``). ``iid``'s are
+the segmenter's first ones; ``consistent``'s were calibrated on published figures
+(``experiments/calibrate_masks.py``, ``experiments/README.md``): twice the per-frame noise."""
+
 # Independent random streams, so changing one corruption's parameters leaves the others' draws alone.
 _STREAMS = ("score", "miss", "merge", "split", "boundary", "spurious")
 
@@ -99,13 +107,16 @@ class SimulatedSegmenter(Segmenter):
         under_prob: probability that a touching, similar-depth pair is merged.
         merge_depth_tol: metres; touching pixels must differ by less in depth.
         merge_score_drop: largest score drop of a merged mask.
-        boundary_prob: probability of eroding or dilating a mask.
+        boundary_prob: probability of eroding or dilating a mask; ``None``: the error model's
+            own (``PER_FRAME_DEFAULTS``).
         boundary_px_min: smallest boundary change in pixels (at noise 1).
-        boundary_px_max: largest boundary change in pixels (at noise 1).
+        boundary_px_max: largest boundary change in pixels (at noise 1); ``None``: the error
+            model's own.
         boundary_score_drop: largest score drop of a mask with a changed boundary.
         miss_small_prob: probability that a small instance is missed.
         small_frac: instances under this fraction of H·W pixels count as small.
-        spurious_rate: mean number of spurious masks per frame (at noise 1).
+        spurious_rate: mean number of spurious masks per frame (at noise 1); ``None``: the
+            error model's own.
         spurious_score_min: lowest spurious score.
         spurious_score_max: highest spurious score.
         spurious_size_min: smallest spurious half-size as a fraction of min(H, W).
@@ -154,13 +165,13 @@ class SimulatedSegmenter(Segmenter):
         under_prob: float = 0.15,
         merge_depth_tol: float = 0.05,
         merge_score_drop: float = 0.15,
-        boundary_prob: float = 0.5,
+        boundary_prob: float | None = None,
         boundary_px_min: int = 1,
-        boundary_px_max: int = 3,
+        boundary_px_max: int | None = None,
         boundary_score_drop: float = 0.05,
         miss_small_prob: float = 0.5,
         small_frac: float = 0.003,
-        spurious_rate: float = 1.0,
+        spurious_rate: float | None = None,
         spurious_score_min: float = 0.3,
         spurious_score_max: float = 0.8,
         spurious_size_min: float = 0.03,
@@ -185,6 +196,13 @@ class SimulatedSegmenter(Segmenter):
         score_sigma: float = 0.2,
     ):
         where = "SimulatedSegmenter"
+        if errors not in ("iid", "consistent"):
+            raise InputError(f"{where}: errors must be 'iid' or 'consistent'; got {errors!r}")
+        per_frame = PER_FRAME_DEFAULTS[errors]
+        spurious_rate = per_frame["spurious_rate"] if spurious_rate is None else spurious_rate
+        boundary_prob = per_frame["boundary_prob"] if boundary_prob is None else boundary_prob
+        if boundary_px_max is None:
+            boundary_px_max = per_frame["boundary_px_max"]
         for key, value in {
             "noise": noise,
             "merge_depth_tol": merge_depth_tol,
@@ -234,8 +252,6 @@ class SimulatedSegmenter(Segmenter):
                 f"{where}: expected 1 <= boundary_px_min <= boundary_px_max; "
                 f"got {boundary_px_min} and {boundary_px_max}"
             )
-        if errors not in ("iid", "consistent"):
-            raise InputError(f"{where}: errors must be 'iid' or 'consistent'; got {errors!r}")
         for key, value in {
             "view_scale_deg": view_scale_deg,
             "view_scale_log_distance": view_scale_log_distance,

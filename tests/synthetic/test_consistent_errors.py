@@ -248,6 +248,33 @@ def test_consistent_needs_a_prepared_synthetic_scene(scenes):
         SimulatedSegmenter(errors="sometimes")
 
 
+def test_each_model_has_its_own_per_frame_rates():
+    """``None`` (the config's ``null``) takes the model's own rates; a given rate wins."""
+    iid, consistent = SimulatedSegmenter(), SimulatedSegmenter(errors="consistent")
+    assert (iid.spurious_rate, iid.boundary_prob, iid.boundary_px_max) == (1.0, 0.5, 3)
+    assert (consistent.spurious_rate, consistent.boundary_prob) == (2.0, 0.75)
+    assert consistent.boundary_px_max == 4
+    mine = SimulatedSegmenter(errors="consistent", spurious_rate=0.0, boundary_px_max=2)
+    assert (mine.spurious_rate, mine.boundary_prob, mine.boundary_px_max) == (0.0, 0.75, 2)
+    assert iid.cache_key() == SimulatedSegmenter(spurious_rate=1.0).cache_key()
+    with pytest.raises(InputError, match="boundary_px_min <= boundary_px_max"):
+        SimulatedSegmenter(errors="consistent", boundary_px_min=5)
+
+
+def test_the_job_defaults_to_reconstructed_meshes_and_consistent_errors():
+    from hydra import compose, initialize_config_dir
+    from hydra.utils import instantiate
+
+    from ovmap.config import CONF_DIR, register_configs
+
+    register_configs()
+    with initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):
+        cfg = compose("config", [])
+    assert cfg.dataset.mesh == "reconstructed"
+    seg = instantiate(cfg.segmenter)
+    assert seg.errors == "consistent" and seg.spurious_rate == 2.0
+
+
 def test_cache_key_names_every_new_parameter():
     a = SimulatedSegmenter(errors="consistent").cache_key()
     assert "errors='consistent'" in a and "score_sigma=" in a and "flip_angle=" in a

@@ -191,7 +191,10 @@ def pipeline_run(tmp_path_factory, scene):
 
     register_configs()
     with initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):
-        cfg = compose("config", ["experiment=ovmap_paper", "dataset.preset=tiny"])
+        # The module's scene (make_synthetic_scene's exact mesh), so the map's config describes
+        # it; per-frame mask errors, which leave the page many matched pairs to colour.
+        overrides = ["dataset.mesh=exact", "segmenter.errors=iid"]
+        cfg = compose("config", ["experiment=ovmap_paper", "dataset.preset=tiny", *overrides])
     imap = instantiate(cfg.pipeline).run(scene, instantiate(cfg.segmenter))
     imap.features = torch.stack([ENC.vector(f"object {i}") for i in range(imap.num_instances)])
     imap.config = OmegaConf.to_container(cfg, resolve=True)
