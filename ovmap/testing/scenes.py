@@ -2,12 +2,15 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 from ovmap.data.types import Frame, ListFrameSource, Scene
 
 
 def upscale_colour(scene: Scene, factor: int) -> Scene:
     """The scene with colour images ``factor`` times larger, by pixel repetition, and ``rgb_K``
-    to match; depth, poses, points and GT are unchanged. Frames are read once and held.
+    to match; depth, poses, points, GT, superpoints and meta are unchanged. Frames are read
+    once and held.
 
     The synthetic presets render colour at depth's size; ``factor=2`` on the ``scannet`` preset
     gives 1280×960 colour beside 640×480 depth, like ScanNet's 1296×968 / 640×480.
@@ -22,6 +25,4 @@ def upscale_colour(scene: Scene, factor: int) -> Scene:
         K[:2] *= factor
         K[:2, 2] += (factor - 1) / 2  # pixel centres: u' = factor * u + (factor - 1) / 2
         frames.append(Frame(rgb, f.depth, f.K, f.cam_to_world, f.index, f.name, K, f.instance_ids))
-    return Scene(
-        scene.name, scene.points, scene.colors, scene.faces, ListFrameSource(frames), scene.gt
-    )
+    return dataclasses.replace(scene, frames=ListFrameSource(frames))

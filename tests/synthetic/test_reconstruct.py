@@ -467,3 +467,18 @@ def test_ovmap_runs_on_the_written_reconstruction(tiny, written, tmp_path):
     metrics = json.loads((tmp_path / "run" / "metrics.json").read_text())
     assert metrics["ap"] == pytest.approx(ap)
     assert metrics["ap50"] > 0.3, metrics  # perfect masks on 8 frames of a reconstruction
+
+
+def test_upscaled_colour_keeps_what_the_consistent_masks_and_the_writer_need(tiny):
+    """``ovmap.testing.upscale_colour`` (ScanNet's 2x colour for the quality suite) keeps the
+    scene's meta (the consistent error model reads the layout from it) and its superpoints
+    (the reconstruction's segments, which the ScanNet writer writes as segs.json)."""
+    from ovmap.synthetic import SimulatedSegmenter
+    from ovmap.testing import upscale_colour
+
+    big = upscale_colour(tiny, 2)
+    assert big.meta == tiny.meta and torch.equal(big.superpoints, tiny.superpoints)
+    assert big.frames[0].rgb.shape[:2] == tuple(2 * s for s in tiny.frames[0].rgb.shape[:2])
+    segmenter = SimulatedSegmenter(errors="consistent")
+    segmenter.prepare(big)
+    assert segmenter(big.frames[0]).scores.numel() > 0
