@@ -107,11 +107,17 @@ def _compose(overrides: list[str]):
 
 
 def _run(
-    spec: str, experiment: str, masks: str, scannet_root: Path, mesh: str, errors: str
+    spec: str,
+    experiment: str,
+    masks: str,
+    scannet_root: Path,
+    mesh: str,
+    errors: str,
+    extra: tuple[str, ...] = (),
 ) -> dict[str, float]:
-    """Class-agnostic AP (%) of every score method on one scene."""
+    """Class-agnostic AP (%) of every score method on one scene (``extra``: more overrides)."""
     preset, seed = spec.split(":")
-    overrides = [f"experiment={experiment}", "score=detection"]
+    overrides = [f"experiment={experiment}", *extra, "score=detection"]
     if preset == "scannet-format":
         name = write_scannet_format(scannet_root, int(seed), mesh, errors)
         from bench_pipeline import scannet_overrides  # a user's scene: every frame, its masks
@@ -162,6 +168,10 @@ def main() -> None:
     parser.add_argument(
         "--stem", default=None, help="results file name (default scores_<mesh>_<errors>)"
     )
+    parser.add_argument("--masks", nargs="+", default=["noisy", "perfect"])
+    parser.add_argument(
+        "--override", nargs="*", default=[], help="more Hydra overrides of every run"
+    )
     parser.add_argument(
         "--reuse",
         action="store_true",
@@ -176,8 +186,16 @@ def main() -> None:
         rows = [r for r in old if r["experiment"] not in args.experiments]
     for spec in args.scenes:
         for experiment in args.experiments:
-            for masks in ("noisy", "perfect"):
-                ap = _run(spec, experiment, masks, args.scannet_root, args.mesh, args.errors)
+            for masks in args.masks:
+                ap = _run(
+                    spec,
+                    experiment,
+                    masks,
+                    args.scannet_root,
+                    args.mesh,
+                    args.errors,
+                    tuple(args.override),
+                )
                 rows.append(
                     {
                         "scene": spec,
@@ -185,11 +203,15 @@ def main() -> None:
                         "masks": masks,
                         "mesh": args.mesh,
                         "errors": args.errors,
+                        "overrides": args.override,
                         "ap": ap,
                     }
                 )
                 print(spec, experiment, masks, ap, file=sys.stderr, flush=True)
-    _write(args.out, stem, rows, f"`dataset.mesh={args.mesh}`, `segmenter.errors={args.errors}`")
+    setting = f"`dataset.mesh={args.mesh}`, `segmenter.errors={args.errors}`"
+    if args.override:
+        setting += ", " + ", ".join(f"`{o}`" for o in args.override)
+    _write(args.out, stem, rows, setting)
 
 
 def _write(out: Path, stem: str, rows: list[dict], setting: str) -> None:

@@ -14,7 +14,8 @@ markdown tables (AP, AP50, AP25 and seconds per scene) and writes JSON + markdow
 
 The scenes' mesh and the masks' error model are the job's defaults (``--mesh reconstructed
 --errors consistent``, issue 26); ``--mesh exact --errors iid`` gives the scenes before it.
-Results go to ``quality_<format>_<preset>[_<mesh>_<errors>]`` (no suffix for exact / iid).
+Results go to ``quality_<format>_<preset>[_<mesh>_<errors>]`` (no suffix for exact / iid), or
+``--stem``'s name (the held-out seeds: ``--seeds 3 4 5 --no-sweep --stem ..._heldout``).
 """
 
 from __future__ import annotations
@@ -187,6 +188,7 @@ def main() -> None:
     )
     parser.add_argument("--out", type=Path, default=ROOT / "experiments" / "results")
     parser.add_argument("--no-sweep", action="store_true")
+    parser.add_argument("--stem", default=None, help="results file name (default below)")
     parser.add_argument("--mesh", default="reconstructed", choices=("reconstructed", "exact"))
     parser.add_argument("--errors", default="consistent", choices=("consistent", "iid"))
     args = parser.parse_args()
@@ -238,6 +240,7 @@ def main() -> None:
     stem = f"quality_{args.format}_{args.preset}"
     if (args.mesh, args.errors) != ("exact", "iid"):
         stem += f"_{args.mesh}_{args.errors}"
+    stem = args.stem or stem
     (args.out / f"{stem}.json").write_text(json.dumps(results, indent=2) + "\n")
     (args.out / f"{stem}.md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))

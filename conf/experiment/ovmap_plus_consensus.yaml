@@ -1,13 +1,19 @@
 # @package _global_
-# experiment=ovmap_plus with MaskClustering's view-consensus clustering of all frames' masks
+# ovmap_plus's scores with MaskClustering's view-consensus clustering of all frames' masks
 # (merge=consensus, ovmap.ops.consensus) in place of OV-MAP's pairwise tree merge, each mask's
 # observations read on its superpoint evidence (merge.evidence=superpoint, beyond the release);
-# superpoint voting, post-processing and the scores as ovmap_plus. experiments/scores.py has
-# the table against ovmap_plus; experiments/README.md (issue 16) says why it is not
-# ovmap_plus's default.
+# superpoint voting, post-processing and the scores as ovmap_plus (not its tree's threshold:
+# there is no tree). experiments/scores.py has the table against ovmap_plus. Not an improvement
+# (issue 26): it gains over ovmap_plus with per-frame mask errors but loses with view-consistent
+# ones on held-out scenes (the consensus rewards a merge every view repeats); an option for
+# comparison, not a recommendation.
 defaults:
-  - ovmap_plus
+  - ovmap_paper
+  - override /score: support_retention
   - override /merge: consensus
   - _self_
 merge:
   evidence: superpoint
+eval:
+  uniform_scores: false
+  semantic_score: product
