@@ -80,20 +80,36 @@ def _peak_rss_gb() -> float:
 # ------------------------------------------------------------------ the ScanNet-format scene
 
 
-def scene_folder(root: Path, colour: tuple[int, int], stride: int = 2) -> Path:
-    """Where the side-by-side scene of one colour size and frame stride lives under ``root``."""
-    return root / (f"colour{colour[0]}x{colour[1]}" + ("" if stride == 2 else f"_every{stride}"))
+def scene_folder(
+    root: Path,
+    colour: tuple[int, int],
+    stride: int = 2,
+    mesh: str = "exact",
+    errors: str = "iid",
+) -> Path:
+    """Where the side-by-side scene of one colour size, frame stride, mesh kind and mask error
+    model lives under ``root``."""
+    name = f"colour{colour[0]}x{colour[1]}" + ("" if stride == 2 else f"_every{stride}")
+    return root / (name + ("" if (mesh, errors) == ("exact", "iid") else f"_{mesh}_{errors}"))
 
 
-def write_scannet_format_scene(root: Path, colour: tuple[int, int], stride: int = 2) -> dict:
+def write_scannet_format_scene(
+    root: Path,
+    colour: tuple[int, int],
+    stride: int = 2,
+    mesh: str = "exact",
+    errors: str = "iid",
+) -> dict:
     """Writes the side-by-side scene under ``root`` once (a ``done.json`` marks it complete):
-    every ``stride``-th frame of the 300-frame scan."""
+    every ``stride``-th frame of the 300-frame scan, with the ``mesh`` kind and masks of the
+    ``errors`` model (the speed benchmarks keep the exact mesh and per-frame errors: speed
+    follows the sizes)."""
     import numpy as np
     import torch
     from PIL import Image
 
     from ovmap.data.imageio import scale_intrinsics
-    from ovmap.data.types import Frame, FrameSource, Scene
+    from ovmap.data.types import Frame, FrameSource
     from ovmap.synthetic import SimulatedSegmenter, make_synthetic_scene
     from ovmap.testing.writers import write_scannet_scene, write_scene_masks
 
@@ -101,7 +117,7 @@ def write_scannet_format_scene(root: Path, colour: tuple[int, int], stride: int 
     if done.is_file():
         return json.loads(done.read_text())
     t0 = time.perf_counter()
-    scene = make_synthetic_scene("scannet", seed=SCENE_SEED, spacing=SCENE_SPACING)
+    scene = make_synthetic_scene("scannet", seed=SCENE_SEED, spacing=SCENE_SPACING, mesh=mesh)
 
     class Resized(FrameSource):  # colour resized to ``colour`` with its own intrinsics
         def __len__(self) -> int:
@@ -122,9 +138,9 @@ def write_scannet_format_scene(root: Path, colour: tuple[int, int], stride: int 
         def intrinsics(self):
             return scene.frames.intrinsics()
 
-    resized = Scene(scene.name, scene.points, scene.colors, scene.faces, Resized(), scene.gt)
+    resized = dataclasses.replace(scene, frames=Resized())  # superpoints and meta kept
     folder = write_scannet_scene(resized, root, stride_written=stride)
-    write_scene_masks(resized, folder, SimulatedSegmenter(), stride)
+    write_scene_masks(resized, folder, SimulatedSegmenter(errors=errors), stride)
     info = {
         "scene": scene.name,
         "layout": "ScanNet (SensReader export + masks2d/)",

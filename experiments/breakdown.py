@@ -142,11 +142,14 @@ def _compose(overrides: list[str]):
         return compose("config", overrides)
 
 
-def corruption_ap(experiment: str, spec: str, mesh: str, errors: str) -> dict[str, float]:
+def corruption_ap(
+    experiment: str, spec: str, mesh: str, errors: str, extra: tuple[str, ...] = ()
+) -> dict[str, float]:
     """Class-agnostic AP (%) of one scene with every corruption, each one off, and none."""
     preset, seed = spec.split(":")
     scene = make_synthetic_scene(preset, seed=int(seed), mesh=mesh)
     base = [f"experiment={experiment}", f"dataset.preset={preset}", f"segmenter.errors={errors}"]
+    base += list(extra)
     runs = {"all": [], **{f"no {k}": v for k, v in CORRUPTIONS[errors].items()}}
     runs["none (perfect masks)"] = ["segmenter.noise=0"]
     out = {}
@@ -168,6 +171,9 @@ def main() -> None:
     parser.add_argument("--stem", default="breakdown", help="results file name, without suffix")
     parser.add_argument("--mesh", default="reconstructed", choices=("reconstructed", "exact"))
     parser.add_argument("--errors", default="consistent", choices=("consistent", "iid"))
+    parser.add_argument(
+        "--override", nargs="*", default=[], help="more Hydra overrides of every run"
+    )
     args = parser.parse_args()
     register_configs()
     results = []
@@ -179,6 +185,7 @@ def main() -> None:
                 f"experiment={args.experiment}",
                 f"dataset.preset={preset}",
                 f"segmenter.errors={args.errors}",
+                *args.override,
             ]
             if masks == "perfect":
                 overrides.append("segmenter.noise=0")
@@ -190,7 +197,9 @@ def main() -> None:
     corruptions = {}
     if args.corruptions:
         for spec in args.scenes:
-            corruptions[spec] = corruption_ap(args.experiment, spec, args.mesh, args.errors)
+            corruptions[spec] = corruption_ap(
+                args.experiment, spec, args.mesh, args.errors, tuple(args.override)
+            )
             print(spec, corruptions[spec], file=sys.stderr, flush=True)
     text = _markdown(results)
     if corruptions:
@@ -202,6 +211,7 @@ def main() -> None:
             "experiment": args.experiment,
             "mesh": args.mesh,
             "errors": args.errors,
+            "overrides": args.override,
             "scenes": results,
             "corruptions": corruptions,
         },

@@ -96,8 +96,8 @@ def _scenes(args) -> list[tuple[str, object, object]]:
         from bench_pipeline import _compose, scannet_overrides, scene_folder
         from bench_pipeline import write_scannet_format_scene as write
 
-        root = scene_folder(args.scene_root, (480, 640))
-        info = write(root, (480, 640))
+        root = scene_folder(args.scene_root, (480, 640), 2, args.mesh, args.errors)
+        info = write(root, (480, 640), 2, args.mesh, args.errors)
         cfg = _compose("ovmap_paper", scannet_overrides(root, info["scene"]))
         scene = instantiate(cfg.dataset).load_scene(info["scene"])
         out.append((f"ScanNet-format {info['scene']}", scene, instantiate(cfg.segmenter)))
@@ -288,11 +288,12 @@ def main() -> None:
     parser.add_argument("--out", type=Path, default=ROOT / "experiments" / "results")
     parser.add_argument("--diagnose", action="store_true", help="swap one thing at a time")
     parser.add_argument(
-        "--mesh", default="exact", choices=("reconstructed", "exact"), help="synthetic scenes'"
+        "--mesh", default="exact", choices=("reconstructed", "exact"), help="every scene's"
     )
     parser.add_argument(
-        "--errors", default="iid", choices=("consistent", "iid"), help="synthetic scenes' masks"
+        "--errors", default="iid", choices=("consistent", "iid"), help="every scene's masks"
     )
+    parser.add_argument("--stem", default=None, help="results file name (default live_quality)")
     args = parser.parse_args()
     register_configs()
     rows = []
@@ -313,7 +314,7 @@ def main() -> None:
     else:
         write_results(
             args.out,
-            "live_quality",
+            args.stem or "live_quality",
             rows,
             _markdown(rows),
             "Class-agnostic AP (%) of live maps against the offline map of the same frames and "

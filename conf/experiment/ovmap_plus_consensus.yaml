@@ -5,8 +5,8 @@
 # superpoint voting, post-processing and the scores as ovmap_plus (not its tree's threshold:
 # there is no tree). experiments/scores.py has the table against ovmap_plus. Not an improvement
 # (issue 26): it gains over ovmap_plus with per-frame mask errors but loses with view-consistent
-# ones on held-out scenes (the consensus rewards a merge every view repeats); an option for
-# comparison, not a recommendation.
+# ones on held-out scenes (it splits and merges more objects at the merge: experiments/README.md);
+# an option for comparison, not a recommendation.
 defaults:
   - ovmap_paper
   - override /score: support_retention
