@@ -9,6 +9,9 @@ in the paper's layout (markdown) beside the paper's own numbers, and writes a CS
     # Table III: depth ablation on ScanNet200 (raw / synthetic / supplemented)
     .venv/bin/python experiments/paper_tables.py 3 --root /data/scannet -- segmenter=precomputed
 
+Tables I and III get one row (Table III: three) for each of ``--experiments`` (default
+``ovmap_paper ovmap_reference baseline_sam3d ovmap_plus``).
+
 Everything after ``--`` is passed to the job as Hydra overrides (mask source, CLIP weights,
 ``dataset.scenes=[...]`` for a subset). Each run's folder (metrics.json, maps, pictures) lands under
 ``--out``; the table is printed and written as ``table<N>.md`` and ``table<N>.csv`` there.
@@ -56,35 +59,51 @@ PAPER = {
     },
 }
 
-# Our runs per table: row name → Hydra overrides.
-RUNS = {
-    1: {
-        "ovmap (this run)": [
-            "experiment=ovmap_paper",
-            "dataset=scannet",
-            "eval=scannet200",
-            "embed=clip",
-        ]
-    },
-    2: {
-        "ovmap (this run)": [
-            "experiment=ovmap_paper",
-            "dataset=replica",
-            "eval=replica",
-            "embed=clip",
-        ]
-    },
-    3: {
-        f"{mode.capitalize()} depth (this run)": [
-            "experiment=ovmap_paper",
-            "dataset=scannet",
-            "eval=scannet200",
-            "embed=clip",
-            f"depth={mode}",
-        ]
-        for mode in ("raw", "synthetic", "supplemented")
-    },
+# Our rows of Tables I and III: experiment → the row's name. Table II keeps the paper's pipeline.
+EXPERIMENTS = {
+    "ovmap_paper": "OV-MAP, the paper's pipeline",
+    "ovmap_reference": "OV-MAP, the released settings",
+    "baseline_sam3d": "SAM3D as released",
+    "ovmap_plus": "ovmap_plus",
 }
+DEPTHS = ("raw", "synthetic", "supplemented")
+
+
+def runs(table: int, experiments: list[str]) -> dict[str, list[str]]:
+    """Our runs of ``table``: row name → Hydra overrides (before ``dataset.root`` and the
+    user's overrides). Table III's depth modes replace each experiment's depth (for
+    ``ovmap_reference`` its released rule, synthetic only where raw is 0, stays; the release's
+    own synthetic-depth source is issue 27's item 2)."""
+    scannet = ["dataset=scannet", "eval=scannet200", "embed=clip"]
+
+    def of(e: str) -> list[str]:
+        # SAM3D's maps record no best view (the paper's eq. 5 crop): their features come from
+        # the released extractor's top-k views of each instance's points (our choice; the paper
+        # does not say how it labelled SAM3D's masks).
+        return [
+            f"experiment={e}",
+            *scannet,
+            *(["embed.views=topk"] if e == "baseline_sam3d" else []),
+        ]
+
+    if table == 1:
+        return {f"{EXPERIMENTS[e]} (this run)": of(e) for e in experiments}
+    if table == 2:
+        return {
+            "ovmap (this run)": [
+                "experiment=ovmap_paper",
+                "dataset=replica",
+                "eval=replica",
+                "embed=clip",
+            ]
+        }
+    return {
+        f"{EXPERIMENTS[e]}: {mode} depth (this run)": [*of(e), f"depth={mode}"]
+        for e in experiments
+        for mode in DEPTHS
+    }
+
+
 HEADERS = {
     "ap": "AP",
     "ap50": "AP50",
@@ -96,9 +115,11 @@ HEADERS = {
 
 
 def run_table(
-    table: int, root: str, out: Path, extra: list[str]
+    table: int, root: str, out: Path, extra: list[str], experiments: list[str] | None = None
 ) -> list[tuple[str, list[float | None]]]:
-    """Runs our rows of ``table`` and returns every row (paper's first, ours after) in percent."""
+    """Runs our rows of ``table`` (Tables I and III: one per experiment of ``experiments``,
+    default all of ``EXPERIMENTS``) and returns every row (paper's first, ours after) in
+    percent."""
     from hydra import compose, initialize_config_dir
 
     from ovmap.config import CONF_DIR, register_configs
@@ -109,7 +130,7 @@ def run_table(
     rows: list[tuple[str, list[float | None]]] = [
         (k, list(v)) for k, v in PAPER[table]["rows"].items()
     ]
-    for i, (name, overrides) in enumerate(RUNS[table].items()):
+    for i, (name, overrides) in enumerate(runs(table, experiments or list(EXPERIMENTS)).items()):
         with initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):
             cfg = compose("config", [*overrides, f"dataset.root={root}", *extra])
         folder = out / f"table{table}_run{i}"
@@ -145,8 +166,15 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--out", type=Path, default=ROOT / "experiments" / "results" / "paper_tables"
     )
+    parser.add_argument(
+        "--experiments",
+        nargs="+",
+        choices=list(EXPERIMENTS),
+        default=list(EXPERIMENTS),
+        help="our rows of Tables I and III (default: all)",
+    )
     args = parser.parse_args(argv)
-    rows = run_table(args.table, args.root, args.out, extra)
+    rows = run_table(args.table, args.root, args.out, extra, args.experiments)
     text = markdown(args.table, rows)
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / f"table{args.table}.md").write_text(text)

@@ -6,6 +6,7 @@ from pathlib import Path
 
 import pytest
 
+from ovmap.map import InstanceMap
 from ovmap.segment2d import write_masks2d
 from ovmap.synthetic import SimulatedSegmenter, make_synthetic_scene
 from ovmap.testing import write_replica_scene, write_scannet_scene
@@ -53,16 +54,48 @@ def test_tables_1_and_3_on_scannet_format(tiny, tmp_path):
     out = tmp_path / "out"
     assert paper_tables.main(["1", "--root", str(root), "--out", str(out), "--", *extra]) == 0
     rows = _rows(out, 1)
-    assert [r["model"] for r in rows][-1] == "ovmap (this run)"
-    assert rows[-2]["ap"] == "11.90" and float(rows[-1]["ap25"]) >= 0.0
+    ours = {r["model"]: r for r in rows[-4:]}
+    assert list(ours) == [
+        "OV-MAP, the paper's pipeline (this run)",
+        "OV-MAP, the released settings (this run)",
+        "SAM3D as released (this run)",
+        "ovmap_plus (this run)",
+    ]
+    assert rows[-5]["model"] == "OV-MAP (paper)" and rows[-5]["ap"] == "11.90"
+    assert all(0.0 <= float(r["ap25"]) <= 100.0 for r in ours.values())
+    # four different runs (random CLIP weights: their APs say nothing, their maps differ), and
+    # SAM3D's instances get features (its maps have no best view: top-k views, see runs())
+    maps = [
+        InstanceMap.load(next((out / f"table1_run{i}" / "maps").glob("*.npz"))) for i in range(4)
+    ]
+    assert len({(m.num_instances, m.point_instance.sum().item()) for m in maps}) == 4
+    assert (maps[2].features.norm(dim=1) > 0).all()
     assert "| head (AP) |" in (out / "table1.md").read_text()
-    assert paper_tables.main(["3", "--root", str(root), "--out", str(out), "--", *extra]) == 0
+    argv = ["3", "--root", str(root), "--out", str(out)]
+    argv += ["--experiments", "ovmap_plus", "--", *extra]  # the others: composed below
+    assert paper_tables.main(argv) == 0
     names = [r["model"] for r in _rows(out, 3)]
     assert names[-3:] == [
-        "Raw depth (this run)",
-        "Synthetic depth (this run)",
-        "Supplemented depth (this run)",
+        f"ovmap_plus: {mode} depth (this run)" for mode in ("raw", "synthetic", "supplemented")
     ]
+
+
+def test_every_row_of_tables_1_and_3_composes_with_its_depth():
+    from hydra import compose, initialize_config_dir
+
+    from ovmap.config import CONF_DIR, register_configs
+
+    register_configs()
+    rows = paper_tables.runs(3, list(paper_tables.EXPERIMENTS))
+    assert len(rows) == 3 * len(paper_tables.EXPERIMENTS) == 12
+    for name, overrides in {**paper_tables.runs(1, list(paper_tables.EXPERIMENTS)), **rows}.items():
+        with initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):
+            cfg = compose("config", [*overrides, "dataset.root=/nowhere"])
+        assert cfg.eval.benchmark == "scannet200" and cfg.embed.encoder is not None, name
+        if "depth (this run)" in name:
+            assert cfg.depth.mode == name.split(": ")[1].split()[0], name
+        if name.startswith("SAM3D"):
+            assert cfg.embed.views == "topk" and cfg.pipeline._target_.endswith("SAM3DPipeline")
 
 
 @pytest.mark.slow

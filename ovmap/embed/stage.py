@@ -140,6 +140,13 @@ class EmbedStage:
                 masker=self.sam,
                 **kw,
             )
+        if imap.num_instances and bool((imap.best_view < 0).all()):
+            log.warning(
+                "embed: map %r records no instance's best view (a map of pipeline=sam3d, say): "
+                "every feature is zero with embed.views=best; embed.views=topk finds the views "
+                "from the instances' points",
+                imap.scene_name,
+            )
         if segmenter is not None and self.crop != "points":
             segmenter.prepare(scene)
         return best_view_crops(

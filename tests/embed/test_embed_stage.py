@@ -51,6 +51,26 @@ def test_fake_encoder_gives_each_object_its_colour():
     assert enc.batches == [1, 1]
 
 
+def test_a_map_without_best_views_warns_and_topk_still_finds_views(caplog):
+    """A map with no instance's best view (as pipeline=sam3d makes them): ``views="best"``
+    gives zero features, with a warning that names the map and the way out."""
+    import dataclasses
+    import logging
+
+    imap, scene = _squares()
+    bare = dataclasses.replace(imap, best_view=torch.full_like(imap.best_view, -1))
+    with caplog.at_level(logging.WARNING, logger="ovmap.embed.stage"):
+        feats = EmbedStage(MeanColour(), levels=1)(bare, scene)
+    assert feats.abs().sum() == 0
+    assert "no instance's best view" in caplog.text and "embed.views=topk" in caplog.text
+    caplog.clear()
+    with caplog.at_level(logging.WARNING, logger="ovmap.embed.stage"):
+        EmbedStage(MeanColour(), levels=1)(imap, scene)
+        topk = EmbedStage(MeanColour(), views="topk", top_k=1, levels=1)(bare, scene)
+    assert "best view" not in caplog.text
+    assert topk[:2].abs().sum() > 0  # the squares in front of the camera are found
+
+
 def test_topk_views_batched_and_averaged(tiny, tiny_imap):
     scene, _, _ = tiny
     enc = MeanColour()
