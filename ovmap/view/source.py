@@ -131,6 +131,13 @@ class ViewSource:
             frames = scene.frames
             if scene.gt is not None:
                 gt = gt_on(imap.points, scene)
+                grown = imap.provenance.get("prior") is False  # a live map's own cloud
+                if not grown and imap.points.shape != scene.points.shape:
+                    notes.append(
+                        f"the map's {imap.points.shape[0]} points are not the "
+                        f"{scene.points.shape[0]} of the scene its config rebuilds (another "
+                        "mesh?): its ground truth is carried to them by nearest neighbour."
+                    )
             else:
                 notes.append(f"scene {imap.scene_name} has no ground truth")
         labels, names, why = self._labels(imap, config)

@@ -101,6 +101,21 @@ def test_viewer_serves_queries_and_best_views(run_folder, scene):
         viewer.close()
 
 
+def test_a_map_on_other_points_than_its_scene_is_said_so(tmp_path, scene):
+    """A map made on the exact mesh whose config rebuilds the reconstructed one: the GT is
+    carried by nearest neighbour (plausible-looking), so the view says the two differ."""
+    imap = _map(scene)
+    imap.save(tmp_path / "same.npz")
+    assert (
+        "points are not" not in ViewSource(tmp_path / "same.npz").load(tmp_path / "same.npz").note
+    )
+    imap.config = {**CONFIG, "dataset": {**CONFIG["dataset"], "mesh": "reconstructed"}}
+    imap.save(tmp_path / "other.npz")
+    note = ViewSource(tmp_path / "other.npz").load(tmp_path / "other.npz").note
+    assert f"the map's {scene.points.shape[0]} points are not the" in note
+    assert "nearest neighbour" in note
+
+
 def test_query_without_features_or_encoder(tmp_path, scene):
     imap = _map(scene)
     imap.features = None
