@@ -34,10 +34,13 @@ def test_ovmap_console_script_writes_run_folder(tmp_path, scripts):
     assert "AP50" in proc.stdout
     metrics = json.loads((out / "metrics.json").read_text())
     assert metrics["benchmark"] == "class_agnostic" and metrics["num_scenes"] == 1
-    assert 0.0 <= metrics["ap25"] <= 1.0
+    assert 0.0 <= metrics["ap25"] <= 1.0 and 0.0 < metrics["ap50"] <= 1.0
     assert (out / "config.yaml").is_file() and (out / ".hydra" / "config.yaml").is_file()
     imap = InstanceMap.load(out / "maps" / "synthetic_tiny_s0.npz")
     assert imap.num_instances > 0 and imap.config["dataset"]["preset"] == "tiny"
+    # the job's defaults end to end: the reconstructed mesh, view-consistent mask errors
+    assert imap.config["dataset"]["mesh"] == "reconstructed"
+    assert imap.config["segmenter"]["errors"] == "consistent"
     assert (out / "pictures" / "synthetic_tiny_s0.png").stat().st_size > 1000
     assert (out / "ply" / "synthetic_tiny_s0.ply").stat().st_size > 1000
     # The exported ScanNet benchmark files score the same with ovmap-eval.

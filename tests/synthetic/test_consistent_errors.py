@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import hashlib
-import json
 import math
 
 import numpy as np
@@ -279,19 +278,3 @@ def test_cache_key_names_every_new_parameter():
     a = SimulatedSegmenter(errors="consistent").cache_key()
     assert "errors='consistent'" in a and "score_sigma=" in a and "flip_angle=" in a
     assert SimulatedSegmenter(errors="consistent", flip_angle=0.1).cache_key() != a
-
-
-@pytest.mark.slow
-def test_consistent_runs_end_to_end(tmp_path, scripts):
-    out = tmp_path / "run"
-    proc = scripts.run(
-        "ovmap",
-        "dataset.preset=tiny",
-        "segmenter.errors=consistent",
-        "pictures=false",
-        f"hydra.run.dir={out}",
-        timeout=300,
-    )
-    assert "AP50" in proc.stdout
-    metrics = json.loads((out / "metrics.json").read_text())
-    assert 0.0 < metrics["ap50"] <= 1.0
