@@ -15,3 +15,6 @@ border_frac: 0.02
 max_border_ratio: 0.7
 device: ${device}
 random_weights: false
+# id_order: descending = id 1 the highest score (ours); ascending = id 1 the lowest, as the
+# released OV-MAP code numbers CropFormer masks (experiment=ovmap_reference sets it).
+id_order: descending

@@ -14,3 +14,6 @@ defaults:
 noise: 1.0
 seed: ${seed}
 errors: consistent
+# id_order: descending = id 1 the highest score (ours); ascending = id 1 the lowest, as the
+# released OV-MAP code numbers CropFormer masks (experiment=ovmap_reference sets it).
+id_order: descending

@@ -24,6 +24,7 @@ _LAYOUT = (
     '<frame stem>.json {{"scores": [...]}} (index i ↔ id i+1)'
 )
 _MAX_ID = 65535  # a 16-bit PNG holds ids up to this
+ID_ORDERS = ("descending", "ascending")  # how a segmenter numbers its masks by score
 
 logger = logging.getLogger(__name__)
 
@@ -37,7 +38,8 @@ class PrecomputedSegmenter(Segmenter):
     score ``scores[i]``; without it every mask scores 1.0 and M is the largest id in the image
     (logged once per scene, as a warning naming the mask folder). Masks scoring below
     ``min_score`` are dropped, and ids are renumbered 1..M' by descending score (stable: ties
-    keep file order); every pixel keeps its mask.
+    keep file order; ``id_order="ascending"`` numbers them by ascending score, as the released
+    OV-MAP code numbers CropFormer's masks); every pixel keeps its mask.
 
     Args:
         root: folder holding one sub-folder per scene; None = the scene's own folder,
@@ -49,6 +51,11 @@ class PrecomputedSegmenter(Segmenter):
             ``max_border_ratio`` of their pixels within ``border_frac`` of the image edges are
             dropped (it uses 0.02 and 0.7 on every frame's masks); 0 = off.
         max_border_ratio: see ``border_frac``.
+        id_order: ``descending`` (id 1 = the highest score; the framework's order) or
+            ``ascending`` (id 1 = the lowest, as the released code's ``get_cropformer``). Only
+            the numbering changes, never a pixel's mask; it decides which mask the released
+            lift's "first mask" bug (``lift.dbscan_fraction_scope=frame``) and label ties of
+            its kNN smoothing pick.
 
     Attributes:
         frames_without_scores: frames of the current scene read so far whose mask image has
@@ -66,7 +73,9 @@ class PrecomputedSegmenter(Segmenter):
         min_score: float = 0.0,
         border_frac: float = 0.0,
         max_border_ratio: float = 0.7,
+        id_order: str = "descending",
     ):
+        self.id_order = check_id_order(id_order)
         if not folder or Path(folder).is_absolute():
             raise InputError(f"folder must be a relative sub-folder name; got {folder!r}")
         if not math.isfinite(min_score):
@@ -141,27 +150,47 @@ class PrecomputedSegmenter(Segmenter):
             border_frac=self.border_frac if border else 0.0,
             max_border_ratio=self.max_border_ratio if border else 1.0,
         )
-        return sort_by_score(kept)
+        return sort_by_score(kept, descending=self.id_order == "descending")
 
     def cache_key(self) -> str:
         params = {"root": self.root, "folder": self.folder, "min_score": self.min_score}
         if self.border_frac > 0:  # keys of earlier caches stay valid
             params |= {"border_frac": self.border_frac, "max_border_ratio": self.max_border_ratio}
+        if self.id_order != "descending":
+            params |= {"id_order": self.id_order}
         return format_cache_key(self.name, params)
 
 
-def sort_by_score(masks: Masks2D) -> Masks2D:
-    """Renumbers mask ids by descending score (stable), keeping every pixel's mask.
+def check_id_order(id_order: str) -> str:
+    """``id_order`` if it is one of ``ID_ORDERS``; else ``InputError`` naming the valid ones."""
+    if id_order not in ID_ORDERS:
+        raise InputError(
+            f"segmenter.id_order must be one of {', '.join(ID_ORDERS)}; got {id_order!r}"
+        )
+    return id_order
+
+
+def sort_by_score(masks: Masks2D, descending: bool = True) -> Masks2D:
+    """Renumbers mask ids by descending (or ascending) score, stable, keeping every pixel's mask.
 
     Example:
         >>> m = Masks2D(torch.tensor([[1, 2, 0]], dtype=torch.int32), torch.tensor([0.5, 0.75]))
         >>> out = sort_by_score(m)
         >>> out.labels.tolist(), out.scores.tolist()
         ([[2, 1, 0]], [0.75, 0.5])
+        >>> sort_by_score(out, descending=False).labels.tolist()
+        [[1, 2, 0]]
     """
-    if masks.num_masks < 2 or bool((masks.scores[1:] <= masks.scores[:-1]).all()):
+    if masks.num_masks < 2:
+        return masks
+    step = (
+        masks.scores[1:] <= masks.scores[:-1]
+        if descending
+        else masks.scores[1:] >= masks.scores[:-1]
+    )
+    if bool(step.all()):
         return masks  # already in order: the stable sort is the identity
-    order = torch.sort(masks.scores, descending=True, stable=True).indices  # (M,) old id - 1
+    order = torch.sort(masks.scores, descending=descending, stable=True).indices  # (M,) old id - 1
     lut = torch.zeros(masks.num_masks + 1, dtype=torch.int32, device=masks.labels.device)
     lut[order + 1] = torch.arange(
         1, masks.num_masks + 1, dtype=torch.int32, device=masks.labels.device

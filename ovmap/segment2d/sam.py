@@ -18,7 +18,7 @@ from ovmap.data.types import Frame, Masks2D
 from ovmap.errors import InputError
 from ovmap.segment2d.base import Segmenter, format_cache_key
 from ovmap.segment2d.filters import filter_masks
-from ovmap.segment2d.precomputed import sort_by_score
+from ovmap.segment2d.precomputed import check_id_order, sort_by_score
 from ovmap.utils.device import resolve_device
 
 MODEL_TYPES = ("vit_h", "vit_l", "vit_b")
@@ -52,8 +52,10 @@ def masks_from_records(
     min_score: float = 0.7,
     border_frac: float = 0.02,
     max_border_ratio: float = 0.7,
+    id_order: str = "descending",
 ) -> Masks2D:
-    """Turns SAM's mask records into filtered ``Masks2D`` (ids by descending score).
+    """Turns SAM's mask records into filtered ``Masks2D`` (ids by descending score, or
+    ascending with ``id_order="ascending"``).
 
     SAM's ``predicted_iou`` is a regression output that can exceed 1; after filtering and
     ordering, scores are clamped into [0, 1], the range a mask score file holds (so the masks
@@ -63,6 +65,7 @@ def masks_from_records(
         records: dicts with ``segmentation`` (H, W) bool and ``predicted_iou`` (the score).
         image_size: (H, W) of the image (used when there are no records).
         min_score, border_frac, max_border_ratio: the reference code's filters.
+        id_order: ``descending`` or ``ascending`` score order of the ids.
 
     Example:
         >>> seg = np.zeros((10, 10), bool); seg[3:7, 3:7] = True
@@ -79,7 +82,8 @@ def masks_from_records(
         raise InputError(f"SAM masks are {tuple(binary.shape[1:])}, the image is {(h, w)}")
     scores = torch.tensor([float(r["predicted_iou"]) for r in records], dtype=torch.float32)
     painted = Masks2D.from_binary(binary, scores)
-    kept = sort_by_score(filter_masks(painted, min_score, border_frac, max_border_ratio))
+    kept = filter_masks(painted, min_score, border_frac, max_border_ratio)
+    kept = sort_by_score(kept, descending=check_id_order(id_order) == "descending")
     return Masks2D(kept.labels, kept.scores.clamp(0.0, 1.0))
 
 
@@ -95,6 +99,9 @@ class SamSegmenter(Segmenter):
         min_score, border_frac, max_border_ratio: the reference code's filters.
         device: where the model runs (``cpu``, ``cuda``, ``cuda:<i>`` or ``auto``).
         random_weights: build the model without a checkpoint (for tests).
+        id_order: ``descending`` (default) or ``ascending`` score order of the mask ids (the
+            released OV-MAP code numbers CropFormer's masks by ascending score; its SAM path
+            numbers them in the generator's reversed output order, which is not offered).
     """
 
     name = "sam"
@@ -112,6 +119,7 @@ class SamSegmenter(Segmenter):
         max_border_ratio: float = 0.7,
         device: str = "cpu",
         random_weights: bool = False,
+        id_order: str = "descending",
     ):
         if model_type in MODEL_TYPES and checkpoint is None and not random_weights:
             raise InputError(
@@ -129,6 +137,8 @@ class SamSegmenter(Segmenter):
         self.filters = dict(
             min_score=min_score, border_frac=border_frac, max_border_ratio=max_border_ratio
         )
+        if check_id_order(id_order) != "descending":  # the default keeps earlier cache keys
+            self.filters["id_order"] = id_order
         self._generator = None
 
     def _load(self):

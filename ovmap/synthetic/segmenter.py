@@ -16,6 +16,7 @@ from ovmap.data.types import Frame, Masks2D, Scene, SceneStream
 from ovmap.errors import InputError
 from ovmap.ops.image import resample_labels
 from ovmap.segment2d.base import Segmenter, format_cache_key
+from ovmap.segment2d.precomputed import check_id_order, sort_by_score
 from ovmap.synthetic.dataset import make_synthetic_layout
 from ovmap.synthetic.objects import class_ids, part_pieces
 from ovmap.synthetic.presets import SyntheticPreset
@@ -50,6 +51,17 @@ class SimulatedMasks(NamedTuple):
     merged_ids: Tensor
     split: Tensor
     boundary_px: Tensor
+
+
+def _ascending_ids(sim: SimulatedMasks) -> SimulatedMasks:
+    """``sim`` (ids by descending score) renumbered by ascending score, stable (ties keep
+    their descending-order ids' order, as ``sort_by_score(..., descending=False)`` of the
+    same masks read back), with the provenance in the new order."""
+    if sim.masks.num_masks < 2:
+        return sim
+    order = torch.sort(sim.masks.scores, stable=True).indices  # (M,) old id - 1
+    masks = sort_by_score(sim.masks, descending=False)
+    return SimulatedMasks(masks, *(t[order.to(t.device)] for t in sim[1:]))
 
 
 class SimulatedSegmenter(Segmenter):
@@ -140,6 +152,9 @@ class SimulatedSegmenter(Segmenter):
         score_top: consistent: mean score of a perfect mask.
         score_iou_slope: consistent: score lost per unit of IoU lost.
         score_sigma: consistent: standard deviation of the score noise.
+        id_order: ``descending`` (default: id 1 the highest score) or ``ascending`` (id 1 the
+            lowest, the released OV-MAP code's numbering of CropFormer masks); only the ids
+            and the provenance's order change, never a pixel's mask.
 
     Example:
         >>> ids = torch.zeros(8, 8, dtype=torch.int64); ids[1:4, 1:4] = 3001; ids[5:8, 2:7] = 5001
@@ -194,8 +209,10 @@ class SimulatedSegmenter(Segmenter):
         score_top: float = 0.9,
         score_iou_slope: float = 0.5,
         score_sigma: float = 0.2,
+        id_order: str = "descending",
     ):
         where = "SimulatedSegmenter"
+        self.id_order = check_id_order(id_order)
         if errors not in ("iid", "consistent"):
             raise InputError(f"{where}: errors must be 'iid' or 'consistent'; got {errors!r}")
         per_frame = PER_FRAME_DEFAULTS[errors]
@@ -366,8 +383,12 @@ class SimulatedSegmenter(Segmenter):
             self._scene = _SceneErrors.build(scene, self)
 
     def cache_key(self) -> str:
-        """``simulated(boundary_prob=0.5,...,spurious_size_min=0.03)``: every hyperparameter."""
-        return format_cache_key(self.name, {k: getattr(self, k) for k in self._PARAMS})
+        """``simulated(boundary_prob=0.5,...,spurious_size_min=0.03)``: every hyperparameter
+        (``id_order`` only when it is not the default, so earlier caches stay valid)."""
+        params = {k: getattr(self, k) for k in self._PARAMS}
+        if self.id_order != "descending":
+            params["id_order"] = self.id_order
+        return format_cache_key(self.name, params)
 
     def __call__(self, frame: Frame) -> Masks2D:
         """Simulated masks of ``frame`` at its colour size; see ``segment_with_truth``."""
@@ -399,7 +420,7 @@ class SimulatedSegmenter(Segmenter):
 
         Returns:
             ``SimulatedMasks`` with ``Masks2D`` of size (H, W), M masks ordered by descending
-            score, and per-mask (M,) provenance.
+            score (ascending with ``id_order="ascending"``), and per-mask (M,) provenance.
 
         Raises:
             InputError: when the frame has no ``instance_ids``.
@@ -411,8 +432,14 @@ class SimulatedSegmenter(Segmenter):
                 f"frame {frame.index}: the simulated segmenter needs synthetic frames with "
                 "instance images (frame.instance_ids); got a frame without instance_ids"
             )
-        if self.errors == "consistent":
-            return self._segment_consistent(frame)
+        out = (
+            self._segment_consistent(frame)
+            if self.errors == "consistent"
+            else self._segment_iid(frame)
+        )
+        return out if self.id_order == "descending" else _ascending_ids(out)
+
+    def _segment_iid(self, frame: Frame) -> SimulatedMasks:
         gens = self._generators(frame.index)
         native = frame.instance_ids.to(torch.int64)  # (h, w)
         height, width = frame.color_size

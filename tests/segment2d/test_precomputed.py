@@ -313,3 +313,36 @@ def test_frames_without_score_files_warn_once_per_scene(tmp_path, caplog):
     message = records[0].getMessage()
     assert message.startswith(f"{folder}: 000010.png has no 000010.json score file")
     assert "score 1.0" in message
+
+
+def test_ascending_id_order_numbers_masks_as_the_released_get_cropformer(tmp_path):
+    """The released code's ``get_cropformer`` numbers masks 0..K-1 by ascending score (its
+    ``np.argsort``); ``id_order="ascending"`` gives that order (1..K here, 0 = none): the
+    same pixels, the ids reversed against the default. (Consistency with our reading of the
+    release; scripts/fidelity/ovmap_release.py runs the release itself.)"""
+    seg, folder = prepared(tmp_path, id_order="ascending")
+    labels = make_labels()
+    write_masks2d(folder, "000010", Masks2D(labels, torch.tensor([0.5, 0.9, 0.7])))
+    seg.prepare(make_scene())
+    out = seg(make_frame())
+    assert out.scores.tolist() == pytest.approx([0.5, 0.7, 0.9])
+    # file id 1 (0.5) -> 1, file id 3 (0.7) -> 2, file id 2 (0.9) -> 3
+    expected = torch.tensor([0, 1, 3, 2], dtype=torch.int32)[labels.long()]
+    assert torch.equal(out.labels, expected)
+    default, _ = prepared(tmp_path)
+    default.prepare(make_scene())
+    base = default(make_frame())
+    assert torch.equal(out.labels > 0, base.labels > 0)
+    assert out.scores.flip(0).tolist() == base.scores.tolist()
+
+
+def test_id_order_enters_the_cache_key_only_when_not_the_default():
+    assert (
+        PrecomputedSegmenter(id_order="descending").cache_key()
+        == PrecomputedSegmenter().cache_key()
+    )
+    assert "id_order" in PrecomputedSegmenter(id_order="ascending").cache_key()
+    with pytest.raises(
+        InputError, match=r"segmenter\.id_order must be one of descending, ascending"
+    ):
+        PrecomputedSegmenter(id_order="by_area")

@@ -290,3 +290,27 @@ def test_missing_instance_ids_raises():
 def test_bad_hyperparameters_raise(kwargs, message):
     with pytest.raises(InputError, match=message):
         SimulatedSegmenter(**kwargs)
+
+
+def test_ascending_id_order_renumbers_ids_and_provenance_only():
+    """``id_order="ascending"``: the same masks with ids by ascending score (the released
+    OV-MAP code's numbering), each mask keeping its pixels, score and provenance; the same
+    order ``PrecomputedSegmenter(id_order="ascending")`` gives the default masks read back."""
+    from ovmap.segment2d import sort_by_score
+
+    frame = make_frame()
+    base = SimulatedSegmenter(seed=3).segment_with_truth(frame)
+    up = SimulatedSegmenter(seed=3, id_order="ascending").segment_with_truth(frame)
+    assert up.masks.num_masks == base.masks.num_masks > 2
+    assert bool((up.masks.scores[1:] >= up.masks.scores[:-1]).all())
+    assert torch.equal(up.masks.labels, sort_by_score(base.masks, descending=False).labels)
+    for new in range(1, up.masks.num_masks + 1):  # the same mask under its new id
+        old = int(base.masks.labels[up.masks.labels == new][0])
+        assert torch.equal(up.masks.labels == new, base.masks.labels == old)
+        assert float(up.masks.scores[new - 1]) == float(base.masks.scores[old - 1])
+        for field in ("source_ids", "merged_ids", "split", "boundary_px"):
+            assert getattr(up, field)[new - 1] == getattr(base, field)[old - 1]
+    assert SimulatedSegmenter(id_order="descending").cache_key() == SimulatedSegmenter().cache_key()
+    assert "id_order" in SimulatedSegmenter(id_order="ascending").cache_key()
+    with pytest.raises(InputError, match="id_order"):
+        SimulatedSegmenter(id_order="random")
