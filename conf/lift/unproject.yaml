@@ -24,3 +24,10 @@ dbscan_min_fraction: 0.6  # pieces under this fraction of the mask's largest pie
 dbscan_fraction_scope: mask  # mask | frame (the released bug: the frame's first mask sets the cut)
 dbscan_noise_as_label: true  # the released code: noise can set the cut and is kept when largest
 dbscan_small_eps: null  # the released code: 0.5 for masks of <= 30 points (Replica branch only)
+# precision: float32 = ours (tensor ops on the frames' float32 values); float64 = the released
+# code's arithmetic (numpy float64 unprojection (u - cx) * d / fx, np.dot with the pose; the
+# attach then takes the points as float32, as its GPU kNN). depth_scale (with float64): the
+# depth images' units per metre (ScanNet 1000) so the depth is re-read as the release divides
+# its uint16 PNG (d / 1000.0); null = as given. experiment=ovmap_reference: float64, 1000.
+precision: float32
+depth_scale: null

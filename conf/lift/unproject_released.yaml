@@ -25,3 +25,10 @@ dbscan_min_fraction: 0.6
 dbscan_fraction_scope: mask
 dbscan_noise_as_label: true
 dbscan_small_eps: null
+# precision: float32 = ours (tensor ops on the frames' float32 values); float64 = the released
+# code's arithmetic (numpy float64 unprojection (u - cx) * d / fx, np.dot with the pose; the
+# attach then takes the points as float32, as its GPU kNN). depth_scale (with float64): the
+# depth images' units per metre (ScanNet 1000) so the depth is re-read as the release divides
+# its uint16 PNG (d / 1000.0); null = as given. experiment=ovmap_reference: float64, 1000.
+precision: float32
+depth_scale: null

@@ -31,6 +31,10 @@ FRACTION_SCOPES = ("mask", "frame")
 """Whose largest piece sets ``filter_frame_masks``' size cut: each mask's own, or (the released
 code's bug) the first mask of the frame that is clustered."""
 
+PRECISIONS = ("float32", "float64")
+"""How ``unproject_labels`` computes: float32 tensor ops (ours) or float64 numpy arithmetic in
+the released code's order (``(u - cx) · d / fx``, then ``np.dot`` with the pose)."""
+
 SMALL_MASK_POINTS = 30
 """Masks of at most this many points are clustered with ``small_eps`` when it is set (the
 released code: 0.5 m; reachable only with ``min_points`` < 30, its Replica setting 8)."""
@@ -325,19 +329,36 @@ class NearestFramePoint(NamedTuple):
     source: Tensor
 
 
-def unproject_labels(labels: Tensor, depth: Tensor, K: Tensor, cam_to_world: Tensor) -> FrameCloud:
+def unproject_labels(
+    labels: Tensor,
+    depth: Tensor,
+    K: Tensor,
+    cam_to_world: Tensor,
+    precision: str = "float32",
+    depth_scale: float | None = None,
+) -> FrameCloud:
     """Unprojects every pixel with valid depth, carrying the mask id under it (paper III-A).
 
     A pixel (u, v) with depth d becomes ``T · K⁻¹ · (u·d, v·d, d)``, pixel centres at integers.
+    ``precision="float64"`` computes it as the released code's ``camera2world`` does: in float64,
+    ``x = (u − cx) · d / fx``, ``y = (v − cy) · d / fy``, then ``np.dot((x, y, d, 1), Tᵀ)``
+    frame by frame (its arithmetic, so its voxel cells and 3 cm tests come out the same); with
+    ``depth_scale`` (the images' units per metre, ScanNet's 1000) the depth is first re-read
+    as ``round(d · scale) / scale`` in float64, the value the release gets from dividing its
+    uint16 PNG by 1000.0 (exact for depth stored in whole units: float32 holds them to well
+    under half a unit).
 
     Args:
         labels: (B, H, W) int mask label images, 0 = none, 1..M = mask.
         depth: (B, H, W) float metres, 0 = invalid (raw, synthetic or supplemented).
         K: (B, 3, 3) or (3, 3) intrinsics of ``depth``/``labels``.
         cam_to_world: (B, 4, 4) camera-to-world, OpenCV axes.
+        precision: ``float32`` (tensor ops in ``depth``'s dtype) or ``float64`` (the release's).
+        depth_scale: with ``float64``: units per metre the depth was stored in; None = as given.
 
     Returns:
-        ``FrameCloud`` of the B frames' valid pixels, on ``depth``'s device and dtype.
+        ``FrameCloud`` of the B frames' valid pixels, on ``depth``'s device; in ``depth``'s
+        dtype, or float64 with ``precision="float64"``.
 
     Example:
         >>> K = torch.tensor([[1.0, 0, 0], [0, 1.0, 0], [0, 0, 1]])
@@ -346,11 +367,55 @@ def unproject_labels(labels: Tensor, depth: Tensor, K: Tensor, cam_to_world: Ten
         ([[0.0, 0.0, 1.0], [2.0, 0.0, 2.0]], [0, 2])
     """
     _check_images(labels, depth)
+    if precision not in PRECISIONS:
+        raise InputError(f"precision must be one of {', '.join(PRECISIONS)}; got {precision!r}")
+    if depth_scale is not None and not (math.isfinite(depth_scale) and depth_scale > 0):
+        raise InputError(f"depth_scale must be a positive number or None; got {depth_scale!r}")
+    if precision == "float64":
+        return _unproject_labels_float64(labels, depth, K, cam_to_world, depth_scale)
     world = unproject_depth(depth, K, cam_to_world)  # (B, H, W, 3)
     frame, v, u = (depth > 0).nonzero(as_tuple=True)  # (P,) raster order per frame
     w = depth.shape[2]
     return FrameCloud(
         world[frame, v, u], frame, v * w + u, depth[frame, v, u], labels[frame, v, u].long()
+    )
+
+
+def _unproject_labels_float64(
+    labels: Tensor, depth: Tensor, K: Tensor, cam_to_world: Tensor, depth_scale: float | None
+) -> FrameCloud:
+    """``unproject_labels`` in float64 numpy, in the released ``camera2world``'s order."""
+    b, w = depth.shape[0], depth.shape[2]
+    d = depth.detach().cpu().numpy().astype(np.float64)  # (B, H, W)
+    if depth_scale is not None:
+        d = np.round(d * depth_scale) / depth_scale
+    k = K.detach().cpu().numpy().astype(np.float64)
+    k = np.broadcast_to(k, (b, 3, 3)) if k.ndim == 2 else k
+    pose = cam_to_world.detach().cpu().numpy().astype(np.float64)  # (B, 4, 4)
+    frame, v, u = np.nonzero(d > 0)  # (P,) raster order per frame
+    z = d[frame, v, u]
+    xyz = np.empty((z.shape[0], 3), dtype=np.float64)
+    bounds = np.searchsorted(frame, np.arange(b + 1))
+    for i in range(b):
+        lo, hi = bounds[i], bounds[i + 1]
+        if lo == hi:
+            continue
+        fx, fy, cx, cy = k[i, 0, 0], k[i, 1, 1], k[i, 0, 2], k[i, 1, 2]
+        cam = np.ones((hi - lo, 4), dtype=np.float64)
+        cam[:, 0] = (u[lo:hi].astype(np.float64) - cx) * z[lo:hi] / fx
+        cam[:, 1] = (v[lo:hi].astype(np.float64) - cy) * z[lo:hi] / fy
+        cam[:, 2] = z[lo:hi]
+        xyz[lo:hi] = np.dot(cam, np.transpose(pose[i]))[:, :3]
+    device = depth.device
+    frame_t = torch.from_numpy(frame.astype(np.int64)).to(device)
+    v_t = torch.from_numpy(v.astype(np.int64)).to(device)
+    u_t = torch.from_numpy(u.astype(np.int64)).to(device)
+    return FrameCloud(
+        torch.from_numpy(xyz).to(device),
+        frame_t,
+        v_t * w + u_t,
+        torch.from_numpy(z).to(device),
+        labels[frame_t, v_t, u_t].long(),
     )
 
 
@@ -630,6 +695,8 @@ def lift_masks_by_unprojection(
     smooth_k: int = 0,
     mask_filter: MaskFilter | None = None,
     drop_unlabelled: bool = False,
+    precision: str = "float32",
+    depth_scale: float | None = None,
 ) -> LiftedMasks:
     """Lifts 2D masks by unprojecting the pixels and attaching P's points to them (paper III-A).
 
@@ -654,6 +721,11 @@ def lift_masks_by_unprojection(
         smooth_k: kNN label smoothing inside each frame (released: 20); 0 = off.
         mask_filter: the released size/height/DBSCAN cleanup (``MaskFilter()``); None = off.
         drop_unlabelled: remove unlabelled pixel points before attaching.
+        precision: ``float32`` or ``float64`` (``unproject_labels``: the released code's
+            float64 unprojection; the voxel cells, kNN smoothing, median and DBSCAN then see
+            float64 points, and the attach takes them rounded to float32, as the release
+            uploads them to its GPU nearest-neighbour search).
+        depth_scale: with ``float64``: the depth images' units per metre (``unproject_labels``).
 
     Returns:
         ``LiftedMasks`` as ``lift_masks_by_projection`` gives them: pixel counts of the 2D masks,
@@ -671,7 +743,7 @@ def lift_masks_by_unprojection(
         raise InputError(f"radius must be > 0 metres; got {radius}")
     if isinstance(smooth_k, bool) or not isinstance(smooth_k, int) or smooth_k < 0:
         raise InputError(f"smooth_k must be an int >= 0 (0 = off); got {smooth_k!r}")
-    cloud = unproject_labels(labels, depth, K, cam_to_world)
+    cloud = unproject_labels(labels, depth, K, cam_to_world, precision, depth_scale)
     if voxel_size is not None:
         cloud = voxelize_frame_cloud(cloud, voxel_size)
     if smooth_k:
@@ -680,6 +752,8 @@ def lift_masks_by_unprojection(
         cloud = cloud._replace(label=filter_frame_masks(cloud, **mask_filter._asdict()))
     if drop_unlabelled:
         cloud = cloud.select(cloud.label > 0)
+    if precision == "float64":  # the release's GPU kNN takes float32 coordinates
+        cloud = cloud._replace(xyz=cloud.xyz.to(torch.float32), depth=cloud.depth.to(torch.float32))
     near = attach_to_scene(points, cloud, K, cam_to_world, tuple(labels.shape[1:]), radius)
     lab = cloud.label[near.source]
     keep = lab > 0

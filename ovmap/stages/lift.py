@@ -9,6 +9,7 @@ into the merge tree's leaves, each group carrying its mask's ``BestView``.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import torch
@@ -21,6 +22,7 @@ from ovmap.ops.image import resample_labels
 from ovmap.ops.lift import (
     FRACTION_SCOPES,
     MEDIAN_OF,
+    PRECISIONS,
     LiftedMasks,
     MaskFilter,
     keep_masks,
@@ -228,6 +230,13 @@ class UnprojectLiftStage(_BatchLift):
             the largest is found, and is kept when it is the largest.
         dbscan_small_eps: DBSCAN radius of masks of at most 30 points (released: 0.5; only
             reachable with ``dbscan_min_points`` < 30); None = ``dbscan_eps`` for all.
+        precision: ``float32`` (ours: tensor ops on the frames' float32 values) or ``float64``
+            (the released code's arithmetic: numpy float64 unprojection, so the voxel cells,
+            kNN-20, median and DBSCAN see the release's points; the attach takes them as
+            float32, as the release's GPU kNN does; ``ovmap.ops.lift.unproject_labels``).
+        depth_scale: with ``float64``: the depth images' units per metre (ScanNet 1000), so the
+            float32 depth is re-read as the release reads its uint16 PNG (``d / 1000.0``);
+            None = the float32 depth as it is.
     """
 
     def __init__(
@@ -249,7 +258,17 @@ class UnprojectLiftStage(_BatchLift):
         dbscan_fraction_scope: str = "mask",
         dbscan_noise_as_label: bool = True,
         dbscan_small_eps: float | None = None,
+        precision: str = "float32",
+        depth_scale: float | None = None,
     ):
+        if precision not in PRECISIONS:
+            raise InputError(
+                f"lift.precision must be one of {', '.join(PRECISIONS)}; got {precision!r}"
+            )
+        if depth_scale is not None and not (math.isfinite(depth_scale) and depth_scale > 0):
+            raise InputError(f"lift.depth_scale must be > 0 or null; got {depth_scale!r}")
+        self.precision = precision
+        self.depth_scale = None if depth_scale is None else float(depth_scale)
         if not radius > 0:
             raise InputError(f"lift.radius must be > 0 metres; got {radius}")
         if voxel_size is not None and not voxel_size > 0:
@@ -317,6 +336,8 @@ class UnprojectLiftStage(_BatchLift):
             smooth_k=self.smooth_k,
             mask_filter=self.mask_filter,
             drop_unlabelled=self.drop_unlabelled,
+            precision=self.precision,
+            depth_scale=self.depth_scale,
         )
 
 

@@ -531,3 +531,69 @@ def test_empty_inputs():
         voxel_size=0.03, smooth_k=20, mask_filter=MaskFilter(), drop_unlabelled=True,
     )  # fmt: skip
     assert out.num_masks == 0
+
+
+def _release_camera2world(depth_mm, k, pose):
+    """The released ``camera2world`` as we read it (utils/depth_pc_util.py): uint16 depth / 1000
+    in float64, raster order, ``(u - cx) * d / fx``, ``np.dot`` with the pose's transpose.
+    (Consistency with our reading; scripts/fidelity/ovmap_release.py runs the release itself.)"""
+    h, w = depth_mm.shape
+    x, y = np.meshgrid(np.linspace(0, w - 1, w), np.linspace(0, h - 1, h))
+    uvd = np.stack([x, y, depth_mm / 1000.0], axis=-1).reshape(-1, 3)
+    uvd = uvd[uvd[:, 2] != 0]
+    pts = np.ones((uvd.shape[0], 4))
+    pts[:, 0] = (uvd[:, 0] - k[0, 2]) * uvd[:, 2] / k[0, 0]
+    pts[:, 1] = (uvd[:, 1] - k[1, 2]) * uvd[:, 2] / k[1, 1]
+    pts[:, 2] = uvd[:, 2]
+    return np.dot(pts, np.transpose(pose))[:, :3]
+
+
+def test_float64_unprojection_is_the_released_arithmetic_bit_for_bit():
+    g = np.random.default_rng(4)
+    depth_mm = g.integers(300, 4000, size=(2, *SIZE)).astype(np.uint16)
+    depth_mm[g.random(depth_mm.shape) < 0.2] = 0
+    depth = torch.from_numpy(depth_mm.astype(np.float32) / np.float32(1000))  # as the loaders
+    labels = torch.from_numpy(g.integers(0, 4, size=(2, *SIZE)).astype(np.int32))
+    poses = _poses()
+    k = torch.tensor([[577.59, 0, 318.9], [0, 578.73, 242.68], [0, 0, 1]])
+    cloud = unproject_labels(labels, depth, k, poses, precision="float64", depth_scale=1000)
+    assert cloud.xyz.dtype == torch.float64 and cloud.depth.dtype == torch.float64
+    for b in range(2):
+        want = _release_camera2world(depth_mm[b], k.double().numpy(), poses[b].double().numpy())
+        got = cloud.xyz[cloud.frame == b].numpy()
+        assert np.array_equal(got, want)  # bit for bit, not merely close
+        assert np.array_equal(
+            cloud.depth[cloud.frame == b].numpy(), depth_mm[b][depth_mm[b] > 0] / 1000.0
+        )
+    # Without the scale the float32 depth is taken as it is (off by float32 rounding), and the
+    # float32 path agrees with both to float32 precision.
+    loose = unproject_labels(labels, depth, k, poses, precision="float64")
+    assert not torch.equal(loose.xyz, cloud.xyz)
+    f32 = unproject_labels(labels, depth, k, poses)
+    assert f32.xyz.dtype == torch.float32 and torch.equal(f32.pixel, cloud.pixel)
+    assert torch.equal(f32.label, cloud.label)
+    assert torch.allclose(f32.xyz.double(), cloud.xyz, atol=2e-6)
+
+
+def test_float64_lift_attaches_like_float32_here_and_refuses_bad_settings():
+    points, labels, depth, poses = _scene(seed=3)
+    a = lift_masks_by_unprojection(points, labels, depth, K, poses, voxel_size=0.03, smooth_k=4)
+    b = lift_masks_by_unprojection(
+        points, labels, depth, K, poses, voxel_size=0.03, smooth_k=4, precision="float64"
+    )
+    assert b.point_idx.dtype == torch.int64 and b.mask_idx.numel() > 0
+    assert a.point_idx.shape[0] == pytest.approx(b.point_idx.shape[0], rel=0.05)
+    with pytest.raises(InputError, match="precision"):
+        unproject_labels(labels, depth, K, poses, precision="float16")
+    with pytest.raises(InputError, match="depth_scale"):
+        unproject_labels(labels, depth, K, poses, precision="float64", depth_scale=0)
+
+
+def test_lift_stage_checks_precision_and_depth_scale():
+    from ovmap.stages.lift import UnprojectLiftStage
+
+    assert UnprojectLiftStage(precision="float64", depth_scale=1000).precision == "float64"
+    with pytest.raises(InputError, match=r"lift\.precision must be one of float32, float64"):
+        UnprojectLiftStage(precision="double")
+    with pytest.raises(InputError, match=r"lift\.depth_scale"):
+        UnprojectLiftStage(precision="float64", depth_scale=-1.0)
