@@ -5,8 +5,10 @@ A drop-in for ScanNet's Segmentator tool::
     ovmap-superpoints scene0000_00_vh_clean_2.ply --k-thresh 0.01 --seg-min-verts 20
     # → scene0000_00_vh_clean_2.0.010000.segs.json next to the mesh
 
-``--k-thresh`` defaults to OV-MAP's 0.05 (ScanNet's released files used 0.01). ``--out`` may not
-be the mesh itself.
+``--k-thresh`` defaults to OV-MAP's 0.05 (ScanNet's released files used 0.01). ``--tie-order
+std_sort`` orders edges of equal weight as the tool's ``std::sort`` (built with g++) does, so the
+file equals the tool's on meshes with exact ties too; the default ``stable`` keeps face order.
+``--out`` may not be the mesh itself.
 """
 
 from __future__ import annotations
@@ -22,7 +24,7 @@ import torch
 from eval.io import same_file
 from ovmap.data.segs import write_segs_json
 from ovmap.errors import InputError, OvmapError
-from ovmap.ops.superpoints import segment_mesh
+from ovmap.ops.superpoints import TIE_ORDERS, segment_mesh
 from ovmap.utils.cli import fail
 
 PROG = "ovmap-superpoints"
@@ -87,6 +89,13 @@ def _parser() -> argparse.ArgumentParser:
         "--seg-min-verts", type=int, default=20, help="minimum segment size (default 20)"
     )
     parser.add_argument(
+        "--tie-order",
+        choices=TIE_ORDERS,
+        default="stable",
+        help="order of edges of equal weight: stable (face order, default) or std_sort "
+        "(libstdc++'s std::sort, as the Segmentator built with g++)",
+    )
+    parser.add_argument(
         "--out",
         type=Path,
         default=None,
@@ -114,7 +123,9 @@ def main(argv: list[str] | None = None) -> int:
         t0 = time.perf_counter()
         points, faces = read_mesh(args.mesh)
         t1 = time.perf_counter()
-        seg = segment_mesh(points, faces, args.k_thresh, args.seg_min_verts)
+        seg = segment_mesh(
+            points, faces, args.k_thresh, args.seg_min_verts, tie_order=args.tie_order
+        )
         t2 = time.perf_counter()
         write_segs_json(out, seg, scene_id_of(args.mesh), args.k_thresh, args.seg_min_verts)
     except OvmapError as exc:

@@ -146,3 +146,28 @@ def test_cli_refuses_out_that_is_the_mesh(tmp_path, capsys, bad_input_matrix, ho
     )
     assert captured.out == "" and mesh.read_bytes() == before
     bad_input_matrix.passed(row, "clear")
+
+
+def test_cli_tie_order(tmp_path, capsys):
+    n = 8
+    i, j = np.meshgrid(np.arange(n), np.arange(n), indexing="ij")
+    z = np.random.default_rng(8).integers(
+        0, 2, n * n
+    )  # a terraced floor: many exactly tied edge weights
+    points = np.stack([i.reshape(-1), j.reshape(-1), z], 1).astype(np.float32) * np.float32(0.02)
+    c = (np.arange(n - 1)[:, None] * n + np.arange(n - 1)[None, :]).reshape(-1)  # cell corners
+    faces = np.concatenate([np.stack([c, c + n, c + 1], 1), np.stack([c + 1, c + n, c + n + 1], 1)])
+    mesh = _write_ply(tmp_path / "terraced.ply", points, faces)
+    segs = {}
+    for tie_order in ("stable", "std_sort"):
+        out = tmp_path / f"{tie_order}.segs.json"
+        args = [str(mesh), "--seg-min-verts", "3", "--tie-order", tie_order, "--out", str(out)]
+        assert main(args) == 0
+        segs[tie_order] = read_segs_json(out, num_points=n * n).tolist()
+        expected = segment_mesh(
+            torch.from_numpy(points), torch.from_numpy(faces), 0.05, 3, tie_order=tie_order
+        )
+        assert segs[tie_order] == expected.tolist()
+    assert segs["stable"] != segs["std_sort"]
+    assert main([str(mesh), "--tie-order", "sorted"]) == 2
+    assert "invalid choice: 'sorted'" in capsys.readouterr().err

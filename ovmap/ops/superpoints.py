@@ -24,12 +24,17 @@ Arithmetic runs in the points' dtype, op for op as the tool writes it (float32 p
 tool's float32 weights bit for bit; the vertex-normal mean is its running ``lerp``, which a
 sum / count would not round alike). Where we differ from the C++ tool:
 
-* **Ties (our tie rule).** The tool sorts with ``std::sort``, which is not stable, so the order
-  of edges of exactly equal weight is whatever its introsort leaves. We sort stably: equal
-  weights keep face order (edge ``3 f + j``). Our output is the tool's with ``std::stable_sort``.
+* **Ties.** The tool sorts with ``std::sort``, which is not stable: the order of edges of
+  exactly equal weight is whatever its introsort leaves. ``tie_order`` says which order we take.
+  ``"stable"`` (the default) sorts stably: equal weights keep face order (edge ``3 f + j``), the
+  tool's output had it used ``std::stable_sort``. ``"std_sort"`` replays GCC libstdc++'s
+  ``std::sort`` move for move (``ovmap.ops.stdsort``), which gives the tool's own output as
+  built with g++ for float32 points (whose weights are the tool's bit for bit; a binary built
+  against libc++ or MSVC's library orders ties otherwise).
   Edges of equal weight are mostly the two copies of one shared edge, whose order changes the
-  root ids but not the partition; on meshes with many exactly flat regions (synthetic scenes)
-  distinct edges tie too, and partitions can differ from ``std::sort``'s.
+  root ids but not the partition; on meshes with exactly flat regions (ScanNet's scans have a
+  few, synthetic scenes many) distinct edges tie too, and partitions can differ (reported: 3-4
+  of some 350 segments per ScanNet scene).
 * **Degenerate faces** (zero area) give NaN normals in the tool, which poison the vertex normals
   and leave ``std::sort``'s order undefined. Here such a face adds no normal (and is not counted
   in the mean); its edges are kept. A zero-length edge (two vertices at the same place) is never
@@ -53,6 +58,9 @@ from torch import Tensor
 
 from ovmap.errors import InputError
 from ovmap.ops.scatter import scatter_min
+from ovmap.ops.stdsort import std_sort_order
+
+TIE_ORDERS = ("stable", "std_sort")
 
 _NO_FACES = (
     "superpoints=felzenszwalb needs a mesh with faces; this scene has a bare cloud (no faces)"
@@ -342,11 +350,12 @@ def segment_mesh(
     k_thresh: float = 0.05,
     seg_min_verts: int = 20,
     relabel: bool = False,
+    tie_order: str = "stable",
 ) -> Tensor:
     """Felzenszwalb superpoints of a mesh on its vertex normals, as ScanNet's Segmentator.
 
     See the module docstring for the algorithm and where it may differ from the C++ tool
-    (ties among exactly equal weights are broken by face order here: a stable sort).
+    (the order of edges of exactly equal weight: ``tie_order``).
 
     Args:
         points: (N, 3) float32 (like the tool) or float64 mesh vertices, metres.
@@ -356,6 +365,8 @@ def segment_mesh(
         seg_min_verts: segments smaller than this are merged into a neighbour.
         relabel: False (default, ScanNet-compatible): each vertex gets its segment's root vertex
             index, like ``segIndices``; True: contiguous ids 0..S-1 in order of first appearance.
+        tie_order: the order of edges of equal weight: ``"stable"`` keeps face order;
+            ``"std_sort"`` is libstdc++'s ``std::sort`` order, the tool's as built with g++.
 
     Returns:
         (N,) int64 segment id per vertex, on ``points``' device. Vertices without faces are
@@ -377,10 +388,12 @@ def segment_mesh(
         raise InputError(f"k_thresh must be a finite number >= 0; got {k_thresh!r}")
     if isinstance(seg_min_verts, bool) or not isinstance(seg_min_verts, int) or seg_min_verts < 0:
         raise InputError(f"seg_min_verts must be an int >= 0; got {seg_min_verts!r}")
+    if tie_order not in TIE_ORDERS:
+        raise InputError(f"tie_order must be one of {', '.join(TIE_ORDERS)}; got {tie_order!r}")
     p, normals = _normals_np(points, faces)
     face_np = np.ascontiguousarray(faces.detach().cpu().numpy())
     a, b, w = _edges_numba(np.ascontiguousarray(p), face_np, normals)  # (3F,) each
-    order = np.argsort(w, kind="stable")  # ties keep face order: our tie rule
+    order = np.argsort(w, kind="stable") if tie_order == "stable" else std_sort_order(w)
     roots = _felzenszwalb_roots(
         p.shape[0], a[order], b[order], w[order], w.dtype.type(k_thresh), int(seg_min_verts)
     )

@@ -10,7 +10,7 @@ from torch import Tensor
 
 from ovmap.data.types import Scene
 from ovmap.errors import InputError
-from ovmap.ops.superpoints import relabel_segments, segment_cloud, segment_mesh
+from ovmap.ops.superpoints import TIE_ORDERS, relabel_segments, segment_cloud, segment_mesh
 
 SUPERPOINT_METHODS = ("felzenszwalb", "felzenszwalb_cloud", "precomputed", "none")
 
@@ -50,6 +50,9 @@ class SuperpointStage:
         knn: neighbours per point of ``felzenszwalb_cloud``'s graph and normals.
         colour_weight: ``felzenszwalb_cloud`` only: weight of the colour difference added to
             each edge (``segment_cloud``); 0 = normals alone.
+        tie_order: ``felzenszwalb`` only: the order of edges of exactly equal weight.
+            ``stable`` keeps face order; ``std_sort`` is GCC libstdc++'s ``std::sort`` order, so
+            the segments equal the Segmentator binary's (built with g++) on ties too.
 
     Raises:
         InputError: unknown method (the message lists the valid ones) or bad parameters.
@@ -72,6 +75,7 @@ class SuperpointStage:
         seg_min_verts: int = 20,
         knn: int = 16,
         colour_weight: float = 0.0,
+        tie_order: str = "stable",
     ):
         if method not in SUPERPOINT_METHODS:
             raise InputError(
@@ -97,7 +101,12 @@ class SuperpointStage:
             raise InputError(
                 f"superpoints.colour_weight must be a finite number >= 0; got {colour_weight!r}"
             )
+        if tie_order not in TIE_ORDERS:
+            raise InputError(
+                f"superpoints.tie_order must be one of {', '.join(TIE_ORDERS)}; got {tie_order!r}"
+            )
         self.colour_weight = float(colour_weight)
+        self.tie_order = tie_order
         self.method = method
         self.k_thresh = float(k_thresh)
         self.seg_min_verts = seg_min_verts
@@ -123,7 +132,12 @@ class SuperpointStage:
                     path=scene.meta.get("mesh"),
                 )
             return segment_mesh(
-                scene.points, scene.faces, self.k_thresh, self.seg_min_verts, relabel=True
+                scene.points,
+                scene.faces,
+                self.k_thresh,
+                self.seg_min_verts,
+                relabel=True,
+                tie_order=self.tie_order,
             )
         if self.method == "felzenszwalb_cloud":
             return segment_cloud(
@@ -147,5 +161,5 @@ class SuperpointStage:
         return (
             f"SuperpointStage(method={self.method!r}, k_thresh={self.k_thresh}, "
             f"seg_min_verts={self.seg_min_verts}, knn={self.knn}, "
-            f"colour_weight={self.colour_weight})"
+            f"colour_weight={self.colour_weight}, tie_order={self.tie_order!r})"
         )

@@ -491,3 +491,101 @@ def test_segment_cloud_colour_weight_cuts_a_flat_surface_where_its_colour_change
         segment_cloud(pts, 8, colour_weight=0.5)
     with pytest.raises(InputError, match="colour_weight"):
         SuperpointStage("felzenszwalb_cloud", colour_weight=-1.0)
+
+
+# --------------------------------------------------------------------------- tie order
+
+
+def _terraced_grid(n, heights):
+    """An n × n grid of 2 cm cells whose vertices stand at height 0 or 2 cm (``heights``, one
+    digit per vertex): float32 like the tool's, many exactly equal edge weights."""
+    i, j = np.meshgrid(np.arange(n), np.arange(n), indexing="ij")
+    z = np.array([int(c) for c in heights])
+    points = np.stack([i.reshape(-1), j.reshape(-1), z], 1).astype(np.float32) * np.float32(0.02)
+    c = (np.arange(n - 1)[:, None] * n + np.arange(n - 1)[None, :]).reshape(-1)  # cell corners
+    faces = np.concatenate([np.stack([c, c + n, c + 1], 1), np.stack([c + 1, c + n, c + n + 1], 1)])
+    return torch.from_numpy(points), torch.from_numpy(faces)
+
+
+# segIndices of ScanNet's Segmentator (segmentator.cpp at ScanNet/ScanNet 3830fce, built with
+# g++ 12.2.0 at -O0 as its Makefile does, and at -O2: the same) on these meshes written as
+# binary PLY, kThresh 0.05: (n, heights, segMinVerts) → the tool's segIndices.
+SEGMENTATOR_OUTPUT = {
+    (6, "111111100001100101001000101001111111", 2): (
+        "1 1 3 3 3 17 12 12 3 9 9 17 12 12 20 20 22 17 24 20 20 32 22 22 24 32 32 32 34 34 24 32 "
+        "32 34 34 34"
+    ),
+    (8, "1001001111001000001010100000111000010101011010101000001011000100", 3): (
+        "2 2 2 2 25 25 25 25 2 2 25 25 25 25 22 22 25 25 25 25 25 22 22 30 25 25 25 25 25 22 30 "
+        "30 25 25 25 25 57 30 57 57 25 25 57 57 57 57 57 55 50 50 50 57 57 57 55 55 50 57 57 57 "
+        "57 57 55 55"
+    ),
+}
+TERRACED_8 = next(heights for n, heights, _ in SEGMENTATOR_OUTPUT if n == 8)
+
+
+@pytest.mark.parametrize("case", sorted(SEGMENTATOR_OUTPUT))
+def test_segment_mesh_std_sort_equals_the_segmentator_binary_on_ties(case):
+    """Fidelity: the tool's own output (recorded), which the stable tie order misses here."""
+    n, heights, seg_min_verts = case
+    points, faces = _terraced_grid(n, heights)
+    tool = [int(x) for x in SEGMENTATOR_OUTPUT[case].split()]
+    ours = segment_mesh(points, faces, 0.05, seg_min_verts, tie_order="std_sort")
+    assert ours.tolist() == tool
+    stable = segment_mesh(points, faces, 0.05, seg_min_verts)
+    assert not _same_partition(stable.tolist(), tool)
+
+
+def _check_valid_partition(seg, faces, seg_min_verts):
+    """Each segment is named by a vertex of its own, is connected and has seg_min_verts or more
+    vertices (the mesh is connected)."""
+    seg = seg.tolist()
+    assert all(seg[r] == r for r in set(seg))
+    neighbours = {v: set() for v in range(len(seg))}
+    for a, b, c in faces.tolist():
+        for u, v in ((a, b), (a, c), (b, c)):
+            neighbours[u].add(v)
+            neighbours[v].add(u)
+    for root in set(seg):
+        members = {v for v, s in enumerate(seg) if s == root}
+        reached, todo = {root}, [root]
+        while todo:
+            for v in neighbours[todo.pop()] & members - reached:
+                reached.add(v)
+                todo.append(v)
+        assert reached == members and len(members) >= seg_min_verts
+
+
+def test_segment_mesh_tie_orders_give_different_valid_partitions():
+    points, faces = _terraced_grid(8, TERRACED_8)
+    stable = segment_mesh(points, faces, 0.05, 3)
+    std_sort = segment_mesh(points, faces, 0.05, 3, tie_order="std_sort")
+    assert not _same_partition(stable.tolist(), std_sort.tolist())
+    for seg in (stable, std_sort):
+        _check_valid_partition(seg, faces, 3)
+    with pytest.raises(InputError, match="tie_order must be one of stable, std_sort; got 'sorted'"):
+        segment_mesh(points, faces, tie_order="sorted")
+
+
+def test_stage_and_config_tie_order():
+    from hydra import compose, initialize_config_dir
+
+    from ovmap.config import CONF_DIR, build, register_configs
+    from ovmap.stages.superpoints import SuperpointStage
+
+    points, faces = _terraced_grid(8, TERRACED_8)
+    scene = _scene(points, faces)
+    ids = SuperpointStage(seg_min_verts=3, tie_order="std_sort")(scene)
+    roots = segment_mesh(points, faces, 0.05, 3, tie_order="std_sort")
+    assert ids.tolist() == relabel_segments(roots).tolist()
+    assert "tie_order='stable'" in repr(SuperpointStage())
+    register_configs()
+    with initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):
+        default = compose("config", ["experiment=ovmap_paper"])
+        bogus = compose("config", ["experiment=ovmap_paper", "superpoints.tie_order=bogus"])
+    assert default.superpoints.tie_order == "stable"
+    assert build(default.superpoints, "superpoints").tie_order == "stable"
+    with pytest.raises(
+        InputError, match=r"superpoints\.tie_order must be one of stable, std_sort; got 'bogus'"
+    ):
+        build(bogus.superpoints, "superpoints")
