@@ -121,7 +121,8 @@ class CachingDepth(SceneCache):
     """Wraps a depth stage; the synthetic depth of each frame is cached per scene.
 
     The folder key hashes the prepared cloud's coordinates and the stage's ``cache_key()``
-    (spacing, splat settings, normals); a frame's file name carries a hash of its intrinsics
+    (spacing, splat settings, normals; or the dense cloud's settings and fused frames; the
+    millimetre rounding when on); a frame's file name carries a hash of its intrinsics
     and pose and its size, so a moved camera misses. Raw depth is never cached (``raw`` mode
     opens no folder), nor is a call with a cloud other than the one ``prepare`` saw.
 
@@ -152,7 +153,7 @@ class CachingDepth(SceneCache):
             scene.name,
             f"depth-{key.hexdigest()[:12]}",
             f"cloud sha1 {cloud.hexdigest()} ({scene.num_points} points); "
-            f"(spacing, splat_scale, close, normals, max_radius_px[, CPU kernel]) = {settings}",
+            f"{self.inner.cache_key_legend()} = {settings}",
         )
         self._points = scene.points
 
