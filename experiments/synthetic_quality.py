@@ -39,7 +39,7 @@ from eval import evaluate, get_benchmark  # noqa: E402
 from ovmap.config import CONF_DIR, register_configs  # noqa: E402
 from ovmap.data.scannet import ScanNetDataset  # noqa: E402
 from ovmap.run import eval_scene_of  # noqa: E402
-from ovmap.segment2d import PrecomputedSegmenter  # noqa: E402
+from ovmap.segment2d import PrecomputedSegmenter, with_id_order  # noqa: E402
 from ovmap.segment2d.frame_cache import CachedFrameSource, CachedSegmenter, write_frame_cache  # noqa: E402
 from ovmap.synthetic import make_synthetic_scene  # noqa: E402
 from ovmap.testing import upscale_colour, write_scannet_scene  # noqa: E402
@@ -49,9 +49,28 @@ from ovmap.testing.writers import write_scene_masks  # noqa: E402
 CONFIGS: dict[str, tuple[list[str], str]] = {
     "ovmap_paper": (
         ["experiment=ovmap_paper"],
-        "the paper's pipeline (projection lift, eq. 1 depth)",
+        "the paper as written, the release where it is silent (issue 27: unproject lift with "
+        "the released cleanup, eq. 1 depth, kNN-80 post)",
     ),
     "ovmap_reference": (["experiment=ovmap_reference"], "the released code's settings"),
+    "ovmap_plus": (
+        ["experiment=ovmap_plus"],
+        "ovmap's own choices (projection lift, DBSCAN post, OR 0.1, support_retention scores)",
+    ),
+    "plus_paper_lift": (
+        ["experiment=ovmap_plus", "lift=unproject_released"],
+        "ovmap_plus with the paper's lift (unproject + the released cleanup)",
+    ),
+    "plus_paper_lift_post": (
+        [
+            "experiment=ovmap_plus",
+            "lift=unproject_released",
+            "postprocess.dbscan_eps=null",
+            "postprocess.knn_smoothing_k=80",
+            "postprocess.knn_rule=released",
+        ],
+        "ovmap_plus with the paper's lift and post-processing (kNN-80, no DBSCAN split)",
+    ),
     "baseline_sam3d": (["experiment=baseline_sam3d"], "SAM3D as released (no ensemble)"),
     "baseline_sam3d_ensemble": (
         ["experiment=baseline_sam3d_ensemble"],
@@ -63,24 +82,11 @@ CONFIGS: dict[str, tuple[list[str], str]] = {
     ),
     "lift_unproject": (
         ["experiment=ovmap_paper", "lift=unproject"],
-        "the paper's lift: pixels unprojected, scene points 1-NN within 3 cm",
+        "ovmap_paper with the bare unprojection: no per-frame cleanup, float32",
     ),
     "lift_projection": (
         ["experiment=ovmap_paper", "lift=projection"],
-        "our lift: P projected, depth test 3 cm (= ovmap_paper)",
-    ),
-    "lift_unproject_released": (
-        ["experiment=ovmap_paper", "lift=unproject_released"],
-        "the paper's lift with the released per-frame cleanup",
-    ),
-    "reference_paper_post": (
-        [
-            "experiment=ovmap_reference",
-            "postprocess.dbscan_eps=0.1",
-            "postprocess.knn_smoothing_k=0",
-            "postprocess.knn_rule=majority",
-        ],
-        "ovmap_reference with the paper pipeline's post-processing (DBSCAN split, no kNN-80)",
+        "ovmap_paper with our lift: P projected, depth test 3 cm",
     ),
     "depth_fill_holes": (
         ["experiment=ovmap_paper", "depth.rule=fill_holes"],
@@ -89,6 +95,14 @@ CONFIGS: dict[str, tuple[list[str], str]] = {
     "abl_no_superpoints": (["experiment=abl_no_superpoints"], "every point votes alone"),
     "abl_depth_raw": (["experiment=abl_depth_raw"], "paper Table III: raw depth"),
     "abl_depth_synthetic": (["experiment=abl_depth_synthetic"], "paper Table III: synthetic"),
+    "reference_depth_raw": (
+        ["experiment=ovmap_reference", "depth=raw"],
+        "Table III under ovmap_reference: raw depth",
+    ),
+    "reference_depth_synthetic": (
+        ["experiment=ovmap_reference", "depth=synthetic"],
+        "Table III under ovmap_reference: synthetic depth (the release's source)",
+    ),
     "frame_baseline": (["experiment=frame_baseline"], "each frame's masks, no merging"),
 }
 THRESHOLDS = [0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9]
@@ -156,8 +170,8 @@ def score(overrides: list[str], scenes) -> dict:
     t0 = time.perf_counter()
 
     def gen():
-        for scene, segmenter in scenes:
-            imap = pipeline.run(scene, segmenter)
+        for scene, segmenter in scenes:  # the cached masks in the config's id order
+            imap = pipeline.run(scene, with_id_order(segmenter, cfg.segmenter.id_order))
             yield eval_scene_of(imap, scene.gt.instance_ids, cfg.eval.uniform_scores)
 
     result = evaluate(gen(), get_benchmark(cfg.eval.benchmark, base=cfg.eval.base)).summary()

@@ -28,6 +28,6 @@ dbscan_small_eps: null  # the released code: 0.5 for masks of <= 30 points (Repl
 # code's arithmetic (numpy float64 unprojection (u - cx) * d / fx, np.dot with the pose; the
 # attach then takes the points as float32, as its GPU kNN). depth_scale (with float64): the
 # depth images' units per metre (ScanNet 1000) so the depth is re-read as the release divides
-# its uint16 PNG (d / 1000.0); null = as given. experiment=ovmap_reference: float64, 1000.
+# its uint16 PNG (d / 1000.0); null = as given (lift=unproject_released: float64).
 precision: float32
 depth_scale: null

@@ -170,6 +170,37 @@ def check_id_order(id_order: str) -> str:
     return id_order
 
 
+class IdOrdered(Segmenter):
+    """Another segmenter's masks with their ids renumbered by ascending (or descending) score:
+    ``segmenter.id_order`` for sources that have no such setting of their own (a frame cache,
+    ``CachedSegmenter``), so a config's id order holds wherever its masks come from.
+
+    Args:
+        inner: the segmenter whose masks are renumbered (ids by descending score).
+        id_order: ``descending`` (the inner's masks as they are) or ``ascending``.
+    """
+
+    def __init__(self, inner: Segmenter, id_order: str = "descending"):
+        self.inner = inner
+        self.id_order = check_id_order(id_order)
+        self.name, self.cacheable, self.threadsafe = inner.name, inner.cacheable, inner.threadsafe
+
+    def prepare(self, scene: Scene | SceneStream) -> None:
+        self.inner.prepare(scene)
+
+    def __call__(self, frame: Frame) -> Masks2D:
+        return sort_by_score(self.inner(frame), descending=self.id_order == "descending")
+
+    def cache_key(self) -> str:
+        key = self.inner.cache_key()
+        return key if self.id_order == "descending" else f"{key}+id_order=ascending"
+
+
+def with_id_order(segmenter: Segmenter, id_order: str) -> Segmenter:
+    """``segmenter`` itself for ``descending``, else ``IdOrdered(segmenter, id_order)``."""
+    return segmenter if check_id_order(id_order) == "descending" else IdOrdered(segmenter, id_order)
+
+
 def sort_by_score(masks: Masks2D, descending: bool = True) -> Masks2D:
     """Renumbers mask ids by descending (or ascending) score, stable, keeping every pixel's mask.
 

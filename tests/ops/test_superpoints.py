@@ -443,7 +443,10 @@ def test_cloud_superpoints_stage_and_pipeline_on_a_bare_cloud():
     aps = {}
     for name, method in (("none", "none"), ("cloud", "felzenszwalb_cloud")):
         with initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):
-            cfg = compose("config", ["experiment=ovmap_paper", f"superpoints={method}"])
+            # the framework pipeline (ovmap_plus at the paper's old OR 0.3): no kNN-80 smoothing
+            # to stand in for superpoints
+            overrides = ["experiment=ovmap_plus", "merge.threshold=0.3"]
+            cfg = compose("config", [*overrides, f"superpoints={method}"])
         imap = instantiate(cfg.pipeline).run(bare, instantiate(cfg.segmenter))
         res = evaluate(
             [eval_scene_of(imap, bare.gt.instance_ids, True)], get_benchmark("class_agnostic")
@@ -581,9 +584,11 @@ def test_stage_and_config_tie_order():
     assert "tie_order='stable'" in repr(SuperpointStage())
     register_configs()
     with initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):
-        default = compose("config", ["experiment=ovmap_paper"])
+        default = compose("config", [])
+        paper = compose("config", ["experiment=ovmap_paper"])
         bogus = compose("config", ["experiment=ovmap_paper", "superpoints.tie_order=bogus"])
     assert default.superpoints.tie_order == "stable"
+    assert paper.superpoints.tie_order == "std_sort"  # the release runs the C++ binary
     assert build(default.superpoints, "superpoints").tie_order == "stable"
     with pytest.raises(
         InputError, match=r"superpoints\.tie_order must be one of stable, std_sort; got 'bogus'"

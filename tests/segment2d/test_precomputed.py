@@ -346,3 +346,21 @@ def test_id_order_enters_the_cache_key_only_when_not_the_default():
         InputError, match=r"segmenter\.id_order must be one of descending, ascending"
     ):
         PrecomputedSegmenter(id_order="by_area")
+
+
+def test_id_ordered_wrapper_renumbers_any_source_and_keys_its_cache(tmp_path):
+    from ovmap.segment2d import IdOrdered, with_id_order
+
+    seg, folder = prepared(tmp_path)
+    write_masks2d(folder, "000010", Masks2D(make_labels(), torch.tensor([0.5, 0.9, 0.7])))
+    assert with_id_order(seg, "descending") is seg
+    wrapped = with_id_order(seg, "ascending")
+    assert isinstance(wrapped, IdOrdered) and wrapped.threadsafe == seg.threadsafe
+    wrapped.prepare(make_scene())
+    direct, _ = prepared(tmp_path, id_order="ascending")
+    direct.prepare(make_scene())
+    a, b = wrapped(make_frame()), direct(make_frame())
+    assert torch.equal(a.labels, b.labels) and torch.equal(a.scores, b.scores)
+    assert wrapped.cache_key() != seg.cache_key()
+    with pytest.raises(InputError, match="id_order"):
+        with_id_order(seg, "up")

@@ -20,7 +20,7 @@ register_configs()
 
 def _cfg(*overrides):
     with initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):
-        return compose("config", ["experiment=ovmap_paper", "dataset.preset=tiny", *overrides])
+        return compose("config", ["dataset.preset=tiny", *overrides])
 
 
 @pytest.fixture(scope="module")
