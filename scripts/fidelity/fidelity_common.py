@@ -15,7 +15,6 @@ import importlib
 import importlib.util
 import json
 import multiprocessing
-import shutil
 import sys
 import types
 from collections.abc import Callable, Iterable, Iterator
@@ -27,6 +26,7 @@ import numpy as np
 import torch
 from PIL import Image
 from scipy.spatial import cKDTree
+from torch import Tensor
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -138,12 +138,30 @@ def knn_query_kernel(nsample, xyz, offset, new_xyz=None, new_offset=None):
     dist2 = np.zeros((m, nsample), np.float32)
     if m:
         _knn_kernel(int(nsample), ref, qry, start, end, idx, dist2)
-    return torch.from_numpy(idx), torch.sqrt(torch.from_numpy(dist2))
+    return torch.from_numpy(idx), _sqrt(dist2)
+
+
+def _sqrt(d2: np.ndarray) -> Tensor:
+    """``torch.sqrt`` of the kernel's float32 squared distances as CUDA computes it: correctly
+    rounded (numpy's; torch's CPU float32 sqrt is off by one ulp for some values here)."""
+    return torch.from_numpy(np.sqrt(d2.astype(np.float32)))
+
+
+FUSED_D2 = False
+"""``knn_query``'s squared distance as the kernel's source reads, unfused (False), or with the
+two multiply-adds an nvcc build with its default ``--fmad=true`` may fuse them into
+(``fma(dz, dz, fma(dy, dy, dx·dx))``, emulated in float64; True): a sensitivity check
+(``--knn-fma``), as which contraction a compiled kernel holds can only be seen on a GPU."""
 
 
 def _float32_d2(qry: np.ndarray, ref: np.ndarray) -> np.ndarray:
     """The kernel's float32 ``(dx·dx + dy·dy) + dz·dz`` of row-aligned points."""
     d = (qry - ref).astype(np.float32)
+    if FUSED_D2:
+        d = d.astype(np.float64)  # products of float32 are exact in float64
+        t = (d[..., 0] * d[..., 0]).astype(np.float32).astype(np.float64)
+        t = (d[..., 1] * d[..., 1] + t).astype(np.float32).astype(np.float64)
+        return (d[..., 2] * d[..., 2] + t).astype(np.float32)
     sq = d * d
     return (sq[..., 0] + sq[..., 1]) + sq[..., 2]
 
@@ -156,7 +174,7 @@ def knn_query(nsample, xyz, offset, new_xyz=None, new_offset=None):
     tensor for one batch), as the CUDA kernel finds them: squared distances in float32 without
     fused multiply-adds, a point replacing the current worst only when strictly nearer — so
     for ``nsample = 1`` the lowest index among equally near points — and ``(idx, sqrt(dist2))``
-    returned, idx -1 (and distance 1e5) where a batch has too few points.
+    (correctly rounded, as CUDA's ``sqrtf``) returned, idx -1 (and distance 1e5) where a batch has too few points.
 
     ``nsample = 1`` (all the release calls) runs on a KD-tree: every candidate whose float64
     distance is within 1e-6 relative of the nearest is rescored in the kernel's float32
@@ -193,10 +211,7 @@ def knn_query(nsample, xyz, offset, new_xyz=None, new_offset=None):
     found = d2 < np.float32(1e10)
     idx[~found] = -1
     d2[~found] = np.float32(1e10)
-    return (
-        torch.from_numpy(idx.astype(np.int32)[:, None]),
-        torch.sqrt(torch.from_numpy(d2[:, None])),
-    )
+    return torch.from_numpy(idx.astype(np.int32)[:, None]), _sqrt(d2[:, None])
 
 
 def _nearest_float32(ref: np.ndarray, qry: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -303,7 +318,10 @@ def random_tie_argsort(seed: int) -> Callable:
 
 @contextlib.contextmanager
 def release_environment(
-    release: Path, argsort: Callable | None = stable_argsort, trusted_dir: Path | None = None
+    release: Path,
+    argsort: Callable | None = stable_argsort,
+    trusted_dir: Path | None = None,
+    check: bool = True,
 ) -> Iterator[dict[str, types.ModuleType]]:
     """Imports the release's ``utils`` modules from the clone ``release`` with its unavailable
     pieces replaced, and undoes every replacement on exit.
@@ -323,7 +341,8 @@ def release_environment(
     release = Path(release).resolve()
     if not (release / "utils" / "util.py").is_file():
         raise FidelityError(f"{release} has no utils/util.py: not a clone of the release")
-    check_release_modules()
+    if check:
+        check_release_modules()
     saved_modules = {k: sys.modules.get(k) for k in _RELEASE_NAMES}
     saved = (torch.Tensor.cuda, multiprocessing.Pool, torch.load, list(sys.path))
     stubs = {
@@ -482,7 +501,7 @@ def write_release_scene(
     ``utils/ovmap_util.py``'s ``get_pcd``, ``scripts/build_ovmap.sh``), under ``work``:
 
     - ``rgb/<name>/{color,depth,pose}/<stem>``: the ScanNet-format ``source`` folder's own files
-      of the frames ``stems``, copied byte for byte, and ``intrinsics/intrinsic_depth.txt``
+      of the frames ``stems`` (symbolic links), and ``intrinsics/intrinsic_depth.txt``
       (4×4, its ``[0, 3]`` / ``[1, 3]`` offsets read as well);
     - ``pcd/val/<name>.ply`` (the scene points, read with ``o3d.io.read_point_cloud``) and
       ``.pth`` (``{"coord", "color"}``, read when the synthetic depth is built);
@@ -506,10 +525,11 @@ def write_release_scene(
     rgb = work / "rgb" / name
     for sub in ("color", "depth", "pose", "intrinsics"):
         (rgb / sub).mkdir(parents=True, exist_ok=True)
-    for stem in stems:
-        shutil.copyfile(source / "color" / f"{stem}{color_ext}", rgb / "color" / f"{stem}.jpg")
-        shutil.copyfile(source / "depth" / f"{stem}.png", rgb / "depth" / f"{stem}.png")
-        shutil.copyfile(source / "pose" / f"{stem}.txt", rgb / "pose" / f"{stem}.txt")
+    for stem in stems:  # linked, not copied: a ScanNet scene has thousands of frames
+        for sub, ext in (("color", color_ext), ("depth", ".png"), ("pose", ".txt")):
+            link = rgb / sub / f"{stem}{'.jpg' if sub == 'color' else ext}"
+            link.unlink(missing_ok=True)
+            link.symlink_to((source / sub / f"{stem}{ext}").resolve())
     k = _as_4x4(source / "intrinsic" / "intrinsic_depth.txt")
     np.savetxt(rgb / "intrinsics" / "intrinsic_depth.txt", k, fmt="%.17g")
     for stem, ids in masks.items():

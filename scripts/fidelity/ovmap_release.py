@@ -397,6 +397,12 @@ def release_stages(main, mods, args, name: str, voxelize) -> dict:
         rec["smoothed"] = (pcd["coord"].copy(), smoothed.copy())
         fc, fg = dpu.cluster_filtering(pcd["coord"], smoothed)
         rec["filtered"] = (fc.copy(), fg.copy())
+        # the same call on the voxelized points in pixel order (ours keeps that order; the
+        # release's Voxelize returns its FNV-hash order, and DBSCAN's labels depend on order)
+        pixel, _ = match_points(pcd["coord"], rec["unprojected"][0], 1e-12)
+        order = np.argsort(pixel, kind="stable")
+        fc2, fg2 = dpu.cluster_filtering(pcd["coord"][order], smoothed[order])
+        rec["filtered_pixel_order"] = (fc2, fg2)
         frames.append(rec)
         pcd_list.append(pcd)
     # the release's own multiprocess filter (serial here) must give the split calls' result
@@ -585,10 +591,9 @@ def compare(rel: dict, ours: dict, n: int) -> dict:
         if o is None:
             per_frame["frames"].append({"frame": f["name"], "missing_in_ours": True})
             continue
-        for stage in ("unprojected", "voxelized", "smoothed", "filtered"):
-            per_frame[stage].append(
-                {"frame": f["name"], **_frame_row(stage, f[stage], getattr(o, stage))}
-            )
+        for stage in ("unprojected", "voxelized", "smoothed", "filtered", "filtered_pixel_order"):
+            mine = getattr(o, "filtered" if stage == "filtered_pixel_order" else stage)
+            per_frame[stage].append({"frame": f["name"], **_frame_row(stage, f[stage], mine)})
         if "groups" in f:
             per_frame["attach"].append(
                 {"frame": f["name"], **_attach_row(f["groups"], o.groups, n)}
@@ -598,6 +603,7 @@ def compare(rel: dict, ours: dict, n: int) -> dict:
         "voxelized": "voxelized 3 cm",
         "smoothed": "kNN-20 smoothed labels",
         "filtered": "cluster filter",
+        "filtered_pixel_order": "  (release's filter, its input in pixel order)",
         "attach": "3 cm attach (group → indices)",
     }
     for key, title in titles.items():
@@ -606,6 +612,7 @@ def compare(rel: dict, ours: dict, n: int) -> dict:
         rows.append(
             {
                 "stage": title,
+                "diagnostic": key == "filtered_pixel_order",
                 "items": f"{len(items)} frames",
                 "identical": f"{sum(r['identical'] for r in items)}/{len(items)}",
                 "all_identical": all(r["identical"] for r in items)
@@ -670,7 +677,9 @@ def compare(rel: dict, ours: dict, n: int) -> dict:
                 "ours": len(np.unique(b[b >= 0])),
             }
         )
-    first = next((r["stage"] for r in rows if not r["all_identical"]), None)
+    first = next(
+        (r["stage"] for r in rows if not r["all_identical"] and not r.get("diagnostic")), None
+    )
     gt = ours["scene"].gt.instance_ids
     ap = {
         "release": scene_ap(torch.from_numpy(rel["e2e"].astype(np.int64)), gt),
@@ -830,6 +839,11 @@ def parse_args(argv=None):
     p.add_argument("--out", type=Path, default=None, help="JSON of everything")
     p.add_argument("--work", type=Path, default=None, help="keep the working folder here")
     p.add_argument("--verbose", action="store_true", help="show the release's own prints")
+    p.add_argument(
+        "--knn-fma",
+        action="store_true",
+        help="the CPU kNN with the kernel's squared distance fused as nvcc may fuse it",
+    )
     args = p.parse_args(argv)
     return args
 
@@ -885,9 +899,11 @@ def main(argv=None) -> dict:
 
 
 def _main(args, release: Path, work: Path) -> dict:
+    import fidelity_common
     from fidelity_common import check_release_modules
 
     check_release_modules()
+    fidelity_common.FUSED_D2 = bool(args.knn_fma)
     source = build_source(args, work)
     cfg, used, missing = compose_ours(source, args)
     args.image_iter = source.frame_stride
@@ -935,7 +951,8 @@ def _main(args, release: Path, work: Path) -> dict:
         f"(stride {source.frame_stride}), {n} points, depth {args.depth}",
         f"ours: experiment=ovmap_reference + {' '.join(used + args.override) or '(nothing)'}",
         f"switches not in this checkout: {' '.join(missing) or 'none'}",
-        f"release: {release} ({_git_head(release)}), argsort made stable; segments: {seg_note}",
+        f"release: {release} ({_git_head(release)}), argsort made stable, kNN d2 "
+        f"{'fused (--knn-fma)' if args.knn_fma else 'unfused'}; segments: {seg_note}",
     ]
     if seg_check is not None:
         header.append(f"Segmentator vs ours' superpoints: {seg_check}")
@@ -947,6 +964,7 @@ def _main(args, release: Path, work: Path) -> dict:
         "points": n,
         "depth": args.depth,
         "min_score": args.min_score,
+        "knn_d2": "fused (--knn-fma)" if args.knn_fma else "unfused, as the kernel's source reads",
         "ours_overrides": used + args.override,
         "switches_missing": missing,
         "release": {"path": str(release), "commit": _git_head(release)},
