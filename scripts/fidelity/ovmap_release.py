@@ -136,14 +136,25 @@ def build_source(args, work: Path) -> Source:
     root = work / "scannet"
     folder = write_scannet_scene(scene, root, stride_written=1)
     write_scene_masks(scene, folder, SimulatedSegmenter(errors=args.errors), 1, "masks2d")
+    if args.exact_pose_text:
+        for path in [*(folder / "pose").glob("*.txt"), *(folder / "intrinsic").glob("*.txt")]:
+            write_float32_exact(path)
     built = {
         "preset": args.preset,
         "seed": args.seed,
         "mesh": args.mesh,
         "errors": args.errors,
+        "exact_pose_text": bool(args.exact_pose_text),
         "seconds": round(time.perf_counter() - t0, 1),
     }
     return Source(root, scene.name, folder, "masks2d", args.frame_stride or 1, built)
+
+
+def write_float32_exact(path: Path) -> None:
+    """Rewrites a matrix text file with 17 significant digits of its float32 values, so a
+    float64 parse (the release's ``np.loadtxt``) gives the float32 value ovmap's loader keeps."""
+    m = np.loadtxt(path).astype(np.float32).astype(np.float64)
+    path.write_text("\n".join(" ".join(f"{v:.17g}" for v in row) for row in m) + "\n")
 
 
 def compose_ours(source: Source, args) -> tuple[object, list[str], list[str]]:
@@ -822,6 +833,13 @@ def parse_args(argv=None):
     p.add_argument("--errors", default="iid", choices=("iid", "consistent"))
     p.add_argument("--scannet-format", type=Path, default=None, metavar="SCENE_FOLDER")
     p.add_argument("--masks-folder", default="masks2d")
+    p.add_argument(
+        "--exact-pose-text",
+        action="store_true",
+        help="synthetic scenes: pose and intrinsics files with 17 digits of their float32 "
+        "values (the writer's 9 digits parse to float64 values < 1e-8 off the float32 ones "
+        "ovmap's loader keeps)",
+    )
     p.add_argument(
         "--frame-stride",
         type=int,
