@@ -196,6 +196,7 @@ def test_release_labels_equal_ours_on_tiny(tmp_path):
     )
     assert proc.returncode == 0, proc.stdout[-4000:] + proc.stderr[-4000:]
     record = json.loads(out.read_text())
+    assert record["same_frames"] and record["frames_ours"] == [str(t) for t in range(20)]
     rows = {r["stage"]: r for r in record["rows"]}
     assert rows["final labels (0.6 m transfer)"]["all_identical"], proc.stdout
     assert rows["superpoint ensemble"]["all_same_partition"], proc.stdout

@@ -15,7 +15,14 @@ one, and the pipeline end to end), and prints where the two agree:
     then both class-agnostic APs.
 
 Rows marked "(ours' op on the release's input)" feed the release's own output of the step
-before into ovmap's op of that step: a difference there is the op's, not one carried in.
+before into ovmap's op of that step: a difference there is the op's, not one carried in. The
+column "points in another cell" counts unprojected points whose 5 cm voxel cell differs from
+the release's: ovmap's loader keeps depth in float32 metres where the release divides the
+uint16 by 1000 in float64, and a point within ~1e-7 m of a cell face may land on the other
+side (a different representative for that voxel, or one voxel more or less). The rows "depth
+re-read as uint16 / 1000 in float64" run ovmap's ops on the depth as the release reads it
+(per frame, and end to end): what is left once that difference is taken out (with
+``--exact-pose-text`` the pose files' 9-digit text is taken out as well).
 
 Both read exactly the same frames: the release every file of its colour folder, which holds
 every ``--frame-stride``-th frame of the source (the release's export takes every 20th ScanNet
@@ -308,6 +315,7 @@ def run_ours(cfg) -> dict:
         LabelledCloud,
         ensemble_superpoints,
         merge_cloud_pair,
+        merge_cloud_tree,
         remove_small_groups,
         renumber_groups,
         transfer_labels,
@@ -324,7 +332,7 @@ def run_ours(cfg) -> dict:
     superpoint = pipeline.superpoints.run(scene).superpoint if merge.ensemble else None
     pipeline.depth.prepare(scene)
     segmenter.prepare(scene)
-    frames, clouds, masks, skipped = [], [], {}, []
+    frames, clouds, clouds64, masks, skipped = [], [], [], {}, []
     depth_scale = float(cfg.dataset.depth_scale)
     for i in range(len(scene.frames)):
         frame = scene.frames[i]
@@ -349,6 +357,9 @@ def run_ours(cfg) -> dict:
         )
         if cloud.num_points:
             clouds.append(cloud)
+        cloud64 = merge.frame_clouds(d64, labels[None], K, c2w).cloud(0)
+        if cloud64.num_points:
+            clouds64.append(cloud64)
     args = (merge.voxel_size, merge.match_radius, merge.ratio, merge.min_group_points)
     nodes = list(clouds)
     levels = [[_np_cloud(*c) for c in nodes]]
@@ -380,6 +391,18 @@ def run_ours(cfg) -> dict:
         out["ensemble"] = ensemble_superpoints(
             transfer, superpoint, merge.ensemble_min_points, merge.ensemble_ratio
         ).numpy()
+    # the same ops on the depth as the release reads it: what is left once that one differs
+    merged64 = merge_cloud_tree(clouds64, *args)
+    out["final_depth64"] = transfer_labels(
+        points,
+        LabelledCloud(
+            merged64.coord,
+            renumber_groups(remove_small_groups(merged64.group, merge.min_group_points)),
+        ),
+        merge.transfer_radius,
+    ).numpy()
+    if merge.ensemble:
+        out["ensemble_depth64"] = merge.finish(merged64, points, superpoint).numpy()
     staged = out["ensemble"] if merge.ensemble else out["final"]
     out["stage_equals_finish"] = bool(
         np.array_equal(merge.finish(merged, points, superpoint).numpy(), staged)
@@ -777,6 +800,16 @@ def compare(rel: dict, ours: dict, args) -> dict:
     )
     if args.ensemble:
         label_rows.append(("superpoint ensemble", rel["ensemble"], ours["ensemble"], False))
+    label_rows.append(
+        (
+            "  final labels, ours' ops on the depth re-read as uint16 / 1000 in float64",
+            rel["final"],
+            ours["final_depth64"],
+            True,
+        )
+    )
+    if args.ensemble:
+        label_rows.append(("  ensemble, the same", rel["ensemble"], ours["ensemble_depth64"], True))
     for title, a, b, is_diag in label_rows:
         c = compare_labels(a, b)
         row = _row(title, f"{len(a)} points", [c], diagnostic=is_diag)
@@ -963,6 +996,11 @@ def parse_args(argv=None):
     p.add_argument("--out", type=Path, default=None, help="JSON of everything")
     p.add_argument("--work", type=Path, default=None, help="keep the working folder here")
     p.add_argument("--verbose", action="store_true", help="show the release's own prints")
+    p.add_argument(
+        "--knn-fma",
+        action="store_true",
+        help="the CPU kNN with the kernel's squared distance fused as nvcc may fuse it",
+    )
     args = p.parse_args(argv)
     if args.frame_stride is None:
         args.frame_stride = RELEASE_STRIDE if args.scannet_format is not None else 1
@@ -992,7 +1030,11 @@ def main(argv=None) -> dict:
 
 
 def _main(args, release: Path, work: Path) -> dict:
+    import fidelity_common
+
     from ovmap.data.scannet import _frame_ids
+
+    fidelity_common.FUSED_D2 = bool(args.knn_fma)
 
     source = build_source(args, work)
     cfg, overrides = compose_ours(source, args)
@@ -1003,6 +1045,7 @@ def _main(args, release: Path, work: Path) -> dict:
     depth_size = tuple(scene.frames[0].image_size)
     masks = dict(ours["masks"])
     no_mask = sorted(set(stems) - set(masks))  # frames ours' loader skips (invalid poses)
+    same_frames = stems == ours["frame_names"]
     segments = ours["superpoints"] if ours["superpoints"] is not None else np.zeros(n, np.int64)
     layout = write_release_scene(
         work / "release",
@@ -1027,16 +1070,21 @@ def _main(args, release: Path, work: Path) -> dict:
         f"ours: {' '.join(overrides)}",
         f"release: {release} ({_git_head(release)}), voxel {rel['settings']['voxel_size']}, th "
         f"{rel['settings']['th']}, argsort made stable, pointops kNN on the CPU (float32, "
-        "unfused d2)" + ("; ensemble on ours' superpoints" if args.ensemble else ""),
+        f"{'fused (--knn-fma)' if args.knn_fma else 'unfused'} d2)"
+        + ("; ensemble on ours' superpoints" if args.ensemble else ""),
+        f"same frames: {same_frames} (the release's folder {len(stems)}, ours "
+        f"{len(ours['frame_names'])}; ours' loader skips {no_mask or 'none'})",
     ]
     if no_mask:
-        header.append(f"frames with no mask file of ours (invalid pose; written empty): {no_mask}")
+        header.append("frames with no mask of ours (invalid pose): written without masks")
     print_report(result, header)
     record = {
         "scene": {"name": source.name, "folder": str(source.folder), **source.built},
         "frames_release_folder": stems,
         "frames_ours": ours["frame_names"],
         "frame_stride": source.frame_stride,
+        "same_frames": same_frames,
+        "knn_d2": "fused (--knn-fma)" if args.knn_fma else "unfused, as the kernel's source reads",
         "points": n,
         "ours_overrides": overrides,
         "release": {"path": str(release), "commit": _git_head(release), **rel["settings"]},
