@@ -204,6 +204,7 @@ class FrameStages:
     """One frame's clouds through the lift's steps (numpy; labels 0 = none)."""
 
     name: str
+    depth_mm: np.ndarray  # (H, W) int64 the depth the lift unprojects, whole mm
     unprojected: tuple  # (xyz (P, 3) float64, label (P,))
     voxelized: tuple
     smoothed: tuple
@@ -257,7 +258,7 @@ def run_ours(cfg, args) -> dict:
         K = frame.K[None].to(points.dtype)
         c2w = frame.cam_to_world[None].to(points.dtype)
         cloud = unproject_labels(labels, depth.to(points.dtype), K, c2w, precision, depth_scale)
-        rec = {"unprojected": _cloud(cloud)}
+        rec = {"unprojected": _cloud(cloud), "depth_mm": _mm(depth[0].numpy())}
         if lift.voxel_size is not None:
             cloud = voxelize_frame_cloud(cloud, lift.voxel_size)
         rec["voxelized"] = _cloud(cloud)
@@ -402,6 +403,7 @@ def release_stages(main, mods, args, name: str, voxelize) -> dict:
             frames.append({"name": stem, "skipped": True})
             continue
         rec = {"name": stem, "unprojected": (pcd["coord"].copy(), pcd["group"].copy())}
+        rec["depth_mm"] = _mm(_release_depth(args, dpu, rgb, name, stem))
         pcd = voxelize(pcd)
         rec["voxelized"] = (pcd["coord"].copy(), pcd["group"].copy())
         smoothed = dpu.nearest_neighbor_smoothing(pcd["coord"], pcd["group"].copy())
@@ -475,6 +477,24 @@ def release_stages(main, mods, args, name: str, voxelize) -> dict:
         "post": np.asarray(post),
         "final": np.asarray(final),
     }
+
+
+def _mm(depth: np.ndarray) -> np.ndarray:
+    """Depth in whole millimetres (both sides' depth is whole mm once the lift reads it)."""
+    return np.round(np.asarray(depth, dtype=np.float64) * 1000.0).astype(np.int64)
+
+
+def _release_depth(args, dpu, rgb: Path, name: str, stem: str) -> np.ndarray:
+    """The depth image ``get_pcd`` unprojects, in metres: the raw PNG, or (``sup_depth``, its
+    cache written) the cached synthetic render supplemented by its ``supplement_depth``."""
+    import cv2
+
+    raw = cv2.imread(str(rgb / "depth" / f"{stem}.png"), -1) / 1000.0
+    if args.depth_type != "sup_depth":
+        return raw
+    cache = Path(args.working_dir) / f"data/{args.dataset_type}/process_saved/depth_from_pc"
+    synthetic = cv2.imread(str(cache / name / f"{stem}.png"), -1) / 1000.0
+    return dpu.supplement_depth(raw, synthetic)
 
 
 def _release_node(g2s: dict) -> list[dict[int, int]]:
@@ -602,6 +622,18 @@ def compare(rel: dict, ours: dict, n: int) -> dict:
         if o is None:
             per_frame["frames"].append({"frame": f["name"], "missing_in_ours": True})
             continue
+        differ = f["depth_mm"] != o.depth_mm
+        per_frame["depth"].append(
+            {
+                "frame": f["name"],
+                "identical": not bool(differ.any()),
+                "ari": float("nan"),
+                "release_points": int((f["depth_mm"] > 0).sum()),
+                "ours_points": int((o.depth_mm > 0).sum()),
+                "pixels_differ": int(differ.sum()),
+                "max_diff_mm": int(np.abs(f["depth_mm"] - o.depth_mm).max()),
+            }
+        )
         for stage in ("unprojected", "voxelized", "smoothed", "filtered", "filtered_pixel_order"):
             mine = getattr(o, "filtered" if stage == "filtered_pixel_order" else stage)
             per_frame[stage].append({"frame": f["name"], **_frame_row(stage, f[stage], mine)})
@@ -610,6 +642,7 @@ def compare(rel: dict, ours: dict, n: int) -> dict:
                 {"frame": f["name"], **_attach_row(f["groups"], o.groups, n)}
             )
     titles = {
+        "depth": "depth the lift reads (mm)",
         "unprojected": "unprojected cloud",
         "voxelized": "voxelized 3 cm",
         "smoothed": "kNN-20 smoothed labels",
@@ -624,7 +657,12 @@ def compare(rel: dict, ours: dict, n: int) -> dict:
             {
                 "stage": title,
                 "diagnostic": key == "filtered_pixel_order",
-                "items": f"{len(items)} frames",
+                "items": f"{len(items)} frames"
+                + (
+                    f", {sum(r['pixels_differ'] for r in items)} px differ"
+                    if key == "depth"
+                    else ""
+                ),
                 "identical": f"{sum(r['identical'] for r in items)}/{len(items)}",
                 "all_identical": all(r["identical"] for r in items)
                 and len(items) == len(rel_frames),
