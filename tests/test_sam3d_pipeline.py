@@ -116,3 +116,23 @@ def test_ensemble_on_fake_cuda_equals_cpu(scene):
     assert mode.calls > 1000 and gpu.provenance["device"] == "cuda"
     assert torch.equal(gpu.point_instance, cpu.point_instance)
     assert (cpu.point_instance >= 0).all()  # the ensemble labels every point
+
+
+def test_depth_scale_rereads_float32_depth_as_the_release_divides_its_png():
+    """``merge.depth_scale=1000``: the frame clouds of float32 depth equal those of the
+    release's float64 ``uint16 / 1000`` (the float32 values alone land up to 1.5e-7 m off)."""
+    from ovmap.ops.sam3d import frame_clouds
+    from ovmap.stages.sam3d import SAM3DMergeStage
+
+    g = torch.Generator().manual_seed(0)
+    mm = torch.randint(400, 4000, (2, 12, 16), generator=g)
+    depth32 = mm.to(torch.float32) / 1000.0
+    labels = torch.randint(0, 4, (2, 12, 16), generator=g)
+    K = torch.tensor([[577.6, 0, 7.5], [0, 578.7, 5.5], [0, 0, 1.0]])
+    poses = torch.eye(4).repeat(2, 1, 1)
+    poses[1, :3, 3] = torch.tensor([0.3, -0.2, 0.1])
+    want = frame_clouds(mm.to(torch.float64) / 1000.0, labels, K, poses, 0.05)
+    got = SAM3DMergeStage(depth_scale=1000).frame_clouds(depth32, labels, K, poses)
+    assert torch.equal(got.coord, want.coord) and torch.equal(got.group, want.group)
+    with pytest.raises(InputError, match=r"merge\.depth_scale"):
+        SAM3DMergeStage(depth_scale=0)

@@ -18,3 +18,6 @@ transfer_radius: 0.6  # metres, merged cloud → scene points
 ensemble: false
 ensemble_min_points: 20
 ensemble_ratio: 0.5
+# depth_scale: the depth images' units per metre (ScanNet 1000) so the float32 depth is re-read as the
+# release divides its uint16 PNG (d / 1000.0, float64); null = as given. experiment=baseline_sam3d: 1000.
+depth_scale: null

@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 
+import torch
 from torch import Tensor
 
 from ovmap.errors import InputError
@@ -48,6 +50,10 @@ class SAM3DMergeStage:
             (released: 20).
         ensemble_ratio: overlap / min(|group|, |superpoint|) needed for a superpoint to join
             a group (released: 0.5).
+        depth_scale: the depth images' units per metre (ScanNet 1000): the float32 depth is
+            re-read as ``round(d · scale) / scale`` in float64 before the unprojection, the value
+            the release gets from dividing its uint16 PNG by 1000 (a float32 depth lands up to
+            1.5e-7 m off and moves a few points across 5 cm cell faces); None = as given.
 
     Example:
         >>> import torch
@@ -70,7 +76,13 @@ class SAM3DMergeStage:
         ensemble: bool = False,
         ensemble_min_points: int = 20,
         ensemble_ratio: float = 0.5,
+        depth_scale: float | None = None,
     ):
+        if depth_scale is not None and not (
+            isinstance(depth_scale, int | float) and math.isfinite(depth_scale) and depth_scale > 0
+        ):
+            raise InputError(f"merge.depth_scale must be > 0 or null; got {depth_scale!r}")
+        self.depth_scale = None if depth_scale is None else float(depth_scale)
         for name, value in (
             ("voxel_size", voxel_size),
             ("match_radius", match_radius),
@@ -107,6 +119,9 @@ class SAM3DMergeStage:
             K: (B, 3, 3) depth intrinsics.
             cam_to_world: (B, 4, 4) poses.
         """
+        if self.depth_scale is not None:  # the release's uint16 / 1000 in float64
+            scale = self.depth_scale
+            depth = torch.round(depth.to(torch.float64) * scale) / scale
         return frame_clouds(depth, labels, K, cam_to_world, self.voxel_size)
 
     def start(self) -> CloudTreeMerger:
