@@ -217,13 +217,15 @@ RELEASE = os.environ.get("OVMAP_RELEASE_OVMAP")
 )
 def test_release_labels_equal_ours_on_tiny(tmp_path):
     """The released OV-MAP's own code and ``experiment=ovmap_reference`` with the release's
-    switches give the same final labels, ids included, on the ``tiny`` scene."""
+    switches give the same final labels, ids included, on the ``tiny`` scene — and, with pose
+    files holding their float32 values exactly, the same result at every stage."""
     out = tmp_path / "tiny.json"
     proc = subprocess.run(
         [
             sys.executable,
             str(ROOT / "scripts" / "fidelity" / "ovmap_release.py"),
             *("--release", RELEASE, "--preset", "tiny", "--seed", "0", "--out", str(out)),
+            "--exact-pose-text",
         ],
         capture_output=True,
         text=True,
@@ -237,3 +239,4 @@ def test_release_labels_equal_ours_on_tiny(tmp_path):
     assert e2e["identical_ids"], proc.stdout
     final = next(r for r in record["rows"] if r["stage"] == "final labels")
     assert final["all_identical"]
+    assert record["first_difference"] is None, proc.stdout
