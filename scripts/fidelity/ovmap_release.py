@@ -60,9 +60,11 @@ ROOT = HERE.parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(HERE))
 
+import fidelity_common  # noqa: E402
 from fidelity_common import (  # noqa: E402
     FidelityError,
     adjusted_rand_index,
+    check_release_modules,
     import_release_module,
     match_points,
     random_tie_argsort,
@@ -70,6 +72,7 @@ from fidelity_common import (  # noqa: E402
     release_mask_ids,
     same_partition,
     stable_argsort,
+    write_release_mask_png,
     write_release_scene,
 )
 
@@ -955,8 +958,7 @@ def main(argv=None) -> dict:
 
 
 def _main(args, release: Path, work: Path) -> dict:
-    import fidelity_common
-    from fidelity_common import check_release_modules
+    from ovmap.data.scannet import _frame_ids, mesh_path
 
     check_release_modules()
     fidelity_common.FUSED_D2 = bool(args.knn_fma)
@@ -966,16 +968,12 @@ def _main(args, release: Path, work: Path) -> dict:
     ours = run_ours(cfg, args)
     scene = ours["scene"]
     n = scene.num_points
-    from ovmap.data.scannet import _frame_ids
-
     all_stems = _frame_ids(source.folder)  # the release picks every image_iter-th itself
     ours_stems = [scene.frames[i].name for i in range(len(scene.frames))]
     segments = ours["superpoints"]
     seg_note = "ovmap's Felzenszwalb segments (superpoints=felzenszwalb, k 0.05, 20)"
     seg_check = None
     if args.segmentator is not None:
-        from ovmap.data.scannet import mesh_path
-
         segments = segmentator_segments(args.segmentator, mesh_path(source.folder), work)
         seg_note = f"ScanNet Segmentator {args.segmentator}"
         seg_check = {
@@ -994,8 +992,6 @@ def _main(args, release: Path, work: Path) -> dict:
     )
     # frames the release reads but ours skips still need a mask file (empty: no mask)
     for stem in sorted(set(all_stems[:: args.image_iter]) - set(ours_stems)):
-        from fidelity_common import write_release_mask_png
-
         write_release_mask_png(
             layout.mask_path / source.name / f"{stem}.png", np.full(scene.frames[0].image_size, -1)
         )
