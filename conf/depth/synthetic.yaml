@@ -16,3 +16,6 @@ cloud_stride: 10  # release_cloud: fuse frames 0, 10, 20, ... of those lifted
 cloud_max_z: 3.0  # release_cloud: world height cut, metres (.inf = none)
 cloud_distance: 0.08  # release_cloud: largest distance to the scene cloud, metres
 round_mm: false  # truncate synthetic depth to whole mm, as the release's uint16 PNG cache does
+# cloud_depth_scale (release_cloud): the raw depth images' units per metre (ScanNet 1000) so the
+# fused frames' depth is re-read as the release divides its uint16 PNGs; null = as given.
+cloud_depth_scale: null

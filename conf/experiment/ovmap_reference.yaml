@@ -28,6 +28,7 @@ depth:
   rule: fill_holes
   source: release_cloud
   round_mm: true
+  cloud_depth_scale: 1000
 lift:
   dbscan_fraction_scope: frame
   depth_scale: 1000

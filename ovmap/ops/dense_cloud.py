@@ -15,6 +15,7 @@ read back.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 
 import numpy as np
@@ -23,7 +24,7 @@ from scipy.spatial import cKDTree
 from torch import Tensor
 
 from ovmap.errors import InputError
-from ovmap.ops.camera import unproject_depth
+from ovmap.ops.lift import unproject_like_release
 
 
 def _xyz(points: Tensor, name: str = "points") -> np.ndarray:
@@ -139,10 +140,13 @@ def frame_dense_points(
     std_ratio: float = 2.0,
     nb_points: int = 20,
     radius: float = 0.05,
+    depth_scale: float | None = None,
 ) -> Tensor:
     """One frame's share of the release's dense cloud: its raw depth as world points, cleaned.
 
-    Every pixel with depth > 0 is unprojected in float64 (``unproject_depth``), points whose
+    Every pixel with depth > 0 is unprojected in the release's float64 arithmetic
+    (``ovmap.ops.lift.unproject_like_release``; with ``depth_scale`` the depth re-read as its
+    uint16 PNG / 1000.0), points whose
     WORLD z exceeds ``max_z`` are cut (the release's ``points_world[:, 2] <= 3``: a height in a
     z-up scan, not a distance from the camera), then ``statistical_inliers`` and
     ``radius_inliers`` run in turn, each on what the previous step kept.
@@ -154,6 +158,7 @@ def frame_dense_points(
         max_z: largest world z kept, metres (``inf`` keeps every height).
         nb_neighbors, std_ratio: ``statistical_inliers``.
         nb_points, radius: ``radius_inliers``.
+        depth_scale: the depth images' units per metre (ScanNet 1000); None = as given.
 
     Returns:
         (P, 3) float64 world points on the CPU, in pixel order (row by row).
@@ -177,11 +182,10 @@ def frame_dense_points(
         )
     if not bool(torch.isfinite(cam_to_world).all()):
         raise InputError("cam_to_world must be finite; got inf or NaN (an untracked frame?)")
-    depth = depth.detach().cpu().to(torch.float64)
-    world = unproject_depth(
-        depth[None], K.detach().cpu().to(torch.float64), cam_to_world.detach().cpu()[None]
-    )[0]  # (H, W, 3)
-    points = world[depth > 0]  # (P0, 3)
+    if depth_scale is not None and not (math.isfinite(depth_scale) and depth_scale > 0):
+        raise InputError(f"depth_scale must be > 0 or None; got {depth_scale!r}")
+    xyz, _, _, _ = unproject_like_release(depth[None], K, cam_to_world[None], depth_scale)
+    points = torch.from_numpy(xyz)  # (P0, 3) pixel order
     points = points[points[:, 2] <= max_z]
     points = points[statistical_inliers(points, nb_neighbors, std_ratio)]
     return points[radius_inliers(points, nb_points, radius)]
@@ -199,6 +203,7 @@ def fuse_dense_cloud(
     std_ratio: float = 2.0,
     nb_points: int = 20,
     radius: float = 0.05,
+    depth_scale: float | None = None,
 ) -> Tensor:
     """The release's dense scene cloud: the frames' cleaned points, kept near the scan.
 
@@ -215,6 +220,7 @@ def fuse_dense_cloud(
         max_z: largest world z kept per frame, metres.
         distance: largest distance to the scan, metres.
         nb_neighbors, std_ratio, nb_points, radius: the per-frame outlier removals.
+        depth_scale: the depth images' units per metre (``frame_dense_points``).
 
     Returns:
         (D, 3) float64 world points, frame by frame, on ``scan_points``' device.
@@ -258,6 +264,7 @@ def fuse_dense_cloud(
             std_ratio=std_ratio,
             nb_points=nb_points,
             radius=radius,
+            depth_scale=depth_scale,
         )
         for i in range(b)
     ]
@@ -323,15 +330,18 @@ def render_points_one_pixel(
     if not bool(torch.isfinite(c2w).all()):
         bad = torch.nonzero(~torch.isfinite(c2w).flatten(1).all(1)).flatten().tolist()
         raise InputError(f"cam_to_world of frames {bad[:5]} is not finite (inf or NaN)")
-    world_to_cam = torch.linalg.inv(c2w)  # (B, 4, 4)
-    K = K.to(device=device, dtype=torch.float64)
+    # numpy float64 in the release's order (np.linalg.inv, np.dot with the transposes), so z
+    # comes out bit for bit and its later truncation to whole mm flips no pixel
+    world_to_cam = np.linalg.inv(c2w.cpu().numpy())  # (B, 4, 4)
+    Kn = K.detach().cpu().numpy().astype(np.float64)
     out = torch.full((b, h * w), torch.inf, dtype=torch.float64, device=device)
     for start in range(0, points.shape[0], chunk):  # bounded temporaries for dense clouds
-        part = points[start : start + chunk].to(torch.float64)  # (C, 3)
+        part = points[start : start + chunk].detach().cpu().numpy().astype(np.float64)  # (C, 3)
+        homo = np.hstack([part, np.ones((part.shape[0], 1))])  # (C, 4)
         for i in range(b):
-            m = world_to_cam[i]
-            cam = (part @ m[:3, :3].T + m[:3, 3]) / (part @ m[3, :3] + m[3, 3])[:, None]  # (C, 3)
-            image = cam @ K[i].T  # (C, 3)
+            cam_h = np.dot(homo, world_to_cam[i].T)  # (C, 4)
+            image = np.dot(cam_h[:, :3] / cam_h[:, [3]], Kn[i].T)  # (C, 3)
+            image = torch.from_numpy(image).to(device)
             z = image[:, 2]
             u = torch.round(image[:, 0] / z)  # half to even, as Python's round
             v = torch.round(image[:, 1] / z)

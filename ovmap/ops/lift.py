@@ -381,11 +381,32 @@ def unproject_labels(
     )
 
 
-def _unproject_labels_float64(
-    labels: Tensor, depth: Tensor, K: Tensor, cam_to_world: Tensor, depth_scale: float | None
-) -> FrameCloud:
-    """``unproject_labels`` in float64 numpy, in the released ``camera2world``'s order."""
-    b, w = depth.shape[0], depth.shape[2]
+def unproject_like_release(
+    depth: Tensor, K: Tensor, cam_to_world: Tensor, depth_scale: float | None = None
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Valid-depth pixels unprojected in the released OV-MAP code's float64 arithmetic.
+
+    The release's ``camera2world``: ``x = (u − cx) · d / fx``, ``y = (v − cy) · d / fy``, then
+    ``np.dot((x, y, d, 1), Tᵀ)`` frame by frame, pixels in raster order; with ``depth_scale``
+    the depth is first re-read as ``round(d · scale) / scale`` (its uint16 PNG / 1000.0).
+
+    Args:
+        depth: (B, H, W) float metres, 0 = invalid.
+        K: (B, 3, 3) or (3, 3) intrinsics.
+        cam_to_world: (B, 4, 4) camera-to-world, OpenCV axes.
+        depth_scale: the images' units per metre (ScanNet 1000); None = the depth as given.
+
+    Returns:
+        (xyz (P, 3) float64, frame (P,), v (P,), u (P,)) numpy arrays on the CPU; the depth of
+        point i is ``xyz``'s camera z, ``d[frame, v, u]`` after the re-reading.
+
+    Example:
+        >>> K = torch.tensor([[2.0, 0, 1], [0, 2.0, 1], [0, 0, 1]])
+        >>> xyz, frame, v, u = unproject_like_release(torch.ones(1, 2, 2), K, torch.eye(4)[None])
+        >>> xyz[:, 0].tolist(), u.tolist()
+        ([-0.5, 0.0, -0.5, 0.0], [0, 1, 0, 1])
+    """
+    b = depth.shape[0]
     d = depth.detach().cpu().numpy().astype(np.float64)  # (B, H, W)
     if depth_scale is not None:
         d = np.round(d * depth_scale) / depth_scale
@@ -406,16 +427,26 @@ def _unproject_labels_float64(
         cam[:, 1] = (v[lo:hi].astype(np.float64) - cy) * z[lo:hi] / fy
         cam[:, 2] = z[lo:hi]
         xyz[lo:hi] = np.dot(cam, np.transpose(pose[i]))[:, :3]
+    return xyz, frame, v, u
+
+
+def _unproject_labels_float64(
+    labels: Tensor, depth: Tensor, K: Tensor, cam_to_world: Tensor, depth_scale: float | None
+) -> FrameCloud:
+    """``unproject_labels`` in float64 numpy, in the released ``camera2world``'s order."""
+    w = depth.shape[2]
+    xyz, frame, v, u = unproject_like_release(depth, K, cam_to_world, depth_scale)
     device = depth.device
     frame_t = torch.from_numpy(frame.astype(np.int64)).to(device)
     v_t = torch.from_numpy(v.astype(np.int64)).to(device)
     u_t = torch.from_numpy(u.astype(np.int64)).to(device)
+    xyz_t = torch.from_numpy(xyz).to(device)
+    # the camera depth the release divides by: z of the camera point, = d[frame, v, u]
+    d = depth.detach().to(torch.float64)
+    if depth_scale is not None:
+        d = torch.round(d * depth_scale) / depth_scale
     return FrameCloud(
-        torch.from_numpy(xyz).to(device),
-        frame_t,
-        v_t * w + u_t,
-        torch.from_numpy(z).to(device),
-        labels[frame_t, v_t, u_t].long(),
+        xyz_t, frame_t, v_t * w + u_t, d[frame_t, v_t, u_t], labels[frame_t, v_t, u_t].long()
     )
 
 

@@ -81,6 +81,9 @@ class DepthStage:
             cloud, metres (the release: 0.08).
         round_mm: truncate synthetic depth to whole millimetres, as the release's uint16 PNG
             cache of it does on every run after the first (``round_depth_mm``); either source.
+        cloud_depth_scale: ``release_cloud``: the raw depth images' units per metre (ScanNet
+            1000), so the fused frames' float32 depth is re-read as the release reads its uint16
+            PNGs (``d / 1000.0`` in float64); None = as given (≈1e-7 relative off).
 
     Example:
         >>> stage = DepthStage("raw")
@@ -105,6 +108,7 @@ class DepthStage:
         cloud_max_z: float = 3.0,
         cloud_distance: float = 0.08,
         round_mm: bool = False,
+        cloud_depth_scale: float | None = None,
     ):
         if mode not in MODES:
             raise InputError(f"unknown depth mode {mode!r}; valid modes: {', '.join(MODES)}")
@@ -132,6 +136,11 @@ class DepthStage:
         distance = _number(cloud_distance)
         if not distance > 0:
             raise InputError(f"depth.cloud_distance must be > 0 metres; got {cloud_distance!r}")
+        if cloud_depth_scale is not None and not _number(cloud_depth_scale) > 0:
+            raise InputError(
+                f"depth.cloud_depth_scale must be > 0 or null; got {cloud_depth_scale!r}"
+            )
+        self.cloud_depth_scale = None if cloud_depth_scale is None else float(cloud_depth_scale)
         if not isinstance(round_mm, bool):
             raise InputError(f"depth.round_mm must be true or false; got {round_mm!r}")
         self.source = source
@@ -205,10 +214,11 @@ class DepthStage:
         if self.source == "release_cloud":
             digest = None if self._cloud_frames is None else self._cloud_frames.digest
             key: tuple = (
-                "release_cloud",
+                "release_cloud-np",  # rendered in numpy in the release's order
                 self.cloud_stride,
                 self.cloud_max_z,
                 self.cloud_distance,
+                self.cloud_depth_scale,
                 digest,
             )
             return repr((*key, "round_mm") if self.round_mm else key)
@@ -230,7 +240,8 @@ class DepthStage:
         """What the fields of ``cache_key()`` are, for a cache folder's ``cache_key.txt``."""
         if self.source == "release_cloud":
             return (
-                "(release_cloud, cloud_stride, cloud_max_z, cloud_distance, fused frames sha1"
+                "(release_cloud, cloud_stride, cloud_max_z, cloud_distance, cloud_depth_scale, "
+                "fused frames sha1"
                 "[, round_mm])"
             )
         return "(spacing, splat_scale, close, normals, max_radius_px[, CPU kernel][, round_mm])"
@@ -279,7 +290,7 @@ class DepthStage:
             )
         if self._dense is None:
             self._dense = self._cloud_frames.fuse(
-                self._points, self.cloud_max_z, self.cloud_distance
+                self._points, self.cloud_max_z, self.cloud_distance, self.cloud_depth_scale
             )
         if self._dense.device != points.device:
             self._dense = self._dense.to(points.device)
@@ -405,7 +416,9 @@ class _CloudFrames:
             )
         return cls(names, depths, K, poses)
 
-    def fuse(self, scan_points: Tensor, max_z: float, distance: float) -> Tensor:
+    def fuse(
+        self, scan_points: Tensor, max_z: float, distance: float, depth_scale: float | None = None
+    ) -> Tensor:
         """The dense cloud (D, 3) float64 on ``scan_points``' device; the frames are dropped."""
         dense = fuse_dense_cloud(
             self.depths,
@@ -414,6 +427,7 @@ class _CloudFrames:
             scan_points,
             max_z=max_z,
             distance=distance,
+            depth_scale=depth_scale,
         )
         self.depths, self.K, self.poses = [], [], []
         if dense.shape[0] == 0:

@@ -142,12 +142,13 @@ def test_cache_key_of_the_defaults_is_unchanged_and_the_new_settings_enter_it(ti
         {"cloud_max_z": 2.0},
         {"cloud_distance": 0.05},
         {"round_mm": True},
+        {"cloud_depth_scale": 1000},
     ):
         stage = DepthStage("synthetic", source="release_cloud", **kw)
         stage.prepare(scene)
-        assert stage.cache_key().startswith("('release_cloud'")
+        assert stage.cache_key().startswith("('release_cloud-np'")
         keys.add(stage.cache_key())
-    assert len(keys) == 5
+    assert len(keys) == 6
     # another scan of the same cloud (other raw depth, same poses) is another cache
     noisy = DepthStage("synthetic", source="release_cloud")
     noisy.prepare(make_synthetic_scene("tiny", seed=0, artefacts={"depth_noise": False}))
