@@ -71,6 +71,15 @@ CONFIGS: dict[str, tuple[list[str], str]] = {
         ],
         "ovmap_plus with the paper's lift and post-processing (kNN-80, no DBSCAN split)",
     ),
+    "plus_release_post": (
+        [
+            "experiment=ovmap_plus",
+            "postprocess.dbscan_eps=null",
+            "postprocess.knn_smoothing_k=80",
+            "postprocess.knn_rule=released",
+        ],
+        "ovmap_plus with the paper's post-processing (kNN-80, no DBSCAN split)",
+    ),
     "baseline_sam3d": (["experiment=baseline_sam3d"], "SAM3D as released (no ensemble)"),
     "baseline_sam3d_ensemble": (
         ["experiment=baseline_sam3d_ensemble"],
