@@ -31,3 +31,6 @@ dbscan_small_eps: null  # the released code: 0.5 for masks of <= 30 points (Repl
 # its uint16 PNG (d / 1000.0); null = as given (lift=unproject_released: float64).
 precision: float32
 depth_scale: null
+# voxel_order: the order of a frame's voxelized points: pixel (ours) or hash (the released
+# Voxelize's: ascending FNV hash of the voxel, which decides DBSCAN's border points in the filter).
+voxel_order: pixel

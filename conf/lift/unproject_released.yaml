@@ -33,3 +33,6 @@ dbscan_small_eps: null
 # its uint16 PNG (d / 1000.0); null = as given. experiment=ovmap_reference: depth_scale 1000.
 precision: float64
 depth_scale: null
+# voxel_order: the order of a frame's voxelized points: pixel (ours) or hash (the released
+# Voxelize's: ascending FNV hash of the voxel, which decides DBSCAN's border points in the filter).
+voxel_order: hash

@@ -22,6 +22,7 @@ from ovmap.errors import InputError
 from ovmap.ops.camera import points_near_frustum, project_to_cameras, unproject_depth
 from ovmap.ops.lift_numba import attach_visible, label_histogram
 from ovmap.ops.postprocess import dbscan_clusters, knn_others, vote_labelled
+from ovmap.ops.sam3d import voxelize as voxelize_by_hash
 from ovmap.ops.scatter import scatter_count, scatter_max, scatter_min
 
 MEDIAN_OF = ("world_z", "depth")
@@ -30,6 +31,10 @@ MEDIAN_OF = ("world_z", "depth")
 FRACTION_SCOPES = ("mask", "frame")
 """Whose largest piece sets ``filter_frame_masks``' size cut: each mask's own, or (the released
 code's bug) the first mask of the frame that is clustered."""
+
+VOXEL_ORDERS = ("pixel", "hash")
+"""The order ``voxelize_frame_cloud`` lists a frame's kept points in: pixel order (ours) or the
+released ``Voxelize``'s (ascending FNV hash of the voxel)."""
 
 PRECISIONS = ("float32", "float64")
 """How ``unproject_labels`` computes: float32 tensor ops (ours) or float64 numpy arithmetic in
@@ -450,18 +455,22 @@ def _unproject_labels_float64(
     )
 
 
-def voxelize_frame_cloud(cloud: FrameCloud, voxel_size: float) -> FrameCloud:
+def voxelize_frame_cloud(cloud: FrameCloud, voxel_size: float, order: str = "pixel") -> FrameCloud:
     """Keeps one point per (frame, voxel): the one of the lowest pixel index.
 
     Voxels are ``floor(xyz / voxel_size)`` cells of the world grid (the released code's
     ``Voxelize``, whose pick inside a voxel follows an unstable sort; ours is the first pixel).
+    ``order="hash"`` lists each frame's kept points as the release's ``Voxelize`` returns them:
+    in ascending FNV-1a hash of their voxel (``ovmap.ops.sam3d.voxelize``, the same class), which
+    decides which piece scikit-learn's DBSCAN gives a border point to in the per-mask filter.
 
     Args:
         cloud: ``FrameCloud`` (P points).
         voxel_size: voxel edge, metres (released: 0.03).
+        order: ``pixel`` (the kept points in their original order) or ``hash`` (the release's).
 
     Returns:
-        ``FrameCloud`` of the kept points, in their original order.
+        ``FrameCloud`` of the kept points, frame by frame, in ``order``.
 
     Example:
         >>> t = torch.tensor
@@ -471,9 +480,13 @@ def voxelize_frame_cloud(cloud: FrameCloud, voxel_size: float) -> FrameCloud:
     """
     if not (isinstance(voxel_size, int | float) and voxel_size > 0 and math.isfinite(voxel_size)):
         raise InputError(f"voxel_size must be a positive number of metres; got {voxel_size!r}")
+    if order not in VOXEL_ORDERS:
+        raise InputError(f"voxel order must be one of {', '.join(VOXEL_ORDERS)}; got {order!r}")
     n = cloud.num_points
     if n == 0:
         return cloud
+    if order == "hash":  # per frame: its own minimum cell, its voxels by FNV hash
+        return cloud.select(voxelize_by_hash(cloud.xyz, voxel_size, segment=cloud.frame))
     cell = torch.floor(cloud.xyz.to(torch.float64) / voxel_size).long()  # (P, 3)
     cell = torch.cat([cloud.frame[:, None], cell - cell.min(dim=0).values], dim=1)  # (P, 4)
     extent = (cell.max(dim=0).values + 1).tolist()
@@ -728,6 +741,7 @@ def lift_masks_by_unprojection(
     drop_unlabelled: bool = False,
     precision: str = "float32",
     depth_scale: float | None = None,
+    voxel_order: str = "pixel",
 ) -> LiftedMasks:
     """Lifts 2D masks by unprojecting the pixels and attaching P's points to them (paper III-A).
 
@@ -757,6 +771,7 @@ def lift_masks_by_unprojection(
             float64 points, and the attach takes them rounded to float32, as the release
             uploads them to its GPU nearest-neighbour search).
         depth_scale: with ``float64``: the depth images' units per metre (``unproject_labels``).
+        voxel_order: ``pixel`` or ``hash`` (``voxelize_frame_cloud``).
 
     Returns:
         ``LiftedMasks`` as ``lift_masks_by_projection`` gives them: pixel counts of the 2D masks,
@@ -776,7 +791,7 @@ def lift_masks_by_unprojection(
         raise InputError(f"smooth_k must be an int >= 0 (0 = off); got {smooth_k!r}")
     cloud = unproject_labels(labels, depth, K, cam_to_world, precision, depth_scale)
     if voxel_size is not None:
-        cloud = voxelize_frame_cloud(cloud, voxel_size)
+        cloud = voxelize_frame_cloud(cloud, voxel_size, voxel_order)
     if smooth_k:
         cloud = cloud._replace(label=smooth_frame_labels(cloud, smooth_k))
     if mask_filter is not None:

@@ -23,6 +23,7 @@ from ovmap.ops.lift import (
     FRACTION_SCOPES,
     MEDIAN_OF,
     PRECISIONS,
+    VOXEL_ORDERS,
     LiftedMasks,
     MaskFilter,
     keep_masks,
@@ -237,6 +238,9 @@ class UnprojectLiftStage(_BatchLift):
         depth_scale: with ``float64``: the depth images' units per metre (ScanNet 1000), so the
             float32 depth is re-read as the release reads its uint16 PNG (``d / 1000.0``);
             None = the float32 depth as it is.
+        voxel_order: the order of a frame's voxelized points: ``pixel`` (ours) or ``hash`` (the
+            release's ``Voxelize``: ascending FNV hash of the voxel; it decides DBSCAN's border
+            points in the mask filter). Only with ``voxel_size``.
     """
 
     def __init__(
@@ -260,7 +264,13 @@ class UnprojectLiftStage(_BatchLift):
         dbscan_small_eps: float | None = None,
         precision: str = "float32",
         depth_scale: float | None = None,
+        voxel_order: str = "pixel",
     ):
+        if voxel_order not in VOXEL_ORDERS:
+            raise InputError(
+                f"lift.voxel_order must be one of {', '.join(VOXEL_ORDERS)}; got {voxel_order!r}"
+            )
+        self.voxel_order = voxel_order
         if precision not in PRECISIONS:
             raise InputError(
                 f"lift.precision must be one of {', '.join(PRECISIONS)}; got {precision!r}"
@@ -338,6 +348,7 @@ class UnprojectLiftStage(_BatchLift):
             drop_unlabelled=self.drop_unlabelled,
             precision=self.precision,
             depth_scale=self.depth_scale,
+            voxel_order=self.voxel_order,
         )
 
 

@@ -597,3 +597,25 @@ def test_lift_stage_checks_precision_and_depth_scale():
         UnprojectLiftStage(precision="double")
     with pytest.raises(InputError, match=r"lift\.depth_scale"):
         UnprojectLiftStage(precision="float64", depth_scale=-1.0)
+
+
+def test_hash_voxel_order_keeps_the_same_points_in_the_released_voxelize_order():
+    """``order="hash"``: each frame's kept points (the same ones) listed as the released
+    ``Voxelize`` lists them, by ascending FNV hash of the frame-shifted voxel
+    (``ovmap.ops.sam3d.voxel_hash``; consistency with our reading of its class)."""
+    from ovmap.ops.sam3d import voxel_hash
+
+    _, labels, depth, poses = _scene(seed=5)
+    cloud = unproject_labels(labels, depth, K, poses, precision="float64")
+    pixel = voxelize_frame_cloud(cloud, 0.03)
+    hashed = voxelize_frame_cloud(cloud, 0.03, order="hash")
+    assert torch.equal(hashed.frame, pixel.frame)  # frame by frame
+    for b in range(2):
+        a, h = pixel.pixel[pixel.frame == b], hashed.pixel[hashed.frame == b]
+        assert sorted(a.tolist()) == sorted(h.tolist()) and not torch.equal(a, h)
+        xyz = hashed.xyz[hashed.frame == b]
+        cell = torch.floor(xyz / 0.03).long()
+        key = voxel_hash(cell - cell.min(dim=0).values).numpy().astype(np.uint64)
+        assert bool((key[1:] >= key[:-1]).all())  # unsigned ascending, as np.argsort of uint64
+    with pytest.raises(InputError, match="voxel order"):
+        voxelize_frame_cloud(cloud, 0.03, order="random")
