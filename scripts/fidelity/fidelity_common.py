@@ -316,6 +316,32 @@ def random_tie_argsort(seed: int) -> Callable:
     return argsort
 
 
+def release_stubs() -> dict[str, types.ModuleType]:
+    """The stand-in modules a release imports: ``pointops`` (our exact CPU ``knn_query``) and
+    ``segment_anything`` (only imported; calling it says it is not available)."""
+    return {
+        "pointops": _stub("pointops", knn_query=knn_query),
+        "segment_anything": _stub(
+            "segment_anything",
+            build_sam=_not_available("segment_anything.build_sam"),
+            SamAutomaticMaskGenerator=_not_available("segment_anything.SamAutomaticMaskGenerator"),
+        ),
+    }
+
+
+def trusted_torch_load(original_load: Callable, trusted_dir: Path | None) -> Callable:
+    """``torch.load`` that loads files under ``trusted_dir`` (the files this run wrote) with
+    ``weights_only=False``, as the releases' torch did; every other file as ``original_load``."""
+
+    def load(f, *args, **kwargs):
+        if trusted_dir is not None and isinstance(f, str | Path):
+            if Path(f).resolve().is_relative_to(Path(trusted_dir).resolve()):
+                kwargs["weights_only"] = False
+        return original_load(f, *args, **kwargs)
+
+    return load
+
+
 @contextlib.contextmanager
 def release_environment(
     release: Path,
@@ -345,22 +371,8 @@ def release_environment(
         check_release_modules()
     saved_modules = {k: sys.modules.get(k) for k in _RELEASE_NAMES}
     saved = (torch.Tensor.cuda, multiprocessing.Pool, torch.load, list(sys.path))
-    stubs = {
-        "pointops": _stub("pointops", knn_query=knn_query),
-        "segment_anything": _stub(
-            "segment_anything",
-            build_sam=_not_available("segment_anything.build_sam"),
-            SamAutomaticMaskGenerator=_not_available("segment_anything.SamAutomaticMaskGenerator"),
-        ),
-    }
-    original_load = torch.load
-
-    def load(f, *args, **kwargs):
-        if trusted_dir is not None and isinstance(f, str | Path):
-            if Path(f).resolve().is_relative_to(Path(trusted_dir).resolve()):
-                kwargs["weights_only"] = False
-        return original_load(f, *args, **kwargs)
-
+    stubs = release_stubs()
+    load = trusted_torch_load(torch.load, trusted_dir)
     try:
         for name in _RELEASE_NAMES:
             sys.modules.pop(name, None)

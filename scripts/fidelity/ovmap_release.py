@@ -86,6 +86,7 @@ RELEASE_SWITCHES = {
         "lift.dbscan_fraction_scope=frame",
         "lift.precision=float64",
         "lift.depth_scale=1000",
+        "lift.voxel_order=hash",
         "superpoints.tie_order=std_sort",
         "depth=raw",
     ],
@@ -96,9 +97,11 @@ RELEASE_SWITCHES = {
         "lift.dbscan_fraction_scope=frame",
         "lift.precision=float64",
         "lift.depth_scale=1000",
+        "lift.voxel_order=hash",
         "superpoints.tie_order=std_sort",
         "depth.source=release_cloud",
         "depth.round_mm=true",
+        "depth.cloud_depth_scale=1000",
     ],
 }
 """ovmap's switches (docs/fidelity.md) to the released behaviour, on top of
@@ -263,7 +266,9 @@ def run_ours(cfg, args) -> dict:
         cloud = unproject_labels(labels, depth.to(points.dtype), K, c2w, precision, depth_scale)
         rec = {"unprojected": _cloud(cloud), "depth_mm": _mm(depth[0].numpy())}
         if lift.voxel_size is not None:
-            cloud = voxelize_frame_cloud(cloud, lift.voxel_size)
+            cloud = voxelize_frame_cloud(
+                cloud, lift.voxel_size, getattr(lift, "voxel_order", "pixel")
+            )
         rec["voxelized"] = _cloud(cloud)
         if lift.smooth_k:
             cloud = cloud._replace(label=smooth_frame_labels(cloud, lift.smooth_k))

@@ -79,16 +79,15 @@ sys.path.insert(0, str(HERE))
 import ovmap_release  # noqa: E402
 from fidelity_common import (  # noqa: E402
     FidelityError,
-    _not_available,
     _NumpyArgsort,
-    _stub,
     adjusted_rand_index,
     import_release_module,
-    knn_query,
     match_points,
     random_tie_argsort,
+    release_stubs,
     same_partition,
     stable_argsort,
+    trusted_torch_load,
     write_release_mask_png,
     write_release_scene,
 )
@@ -195,23 +194,12 @@ def sam3d_environment(
     names = ("pointops", "segment_anything", "util", MAIN_NAME)
     saved_modules = {k: sys.modules.get(k) for k in names}
     saved = (torch.Tensor.cuda, torch.load, list(sys.path))
-    original_load = torch.load
-
-    def load(f, *args, **kwargs):
-        if trusted_dir is not None and isinstance(f, str | Path):
-            if Path(f).resolve().is_relative_to(Path(trusted_dir).resolve()):
-                kwargs["weights_only"] = False
-        return original_load(f, *args, **kwargs)
+    load = trusted_torch_load(torch.load, trusted_dir)
 
     try:
         for name in names:
             sys.modules.pop(name, None)
-        sys.modules["pointops"] = _stub("pointops", knn_query=knn_query)
-        sys.modules["segment_anything"] = _stub(
-            "segment_anything",
-            build_sam=_not_available("segment_anything.build_sam"),
-            SamAutomaticMaskGenerator=_not_available("segment_anything.SamAutomaticMaskGenerator"),
-        )
+        sys.modules.update(release_stubs())
         sys.path.insert(0, str(release))
         torch.Tensor.cuda = lambda self, *a, **k: self
         torch.load = load
