@@ -48,7 +48,6 @@ def _cfg(root: Path, scene: str, device: str, overrides: list[str]):
         return compose(
             "config",
             [
-                "experiment=ovmap_paper",
                 "dataset=scannet",
                 f"dataset.root={root}",
                 f"dataset.scenes=[{scene}]",
@@ -86,7 +85,7 @@ def check_pipeline(root: Path, scene: Scene, cuda) -> list:
     """One row per variant; ``cuda()`` makes the context the CUDA runs happen in."""
     rows = []
     for overrides in PIPELINE_VARIANTS:
-        name = " ".join(overrides) or "ovmap_paper"
+        name = " ".join(overrides) or "default"
         row: dict = {"variant": name}
         try:
             cpu, t_cpu = _timed_map(_cfg(root, scene.name, "cpu", overrides), scene)

@@ -31,7 +31,8 @@ register_configs()
 
 def _cfg(*overrides):
     with initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):
-        return compose("config", ["experiment=ovmap_paper", "dataset.preset=tiny", *overrides])
+        # the framework's default pipeline; PIPELINE_VARIANTS adds experiment=ovmap_paper
+        return compose("config", ["dataset.preset=tiny", *overrides])
 
 
 @pytest.fixture(scope="module")
@@ -129,7 +130,7 @@ def test_fake_cuda_catches_a_forgotten_device():
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("overrides", PIPELINE_VARIANTS, ids=lambda o: " ".join(o) or "ovmap_paper")
+@pytest.mark.parametrize("overrides", PIPELINE_VARIANTS, ids=lambda o: " ".join(o) or "default")
 def test_pipeline_on_fake_cuda_equals_cpu(scene, overrides):
     """The simulated GPU runs the tensor ops: the CPU map it must equal is the one made with
     them too (``torch_ops``: not the numba CPU kernels, which project in float64)."""

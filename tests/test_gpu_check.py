@@ -30,7 +30,8 @@ def test_gpu_check_script_passes_on_fake_cuda(tmp_path):
     assert report["ok"] and report["gpu"] == "fake_cuda"
     rows = {r["variant"]: r for r in report["pipeline"]}
     assert len(rows) == len(PIPELINE_VARIANTS) and all(r["same_instances"] for r in rows.values())
-    assert rows["ovmap_paper"]["cuda_ap"]["ap50"] > 0.3
+    assert rows["default"]["cuda_ap"]["ap50"] > 0.3
+    assert rows["experiment=ovmap_paper"]["cuda_ap"]["ap50"] > 0.3
     assert "all checks passed" in proc.stdout
 
 

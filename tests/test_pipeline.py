@@ -21,7 +21,8 @@ register_configs()
 
 def _cfg(*overrides):
     with initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):
-        return compose("config", ["experiment=ovmap_paper", "dataset.preset=tiny", *overrides])
+        # the framework's default pipeline (what experiment=ovmap_paper was before issue 27)
+        return compose("config", ["dataset.preset=tiny", *overrides])
 
 
 @pytest.fixture(scope="module")

@@ -30,11 +30,14 @@ PIPELINE_VARIANTS: list[list[str]] = [
     ["superpoints=precomputed"],
     ["postprocess.knn_smoothing_k=5"],
     ["experiment=frame_baseline"],
+    ["experiment=ovmap_paper"],
 ]
-"""Hydra overrides (on top of ``experiment=ovmap_paper``) covering every stage option that runs
-different code on a device: each depth mode and supplement rule, both lifts (and the
-unprojection lift's released cleanup), each merge ratio, each superpoint source, kNN
-smoothing, the frame baseline and SAM3D as released (with and without its ensemble)."""
+"""Hydra overrides (on top of the framework's default config: the projection lift, OR 0.3, the
+DBSCAN post-processing — what ``experiment=ovmap_paper`` was before issue 27) covering every
+stage option that runs different code on a device: each depth mode and supplement rule, both
+lifts (and the unprojection lift's released cleanup), each merge ratio, each superpoint source,
+kNN smoothing, the frame baseline, SAM3D as released (with and without its ensemble) and
+``ovmap_paper`` (the paper's lift with the release's float64 cleanup, kNN-80 post)."""
 
 
 @contextlib.contextmanager
@@ -65,7 +68,8 @@ def torch_ops(overrides: list[str]) -> list[str]:
         ['lift=unproject', 'depth.backend=torch', 'postprocess.dbscan_backend=kdtree']
     """
     extra = ["depth.backend=torch", "postprocess.dbscan_backend=kdtree"]
-    if not any(o.startswith("lift=unproject") for o in overrides):
+    unproject = ("lift=unproject", "experiment=ovmap_paper", "experiment=ovmap_reference")
+    if not any(o.startswith(unproject) for o in overrides):
         extra.insert(1, "lift.backend=torch")
     return [*overrides, *extra]
 
