@@ -89,6 +89,8 @@ def _fake_release(root: Path) -> Path:
 def test_environment_on_a_fake_release_and_undone(tmp_path):
     release = _fake_release(tmp_path / "release")
     cuda, load, path = torch.Tensor.cuda, torch.load, list(sys.path)
+    names = ("util", "pointops", "segment_anything", sr.MAIN_NAME)
+    before = {name: sys.modules.get(name) for name in names}  # segment_anything may be real
     trusted = tmp_path / "work"
     trusted.mkdir()
     torch.save({"coord": np.zeros((2, 3), np.float32)}, trusted / "scene.pth")
@@ -106,8 +108,8 @@ def test_environment_on_a_fake_release_and_undone(tmp_path):
         with pytest.raises(fc.FidelityError, match="not available"):
             rel.main.build_sam()
     assert torch.Tensor.cuda is cuda and torch.load is load and sys.path == path
-    for name in ("util", "pointops", "segment_anything", sr.MAIN_NAME):
-        assert name not in sys.modules
+    for name in names:  # every module as it was before: absent, or the very same object
+        assert sys.modules.get(name) is before[name]
 
 
 def test_environment_as_shipped_keeps_numpy_and_scannet_size(tmp_path):
