@@ -15,7 +15,6 @@ read back.
 
 from __future__ import annotations
 
-import math
 from collections.abc import Sequence
 
 import numpy as np
@@ -182,9 +181,8 @@ def frame_dense_points(
         )
     if not bool(torch.isfinite(cam_to_world).all()):
         raise InputError("cam_to_world must be finite; got inf or NaN (an untracked frame?)")
-    if depth_scale is not None and not (math.isfinite(depth_scale) and depth_scale > 0):
-        raise InputError(f"depth_scale must be > 0 or None; got {depth_scale!r}")
-    xyz, _, _, _ = unproject_like_release(depth[None], K, cam_to_world[None], depth_scale)
+    # a bad depth_scale is refused by ovmap.ops.depth.reread_depth
+    xyz = unproject_like_release(depth[None], K, cam_to_world[None], depth_scale)[0]
     points = torch.from_numpy(xyz)  # (P0, 3) pixel order
     points = points[points[:, 2] <= max_z]
     points = points[statistical_inliers(points, nb_neighbors, std_ratio)]

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import torch
 from scipy.spatial import cKDTree
@@ -192,3 +194,31 @@ def supplement_depth(raw: Tensor, synthetic: Tensor, rule: str = "paper") -> Ten
     if rule == "paper":
         take_synthetic.logical_or_(synthetic == 0)
     return torch.where(take_synthetic, synthetic, raw)
+
+
+def reread_depth(depth: Tensor, scale: float | None = None) -> Tensor:
+    """Depth in float64 as a loader dividing its integer image would give it.
+
+    With ``scale`` (the images' units per metre, ScanNet's 1000) float32 metres become
+    ``round(d · scale) / scale`` in float64: the released codes' ``uint16 / 1000.0``, exact for
+    depth stored in whole units (float32 holds them to well under half a unit). None = the depth
+    as given, in float64.
+
+    Args:
+        depth: (...) float metres, 0 = invalid.
+        scale: units per metre, > 0, or None.
+
+    Returns:
+        (...) float64 metres on ``depth``'s device.
+
+    Example:
+        >>> d = torch.tensor([1.234], dtype=torch.float32)
+        >>> reread_depth(d, 1000).item() == 1234 / 1000.0, reread_depth(d).item() == 1.234
+        (True, False)
+    """
+    d = depth.to(torch.float64)
+    if scale is None:
+        return d
+    if not (math.isfinite(scale) and scale > 0):
+        raise InputError(f"depth scale must be a positive number or None; got {scale!r}")
+    return torch.round(d * scale) / scale

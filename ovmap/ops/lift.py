@@ -20,6 +20,7 @@ from torch import Tensor
 
 from ovmap.errors import InputError
 from ovmap.ops.camera import points_near_frustum, project_to_cameras, unproject_depth
+from ovmap.ops.depth import reread_depth
 from ovmap.ops.lift_numba import attach_visible, label_histogram
 from ovmap.ops.postprocess import dbscan_clusters, knn_others, vote_labelled
 from ovmap.ops.sam3d import voxelize as voxelize_by_hash
@@ -402,19 +403,17 @@ def unproject_like_release(
         depth_scale: the images' units per metre (ScanNet 1000); None = the depth as given.
 
     Returns:
-        (xyz (P, 3) float64, frame (P,), v (P,), u (P,)) numpy arrays on the CPU; the depth of
-        point i is ``xyz``'s camera z, ``d[frame, v, u]`` after the re-reading.
+        (xyz (P, 3) float64, frame (P,), v (P,), u (P,), z (P,) float64 camera depth after the
+        re-reading) numpy arrays on the CPU.
 
     Example:
         >>> K = torch.tensor([[2.0, 0, 1], [0, 2.0, 1], [0, 0, 1]])
-        >>> xyz, frame, v, u = unproject_like_release(torch.ones(1, 2, 2), K, torch.eye(4)[None])
+        >>> xyz, frame, v, u, z = unproject_like_release(torch.ones(1, 2, 2), K, torch.eye(4)[None])
         >>> xyz[:, 0].tolist(), u.tolist()
         ([-0.5, 0.0, -0.5, 0.0], [0, 1, 0, 1])
     """
     b = depth.shape[0]
-    d = depth.detach().cpu().numpy().astype(np.float64)  # (B, H, W)
-    if depth_scale is not None:
-        d = np.round(d * depth_scale) / depth_scale
+    d = reread_depth(depth.detach().cpu(), depth_scale).numpy()  # (B, H, W) float64
     k = K.detach().cpu().numpy().astype(np.float64)
     k = np.broadcast_to(k, (b, 3, 3)) if k.ndim == 2 else k
     pose = cam_to_world.detach().cpu().numpy().astype(np.float64)  # (B, 4, 4)
@@ -432,7 +431,7 @@ def unproject_like_release(
         cam[:, 1] = (v[lo:hi].astype(np.float64) - cy) * z[lo:hi] / fy
         cam[:, 2] = z[lo:hi]
         xyz[lo:hi] = np.dot(cam, np.transpose(pose[i]))[:, :3]
-    return xyz, frame, v, u
+    return xyz, frame, v, u, z
 
 
 def _unproject_labels_float64(
@@ -440,18 +439,17 @@ def _unproject_labels_float64(
 ) -> FrameCloud:
     """``unproject_labels`` in float64 numpy, in the released ``camera2world``'s order."""
     w = depth.shape[2]
-    xyz, frame, v, u = unproject_like_release(depth, K, cam_to_world, depth_scale)
+    xyz, frame, v, u, z = unproject_like_release(depth, K, cam_to_world, depth_scale)
     device = depth.device
     frame_t = torch.from_numpy(frame.astype(np.int64)).to(device)
     v_t = torch.from_numpy(v.astype(np.int64)).to(device)
     u_t = torch.from_numpy(u.astype(np.int64)).to(device)
-    xyz_t = torch.from_numpy(xyz).to(device)
-    # the camera depth the release divides by: z of the camera point, = d[frame, v, u]
-    d = depth.detach().to(torch.float64)
-    if depth_scale is not None:
-        d = torch.round(d * depth_scale) / depth_scale
     return FrameCloud(
-        xyz_t, frame_t, v_t * w + u_t, d[frame_t, v_t, u_t], labels[frame_t, v_t, u_t].long()
+        torch.from_numpy(xyz).to(device),
+        frame_t,
+        v_t * w + u_t,
+        torch.from_numpy(z).to(device),  # the camera depth the release divides by
+        labels[frame_t, v_t, u_t].long(),
     )
 
 

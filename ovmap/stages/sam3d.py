@@ -5,10 +5,10 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 
-import torch
 from torch import Tensor
 
 from ovmap.errors import InputError
+from ovmap.ops.depth import reread_depth
 from ovmap.ops.sam3d import (
     CloudTreeMerger,
     FrameClouds,
@@ -120,8 +120,7 @@ class SAM3DMergeStage:
             cam_to_world: (B, 4, 4) poses.
         """
         if self.depth_scale is not None:  # the release's uint16 / 1000 in float64
-            scale = self.depth_scale
-            depth = torch.round(depth.to(torch.float64) * scale) / scale
+            depth = reread_depth(depth, self.depth_scale)
         return frame_clouds(depth, labels, K, cam_to_world, self.voxel_size)
 
     def start(self) -> CloudTreeMerger:
