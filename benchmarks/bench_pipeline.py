@@ -86,11 +86,13 @@ def scene_folder(
     stride: int = 2,
     mesh: str = "exact",
     errors: str = "iid",
+    seed: int = SCENE_SEED,
 ) -> Path:
-    """Where the side-by-side scene of one colour size, frame stride, mesh kind and mask error
-    model lives under ``root``."""
+    """Where the side-by-side scene of one colour size, frame stride, mesh kind, mask error
+    model and generator seed lives under ``root``."""
     name = f"colour{colour[0]}x{colour[1]}" + ("" if stride == 2 else f"_every{stride}")
-    return root / (name + ("" if (mesh, errors) == ("exact", "iid") else f"_{mesh}_{errors}"))
+    name += "" if (mesh, errors) == ("exact", "iid") else f"_{mesh}_{errors}"
+    return root / (name + ("" if seed == SCENE_SEED else f"_seed{seed}"))
 
 
 def write_scannet_format_scene(
@@ -99,11 +101,12 @@ def write_scannet_format_scene(
     stride: int = 2,
     mesh: str = "exact",
     errors: str = "iid",
+    seed: int = SCENE_SEED,
 ) -> dict:
     """Writes the side-by-side scene under ``root`` once (a ``done.json`` marks it complete):
-    every ``stride``-th frame of the 300-frame scan, with the ``mesh`` kind and masks of the
-    ``errors`` model (the speed benchmarks keep the exact mesh and per-frame errors: speed
-    follows the sizes)."""
+    every ``stride``-th frame of the 300-frame scan of the ``scannet`` preset drawn with
+    ``seed``, with the ``mesh`` kind and masks of the ``errors`` model (the speed benchmarks keep
+    seed 0, the exact mesh and per-frame errors: speed follows the sizes)."""
     import numpy as np
     import torch
     from PIL import Image
@@ -117,7 +120,7 @@ def write_scannet_format_scene(
     if done.is_file():
         return json.loads(done.read_text())
     t0 = time.perf_counter()
-    scene = make_synthetic_scene("scannet", seed=SCENE_SEED, spacing=SCENE_SPACING, mesh=mesh)
+    scene = make_synthetic_scene("scannet", seed=seed, spacing=SCENE_SPACING, mesh=mesh)
 
     class Resized(FrameSource):  # colour resized to ``colour`` with its own intrinsics
         def __len__(self) -> int:
