@@ -5,19 +5,27 @@ valid depth pixels (every ``stride``-th row and column, up to ``max_depth``) are
 the world and binned into voxels of edge ``voxel``. A voxel seen for the first time becomes a new
 point with the next id (ids 0..N-1 in order of first sight, never renumbered, so 3D masks lifted
 on an earlier cloud stay valid); its position and colour are the running means of the samples
-that fell in it. The voxel hash is a sorted key array searched with ``torch.searchsorted``, so
-the same code runs on any device.
+that fell in it. Two implementations give the same bits (``backend``): on the CPU a numba pass
+over the pixels with hash tables of the voxel keys (``ovmap.ops.voxelmap_numba``); on any device
+tensor ops with a sorted key array searched by ``torch.searchsorted``. Both do every multiply,
+add, divide and square root of a sample in the same order, unfused.
 """
 
 from __future__ import annotations
 
+import numpy as np
 import torch
 from torch import Tensor
 
 from ovmap.errors import InputError
+from ovmap.ops import voxelmap_numba as _nb
+
+BACKENDS = ("auto", "numba", "torch")
+"""Implementations of ``VoxelCloud.integrate``: ``auto`` (numba on the CPU, else torch)."""
 
 _BITS = 21
 _OFFSET = 1 << (_BITS - 1)  # voxel coordinates in [-2^20, 2^20) (±20 km at 2 cm voxels)
+_FAR = "a depth point lies more than {:.0f} m from the world origin; are the poses in metres?"
 
 
 def voxel_keys(points: Tensor, voxel: float) -> Tensor:
@@ -33,11 +41,16 @@ def voxel_keys(points: Tensor, voxel: float) -> Tensor:
     """
     ijk = torch.floor(points / voxel).long() + _OFFSET
     if ijk.numel() and (int(ijk.min()) < 0 or int(ijk.max()) >= (1 << _BITS)):
-        raise InputError(
-            f"a depth point lies more than {_OFFSET * voxel:.0f} m from the world origin; "
-            "are the poses in metres?"
-        )
+        raise InputError(_FAR.format(_OFFSET * voxel))
     return (ijk[:, 0] << (2 * _BITS)) | (ijk[:, 1] << _BITS) | ijk[:, 2]
+
+
+def _sqrt(x: Tensor) -> Tensor:
+    """The correctly rounded square root, as IEEE 754 and numba give it: torch's CPU kernel
+    (MKL's vector maths) is an ulp off in about one value in a hundred; CUDA's is exact."""
+    if x.device.type == "cpu":
+        return torch.from_numpy(np.sqrt(x.contiguous().numpy()))
+    return x.sqrt()
 
 
 class VoxelCloud:
@@ -54,6 +67,9 @@ class VoxelCloud:
         device: where the cloud lives.
         surface_tol: metres; a sample this close in depth to the surface the cloud already
             shows at its pixel (``integrate``'s ``known``) adds nothing. None = off.
+        backend: ``auto`` (``numba`` on the CPU, ``torch`` elsewhere), ``numba`` (the CPU
+            kernels, about 10× faster there) or ``torch`` (tensor ops, any device); the same
+            cloud either way.
 
     Attributes:
         num_points: N, points so far.
@@ -76,6 +92,7 @@ class VoxelCloud:
         max_depth: float = 4.0,
         device: torch.device | str = "cpu",
         surface_tol: float | None = 0.05,
+        backend: str = "auto",
     ):
         if not voxel > 0:
             raise InputError(f"voxel must be > 0 metres; got {voxel}")
@@ -90,9 +107,20 @@ class VoxelCloud:
             raise InputError(f"surface_tol must be >= 0 metres or None; got {surface_tol}")
         self.surface_tol = None if surface_tol is None else float(surface_tol)
         self.device = torch.device(device)
+        if backend not in BACKENDS:
+            raise InputError(f"unknown cloud backend {backend!r}; valid: {', '.join(BACKENDS)}")
+        if backend == "numba" and self.device.type != "cpu":
+            raise InputError(f"backend='numba' grows a cloud on the CPU; got device {self.device}")
+        if backend == "auto":
+            backend = "numba" if self.device.type == "cpu" else "torch"
+        self.backend = backend
         self.num_points = 0
-        self._keys = torch.zeros(0, dtype=torch.int64, device=self.device)  # sorted voxel keys
-        self._ids = torch.zeros(0, dtype=torch.int64, device=self.device)  # point of each key
+        # torch: the sorted voxel keys and the point of each; numba: a hash table of them
+        # (EMPTY slots, at most half full) and the point in each slot
+        empty = _nb.EMPTY if self.backend == "numba" else 0
+        size = 1024 if self.backend == "numba" else 0
+        self._keys = torch.full((size,), empty, dtype=torch.int64, device=self.device)
+        self._ids = torch.zeros(size, dtype=torch.int64, device=self.device)
         self._sum = torch.zeros((0, 3), dtype=torch.float64, device=self.device)
         self._rgb_sum = torch.zeros((0, 3), dtype=torch.float64, device=self.device)
         self._view_sum = torch.zeros((0, 3), dtype=torch.float64, device=self.device)
@@ -100,6 +128,7 @@ class VoxelCloud:
         self._wsum = torch.zeros(0, dtype=torch.float64, device=self.device)
         self._points: Tensor | None = None
         self._grids: dict[tuple, tuple[Tensor, Tensor]] = {}
+        self._scratch: tuple | None = None  # numba: ((H, W), the frame work arrays)
 
     @property
     def points(self) -> Tensor:
@@ -161,6 +190,11 @@ class VoxelCloud:
                 makes no new one, so noisy depth does not thicken seen surfaces into shells of
                 voxels. None = every sample may make a point.
         """
+        if self.backend == "numba":
+            return self._integrate_numba(depth, K, cam_to_world, rgb, rgb_K, known)
+        return self._integrate_torch(depth, K, cam_to_world, rgb, rgb_K, known)
+
+    def _integrate_torch(self, depth, K, cam_to_world, rgb, rgb_K, known) -> int:
         h, w = depth.shape
         u, v = self._grid(h, w)
         d = depth.to(self.device)[:: self.stride, :: self.stride].to(torch.float64)
@@ -177,7 +211,9 @@ class VoxelCloud:
             [(u - Kd[0, 2]) / Kd[0, 0] * z, (v - Kd[1, 2]) / Kd[1, 1] * z, z], dim=1
         )  # (P, 3)
         pose = cam_to_world.to(self.device, torch.float64)
-        world = cam @ pose[:3, :3].T + pose[:3, 3]
+        R, t = pose[:3, :3], pose[:3, 3]
+        # x·R[:, 0] + y·R[:, 1] + z·R[:, 2] + t, in that order (a GEMM's order is its own)
+        world = cam[:, 0:1] * R[:, 0] + cam[:, 1:2] * R[:, 1] + cam[:, 2:3] * R[:, 2] + t
         uniq, inv = torch.unique(voxel_keys(world, self.voxel), return_inverse=True)
         m = uniq.shape[0]
         pos = torch.searchsorted(self._keys, uniq).clamp_max(max(self._keys.shape[0] - 1, 0))
@@ -201,13 +237,17 @@ class VoxelCloud:
             m = uniq.shape[0]
         if m == 0:
             return 0
-        weight = (1.0 / z.clamp_min(0.1)) ** 4  # inverse variance of noise growing with z²
+        inv_z = 1.0 / z.clamp_min(0.1)
+        inv_z2 = inv_z * inv_z
+        weight = inv_z2 * inv_z2  # 1 / z⁴: the inverse variance of noise growing with z²
         cnt = torch.bincount(inv, minlength=m)
         wsums = torch.zeros(m, dtype=torch.float64, device=self.device).index_add_(0, inv, weight)
         sums = torch.zeros((m, 3), dtype=torch.float64, device=self.device).index_add_(
             0, inv, world * weight[:, None]
         )
-        to_cam = torch.nn.functional.normalize(pose[:3, 3] - world, dim=1)
+        to_cam = t - world  # (P, 3), unit length below
+        dx, dy, dz = to_cam.unbind(1)
+        to_cam = to_cam / _sqrt((dx * dx + dy * dy) + dz * dz).clamp_min(1e-12)[:, None]
         view_sums = torch.zeros_like(sums).index_add_(0, inv, to_cam)
         rgb_sums = torch.zeros_like(sums)
         if rgb is not None:
@@ -229,6 +269,87 @@ class VoxelCloud:
             order = torch.argsort(keys)
             self._keys = keys[order]
             self._ids = torch.cat([self._ids, ids[fresh]])[order]
+        self.num_points += n_new
+        self._points = None
+        return n_new
+
+    def _bin_frame(self, depth, K, cam_to_world, rgb, rgb_K, known) -> tuple[int, tuple]:
+        """The numba pass over the frame's pixels (``voxelmap_numba.bin_frame``): m, and the
+        work arrays whose first m rows are the frame's voxels."""
+
+        def array(t: Tensor, float_only: bool = True) -> np.ndarray:
+            t = t.detach().cpu()
+            if float_only and t.dtype not in (torch.float32, torch.float64):
+                t = t.to(torch.float64)
+            return t.contiguous().numpy()
+
+        Kd = K.detach().cpu().to(torch.float64)
+        pose = cam_to_world.detach().cpu().to(torch.float64)
+        use_known = known is not None and self.surface_tol is not None
+        use_rgb = rgb is not None
+        Kc = Kd if rgb_K is None else rgb_K.detach().cpu().to(torch.float64)
+        h, w = depth.shape
+        if self._scratch is None or self._scratch[0] != (h, w):
+            self._scratch = ((h, w), _nb.scratch(h, w, self.stride))
+        work = self._scratch[1]
+        m, status = _nb.bin_frame(
+            array(depth),
+            array(known) if use_known else np.zeros((1, 1), np.float32),
+            use_known,
+            self.stride,
+            self.max_depth,
+            0.0 if self.surface_tol is None else self.surface_tol,
+            float(Kd[0, 0]),
+            float(Kd[1, 1]),
+            float(Kd[0, 2]),
+            float(Kd[1, 2]),
+            pose[:3, :3].contiguous().numpy(),
+            pose[:3, 3].contiguous().numpy(),
+            self.voxel,
+            array(rgb, False) if use_rgb else np.zeros((1, 1, 3), np.uint8),
+            use_rgb,
+            float(Kc[0, 0]),
+            float(Kc[1, 1]),
+            float(Kc[0, 2]),
+            float(Kc[1, 2]),
+            *work,
+        )
+        if status:
+            raise InputError(_FAR.format(_OFFSET * self.voxel))
+        return m, work
+
+    def _integrate_numba(self, depth, K, cam_to_world, rgb, rgb_K, known) -> int:
+        m, work = self._bin_frame(depth, K, cam_to_world, rgb, rgb_K, known)
+        keys, count, wsum, sums, view, colour, unexplained = work[3:]
+        if m == 0:
+            return 0
+        ids = np.empty(m, np.int64)
+        fresh = _nb.look_up(self._keys.numpy(), self._ids.numpy(), keys, unexplained, m, ids)
+        n_new = int(fresh.shape[0])
+        fresh = fresh[np.argsort(keys[fresh])]  # fresh voxels take their ids in key order
+        ids[fresh] = self.num_points + np.arange(n_new)
+        self._grow(self.num_points + n_new)
+        if 2 * (self.num_points + n_new) > self._keys.shape[0]:
+            size = self._keys.shape[0]
+            while 2 * (self.num_points + n_new) > size:
+                size *= 2
+            table = _nb.rehash(self._keys.numpy(), self._ids.numpy(), size)
+            self._keys, self._ids = (torch.from_numpy(a) for a in table)
+        _nb.insert(self._keys.numpy(), self._ids.numpy(), keys[fresh], ids[fresh])
+        _nb.add_frame(
+            ids,
+            m,
+            count,
+            wsum,
+            sums,
+            view,
+            colour,
+            self._count.numpy(),
+            self._wsum.numpy(),
+            self._sum.numpy(),
+            self._view_sum.numpy(),
+            self._rgb_sum.numpy(),
+        )
         self.num_points += n_new
         self._points = None
         return n_new
@@ -261,7 +382,9 @@ class VoxelCloud:
         )
 
     def nbytes(self) -> int:
-        """Bytes held by the cloud's buffers."""
+        """Bytes held by the cloud's buffers (the numba backend's frame work arrays included:
+        about 11 MB for 640×480 frames at stride 2)."""
         ts = (self._keys, self._ids, self._sum, self._wsum, self._rgb_sum, self._view_sum)
         ts = (*ts, self._count)
-        return sum(t.element_size() * t.numel() for t in ts)
+        work = 0 if self._scratch is None else sum(a.nbytes for a in self._scratch[1])
+        return sum(t.element_size() * t.numel() for t in ts) + work
