@@ -115,12 +115,11 @@ class VoxelCloud:
             backend = "numba" if self.device.type == "cpu" else "torch"
         self.backend = backend
         self.num_points = 0
-        # torch: the sorted voxel keys and the point of each; numba: a hash table of them
-        # (EMPTY slots, at most half full) and the point in each slot
-        empty = _nb.EMPTY if self.backend == "numba" else 0
-        size = 1024 if self.backend == "numba" else 0
-        self._keys = torch.full((size,), empty, dtype=torch.int64, device=self.device)
-        self._ids = torch.zeros(size, dtype=torch.int64, device=self.device)
+        # torch: the sorted voxel keys and the point of each; numba: a hash table of
+        # (key, point) rows, at most half full
+        self._keys = torch.zeros(0, dtype=torch.int64, device=self.device)
+        self._ids = torch.zeros(0, dtype=torch.int64, device=self.device)
+        self._table = torch.from_numpy(_nb.empty_table(1024)) if backend == "numba" else None
         self._sum = torch.zeros((0, 3), dtype=torch.float64, device=self.device)
         self._rgb_sum = torch.zeros((0, 3), dtype=torch.float64, device=self.device)
         self._view_sum = torch.zeros((0, 3), dtype=torch.float64, device=self.device)
@@ -320,22 +319,21 @@ class VoxelCloud:
 
     def _integrate_numba(self, depth, K, cam_to_world, rgb, rgb_K, known) -> int:
         m, work = self._bin_frame(depth, K, cam_to_world, rgb, rgb_K, known)
-        keys, count, wsum, sums, view, colour, unexplained = work[3:]
+        keys, count, wsum, sums, view, colour, unexplained = work[2:]
         if m == 0:
             return 0
         ids = np.empty(m, np.int64)
-        fresh = _nb.look_up(self._keys.numpy(), self._ids.numpy(), keys, unexplained, m, ids)
+        fresh = _nb.look_up(self._table.numpy(), keys, unexplained, m, ids)
         n_new = int(fresh.shape[0])
         fresh = fresh[np.argsort(keys[fresh])]  # fresh voxels take their ids in key order
         ids[fresh] = self.num_points + np.arange(n_new)
         self._grow(self.num_points + n_new)
-        if 2 * (self.num_points + n_new) > self._keys.shape[0]:
-            size = self._keys.shape[0]
+        if 2 * (self.num_points + n_new) > self._table.shape[0]:
+            size = self._table.shape[0]
             while 2 * (self.num_points + n_new) > size:
                 size *= 2
-            table = _nb.rehash(self._keys.numpy(), self._ids.numpy(), size)
-            self._keys, self._ids = (torch.from_numpy(a) for a in table)
-        _nb.insert(self._keys.numpy(), self._ids.numpy(), keys[fresh], ids[fresh])
+            self._table = torch.from_numpy(_nb.rehash(self._table.numpy(), size))
+        _nb.insert(self._table.numpy(), keys[fresh], ids[fresh])
         _nb.add_frame(
             ids,
             m,
@@ -385,6 +383,6 @@ class VoxelCloud:
         """Bytes held by the cloud's buffers (the numba backend's frame work arrays included:
         about 11 MB for 640×480 frames at stride 2)."""
         ts = (self._keys, self._ids, self._sum, self._wsum, self._rgb_sum, self._view_sum)
-        ts = (*ts, self._count)
+        ts = (*ts, self._count) + (() if self._table is None else (self._table,))
         work = 0 if self._scratch is None else sum(a.nbytes for a in self._scratch[1])
         return sum(t.element_size() * t.numel() for t in ts) + work

@@ -5,8 +5,9 @@ square root in the same order, none fused), so both give the cloud the same bits
 depth pixel is unprojected, keyed and binned as it is read, its sums going straight into its
 voxel's row of the frame (rows in order of first sight, each summed in pixel order as the tensor
 path's ``index_add_`` sums them). Voxels are found through open-addressing hash tables of the
-voxel keys (linear probing, at most half full): one per frame, and the cloud's own, which
-replaces the tensor path's sorted key array and its re-sort on every frame that adds points.
+voxel keys (linear probing, at most half full, each key beside its value): one per frame, and
+the cloud's own, which replaces the tensor path's sorted key array and its re-sort on every
+frame that adds points.
 Fresh voxels take their ids in rising key order, as the tensor path gives them.
 """
 
@@ -34,40 +35,46 @@ def _slot(key, mask):
 
 @numba.njit(cache=True, nogil=True, error_model="numpy")
 def find_slot(table, key):
-    """The slot holding ``key`` in ``table`` (a power of two long, never full), or the empty
-    slot where it would go."""
+    """The slot of ``table`` (rows of (key, value), a power of two many, never full) holding
+    ``key``, or the empty slot where it would go."""
     mask = table.shape[0] - 1
     s = _slot(key, mask)
-    while table[s] != key and table[s] != EMPTY:
+    while table[s, 0] != key and table[s, 0] != EMPTY:
         s = (s + 1) & mask
     return s
 
 
+def empty_table(capacity: int) -> np.ndarray:
+    """(capacity, 2) int64 rows of (key, value), every key EMPTY: a key and its value share a
+    cache line, so a probe costs one miss."""
+    table = np.empty((capacity, 2), np.int64)
+    table[:, 0] = EMPTY
+    return table
+
+
 @numba.njit(cache=True, nogil=True, error_model="numpy")
-def rehash(keys, ids, capacity):
-    """(keys, ids) tables of ``capacity`` slots holding the entries of ``keys`` / ``ids``."""
-    new_keys = np.full(capacity, EMPTY, np.int64)
-    new_ids = np.empty(capacity, np.int64)
-    for s in range(keys.shape[0]):
-        if keys[s] != EMPTY:
-            t = find_slot(new_keys, keys[s])
-            new_keys[t] = keys[s]
-            new_ids[t] = ids[s]
-    return new_keys, new_ids
+def rehash(table, capacity):
+    """A table of ``capacity`` slots holding the entries of ``table``."""
+    new = np.empty((capacity, 2), np.int64)
+    new[:, 0] = EMPTY
+    for s in range(table.shape[0]):
+        if table[s, 0] != EMPTY:
+            t = find_slot(new, table[s, 0])
+            new[t, 0] = table[s, 0]
+            new[t, 1] = table[s, 1]
+    return new
 
 
 def scratch(h: int, w: int, stride: int) -> tuple:
     """The work arrays ``bin_frame`` fills for frames of (h, w) at ``stride``: its hash table
-    (empty, twice the samples), the slot and row of each table entry, and a row per sample.
+    of (key, row) (empty, twice the samples), the slot of each row, and a row per sample.
     Kept between frames: fresh pages for them every frame cost more than the binning."""
     cap = ((h + stride - 1) // stride) * ((w + stride - 1) // stride)
     size = 1
     while size < 2 * cap:
         size *= 2
-    table = np.full(size, EMPTY, np.int64)
     return (
-        table,
-        np.empty(size, np.int64),  # row of each table slot
+        empty_table(size),
         np.empty(cap, np.int64),  # slot of each row
         np.empty(cap, np.int64),  # key
         np.empty(cap, np.int64),  # count
@@ -82,7 +89,7 @@ def scratch(h: int, w: int, stride: int) -> tuple:
 @numba.njit(cache=True, nogil=True, error_model="numpy")
 def _clear(table, slot, m):
     for r in range(m):
-        table[slot[r]] = EMPTY
+        table[slot[r], 0] = EMPTY
 
 
 @numba.njit(cache=True, nogil=True, error_model="numpy")
@@ -107,7 +114,6 @@ def bin_frame(
     cxc,
     cyc,  # float64 colour intrinsics
     table,
-    row_of,
     slot,
     keys,
     count,
@@ -159,9 +165,9 @@ def bin_frame(
             )
             if key != last_key:  # neighbouring pixels mostly share a voxel: skip the probe
                 s = find_slot(table, key)
-                if table[s] == EMPTY:
-                    table[s] = key
-                    row_of[s] = m
+                if table[s, 0] == EMPTY:
+                    table[s, 0] = key
+                    table[s, 1] = m
                     slot[m] = s
                     keys[m] = key
                     count[m] = 0
@@ -172,7 +178,7 @@ def bin_frame(
                         view[m, j] = 0.0
                         colour[m, j] = 0.0
                     m += 1
-                last_key, last_row = key, row_of[s]
+                last_key, last_row = key, table[s, 1]
             r = last_row
             inv = 1.0 / max(z, 0.1)
             inv2 = inv * inv
@@ -199,31 +205,31 @@ def bin_frame(
 
 
 @numba.njit(cache=True, nogil=True, error_model="numpy")
-def look_up(table_keys, table_ids, keys, unexplained, m, ids):
-    """Fills ``ids[:m]`` with each frame voxel's point (-1: not in the cloud) and returns the
-    rows of the voxels to make: not in the cloud and with a sample its surface does not
-    explain."""
+def look_up(table, keys, unexplained, m, ids):
+    """Fills ``ids[:m]`` with each frame voxel's point (-1: not in the cloud's ``table``) and
+    returns the rows of the voxels to make: not in the cloud and with a sample its surface does
+    not explain."""
     fresh = np.empty(m, np.int64)
     n = 0
     for r in range(m):
-        s = find_slot(table_keys, keys[r])
-        if table_keys[s] == EMPTY:
+        s = find_slot(table, keys[r])
+        if table[s, 0] == EMPTY:
             ids[r] = -1
             if unexplained[r]:
                 fresh[n] = r
                 n += 1
         else:
-            ids[r] = table_ids[s]
+            ids[r] = table[s, 1]
     return fresh[:n]
 
 
 @numba.njit(cache=True, nogil=True, error_model="numpy")
-def insert(table_keys, table_ids, keys, ids):
-    """Enters ``keys`` (none in the table yet) with their points ``ids``."""
+def insert(table, keys, ids):
+    """Enters ``keys`` (none in ``table`` yet) with their points ``ids``."""
     for r in range(keys.shape[0]):
-        s = find_slot(table_keys, keys[r])
-        table_keys[s] = keys[r]
-        table_ids[s] = ids[r]
+        s = find_slot(table, keys[r])
+        table[s, 0] = keys[r]
+        table[s, 1] = ids[r]
 
 
 @numba.njit(cache=True, nogil=True, error_model="numpy")
