@@ -1,17 +1,27 @@
 """Live mapping: per-frame latency of ``LiveMapper.add``, snapshots and memory, with and without a prior.
 
-Masks are given (2D segmentation is not timed), frames are read before they are timed. Two
-modes: ``prior`` (the scene's own mesh) and ``no prior`` (the cloud grown from the frames,
-``experiment=live_no_prior``). Scenes: the ``scannet`` preset from ``bench_pipeline.py``'s
-memory-mapped frame cache (147k vertices, 300 frames) and its ScanNet-format scene (98k
-vertices, 150 frames, read through ``dataset=scannet segmenter=precomputed``). Reports the
+Masks are given (2D segmentation is not timed), frames are read before they are timed. The
+config is ``ovmap-live``'s own (``conf/live.yaml``: the framework's pipeline; ``--experiment``
+adds one, e.g. ``ovmap_paper``). Two modes: ``prior`` (the scene's own mesh) and ``no prior``
+(the cloud grown from the frames, ``experiment=live_no_prior``). Scenes: the ``scannet``
+preset from ``bench_pipeline.py``'s memory-mapped frame cache (147k vertices, 300 frames) and
+its ScanNet-format scene (98k vertices, 150 frames, read through ``dataset=scannet
+segmenter=precomputed``). Reports the
 p50 / p95 / max latency of ``add`` (no prior: cloud growth and its rendering too; depth, lift,
 the merge tree's push), the time of a ``snapshot()`` every ``--every`` frames and at the end,
 the anonymous resident memory after every frame (plotted against frames beside the JSON,
 ``<out>.rss.png``; file-backed pages of the memory-mapped frame cache left out), what the mapper
 itself holds (``LiveMapper.nbytes``) and the cloud's size. Prints a table and writes JSON.
 
-    .venv/bin/python benchmarks/bench_live.py [--every 50] [--device cuda] [--out benchmarks/results/bench_live.json]
+Threads follow the thread policy (``--threads``, as ``threads=`` of ``ovmap-live``: ``auto`` is
+one compute thread; ``ovmap.utils.threads``). ``--load N [M ...]`` times every row under each
+load: N processes of its own spinning on arithmetic for the row (``ovmap.testing.load``: bounded
+by ``--load-seconds`` and by this process's life, stopped and reaped when the row ends); each row
+records its load (processes, load average before and after, the CPU seconds each spinner got)
+and the thread counts. ``--load 0 2`` gives the quiet and the loaded rows in one call.
+
+    .venv/bin/python benchmarks/bench_live.py [--every 50] [--device cuda] [--threads auto]
+        [--load 0 2] [--max-frames N] [--out benchmarks/results/bench_live.json]
 """
 
 from __future__ import annotations
@@ -37,7 +47,6 @@ sys.path.insert(0, str(ROOT / "benchmarks"))
 
 def _scenes(args) -> list[tuple[str, object, object]]:
     from bench_pipeline import (
-        _compose,
         build_cache,
         scannet_overrides,
         scene_folder,
@@ -58,7 +67,8 @@ def _scenes(args) -> list[tuple[str, object, object]]:
         root = scene_folder(args.scene_root, (480, 640), args.scene_stride)
         info = write_scannet_format_scene(root, (480, 640), args.scene_stride)
         overrides = scannet_overrides(root, info["scene"])
-        cfg = _compose("ovmap_paper", overrides)
+        with _live_config():
+            cfg = _compose_live(overrides, args.experiment)
         scannet = instantiate(cfg.dataset).load_scene(info["scene"])
         out.append(("ScanNet-format (98k vertices)", scannet, instantiate(cfg.segmenter)))
     return out
@@ -96,7 +106,9 @@ def plot_rss(rows: list[dict], path: Path) -> None:
         ys = [h - m - (h - 1.5 * m) * v / top for v in r["rss_gb"]]
         d.line(list(zip(xs, ys)), fill=colours[j % len(colours)], width=2)
         y = h - m - 14 * (len(rows) - j) - 6  # the legend low on the right, under the lines
-        d.text((w - 300, y), f"{r['scene']}, {r['mode']}", fill=colours[j % len(colours)])
+        load = r.get("load", {}).get("processes", 0)
+        label = f"{r['scene']}, {r['mode']}" + (f", load {load}" if load else "")
+        d.text((w - 300, y), label, fill=colours[j % len(colours)])
     path.parent.mkdir(parents=True, exist_ok=True)
     img.save(path)
 
@@ -109,7 +121,9 @@ MODES = {
 (``conf/experiment/live_no_prior.yaml``: felzenszwalb_cloud superpoints)."""
 
 
-def _stream(cfg, scene, segmenter, every: int, prior: bool, device: str) -> dict:
+def _stream(
+    cfg, scene, segmenter, every: int, prior: bool, device: str, max_frames: int | None = None
+) -> dict:
     from hydra.utils import instantiate
 
     from ovmap.live import LiveMapper
@@ -124,7 +138,7 @@ def _stream(cfg, scene, segmenter, every: int, prior: bool, device: str) -> dict
     warm.snapshot()
     del warm
     live = mapper()
-    n = len(scene.frames)
+    n = len(scene.frames) if max_frames is None else min(len(scene.frames), max_frames)
     latency, snapshots, rss, points, held = [], [], [], [], []
     for i in range(n):
         frame = scene.frames[i]
@@ -170,6 +184,9 @@ def _stream(cfg, scene, segmenter, every: int, prior: bool, device: str) -> dict
 
 
 def main() -> None:
+    from ovmap.testing.load import busy_load
+    from ovmap.utils.threads import thread_policy, threads_arg
+
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--every", type=int, default=50, help="snapshot every N frames")
     tmp = Path(tempfile.gettempdir())
@@ -184,40 +201,73 @@ def main() -> None:
         "--modes", default="prior,no prior", help="comma-separated: prior, no prior"
     )
     parser.add_argument(
+        "--experiment", help="an experiment under the mode's (default: ovmap-live's own config)"
+    )
+    parser.add_argument("--max-frames", type=int, help="time the first N frames of each scene")
+    parser.add_argument(
+        "--threads", type=threads_arg, default="auto", help="auto (1) or a number, as threads="
+    )
+    parser.add_argument(
+        "--load", type=int, nargs="+", default=[0], help="busy processes during each row"
+    )
+    parser.add_argument(
+        "--load-seconds", type=float, default=900.0, help="a busy process's longest life"
+    )
+    parser.add_argument(
         "--out", type=Path, default=ROOT / "benchmarks" / "results" / "bench_live.json"
     )
     args = parser.parse_args()
+    threads = thread_policy(args.threads, "live")
     rows = []
     for name, scene, segmenter in _scenes(args):
         segmenter.prepare(scene)
         for mode in [m.strip() for m in args.modes.split(",")]:
             overrides = [f"device={args.device}", *MODES[mode]]
             with _live_config():
-                cfg = _compose_live(overrides)
-            row = _stream(cfg, scene, segmenter, args.every, mode == "prior", args.device)
-            rows.append({"scene": name, "mode": mode, **row})
-            r = rows[-1]
-            print(f"{name}, {mode}: add p95 {r['add_ms']['p95']} ms", file=sys.stderr)
+                cfg = _compose_live(overrides, args.experiment)
+            for n_load in args.load:
+                with busy_load(n_load, args.load_seconds) as load:
+                    row = _stream(
+                        cfg,
+                        scene,
+                        segmenter,
+                        args.every,
+                        mode == "prior",
+                        args.device,
+                        args.max_frames,
+                    )
+                load.pop("pids")
+                rows.append({"scene": name, "mode": mode, "load": load, "threads": threads, **row})
+                r = rows[-1]
+                print(
+                    f"{name}, {mode}, load {n_load}: add p95 {r['add_ms']['p95']} ms",
+                    file=sys.stderr,
+                )
     print(
-        f"{'scene':32} {'mode':>8} {'frames':>6} {'add p50':>8} {'p95':>7} {'max':>7} "
-        f"{'points':>8} {'RSS GB':>7} {'held MB':>8}  snapshots (frames: s)"
+        f"{'scene':32} {'mode':>8} {'load':>4} {'thr':>3} {'frames':>6} {'add p50':>8} "
+        f"{'p95':>7} {'max':>7} {'final s':>7} {'points':>8} {'RSS GB':>7} {'held MB':>8}  "
+        "snapshots (frames: s)"
     )
     for r in rows:
         a = r["add_ms"]
         snaps = ", ".join(f"{s['frames']}: {s['seconds']:.2f}" for s in r["snapshots"])
         print(
-            f"{r['scene']:32} {r['mode']:>8} {r['frames']:>6} {a['p50']:>8.1f} {a['p95']:>7.1f} "
-            f"{a['max']:>7.1f} {r['points'][-1]:>8} {r['rss_gb'][-1]:>7.2f} "
-            f"{r['held_mb'][-1]:>8.1f}  {snaps}"
+            f"{r['scene']:32} {r['mode']:>8} {r['load']['processes']:>4} "
+            f"{r['threads']['compute']:>3} {r['frames']:>6} {a['p50']:>8.1f} {a['p95']:>7.1f} "
+            f"{a['max']:>7.1f} {r['snapshots'][-1]['seconds']:>7.3f} {r['points'][-1]:>8} "
+            f"{r['rss_gb'][-1]:>7.2f} {r['held_mb'][-1]:>8.1f}  {snaps}"
         )
     report = {
         "benchmark": f"live mapping, masks given ({args.device})",
         "machine": {
             "cpu_count": os.cpu_count(),
+            "cores_available": threads["cores"],
             "torch_threads": torch.get_num_threads(),
             "python": platform.python_version(),
             "device": torch.cuda.get_device_name() if args.device != "cpu" else "cpu",
         },
+        "threads": threads,
+        "loads": args.load,
         "rows": rows,
     }
     args.out.parent.mkdir(parents=True, exist_ok=True)
@@ -236,14 +286,17 @@ def _live_config():
     return initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3")
 
 
-def _compose_live(overrides: list[str]):
-    """``conf/live.yaml`` with the paper's settings (``experiment=ovmap_paper``) under the
-    mode's experiment; nothing dataset-specific (the scenes come in built)."""
+def _compose_live(overrides: list[str], experiment: str | None = None):
+    """``conf/live.yaml`` as ``ovmap-live`` runs it (the framework's pipeline), under
+    ``experiment`` (e.g. ``ovmap_paper``; None = none) and the mode's experiment; nothing
+    dataset-specific (the scenes come in built)."""
     from hydra import compose
 
     extra = [o for o in overrides if not o.startswith("experiment=")]
-    experiments = ["ovmap_paper"] + [o.split("=", 1)[1] for o in overrides if o not in extra]
-    return compose("live", [f"experiment=[{','.join(experiments)}]", *extra])
+    experiments = [experiment] if experiment else []
+    experiments += [o.split("=", 1)[1] for o in overrides if o not in extra]
+    chosen = [f"experiment=[{','.join(experiments)}]"] if experiments else []
+    return compose("live", [*chosen, *extra])
 
 
 if __name__ == "__main__":

@@ -1,6 +1,6 @@
 """Masks → map: the OV-MAP pipeline per stage, beside the SAM3D and per-frame baselines.
 
-Two tables, masks precomputed in both (2D segmentation is not timed):
+Three tables, masks precomputed in each (2D segmentation is not timed):
 
 1. **Side by side** (``--side-by-side``, default on): a ScanNet-format scene the benchmark
    writes itself (the ``scannet`` synthetic preset with a 3.6 cm mesh: ~98k vertices; every
@@ -16,10 +16,19 @@ Two tables, masks precomputed in both (2D segmentation is not timed):
 2. **Frames** (``--frames``): OV-MAP on the ``scannet`` preset (~147k vertices) from a
    memory-mapped frame cache, 75 / 150 / 300 frames, each in a fresh process for its peak RSS,
    to show time grows linearly with frames.
+3. **Loaded** (``--load N``): the default pipeline (``conf/config.yaml`` as ``ovmap`` runs it;
+   ``--load-experiment`` for another) on the 640×480 ScanNet-format scene, in one worker, quiet
+   and then with N busy processes of its own spinning on arithmetic (``ovmap.testing.load``:
+   bounded by a deadline and by the worker's life, stopped and reaped after the runs); the row
+   records the load (processes, load average before and after, each spinner's CPU seconds).
 
     .venv/bin/python benchmarks/bench_pipeline.py [--frames 75 150 300] [--no-side-by-side]
-        [--colour 480x640 968x1296] [--device cpu|cuda] [--repeat 3]
-        [--out benchmarks/results/bench_pipeline.json]
+        [--colour 480x640 968x1296] [--device cpu|cuda] [--repeat 3] [--threads auto]
+        [--load 2] [--out benchmarks/results/bench_pipeline.json]
+
+Threads follow the thread policy (``--threads``, as ``threads=`` of ``ovmap``: ``auto`` is the
+cores, the frames read ahead counted in them; ``ovmap.utils.threads``), applied in every worker
+and recorded in the JSON.
 
 Every figure is the best of ``--repeat`` runs (other jobs on a shared machine only ever add
 time). With ``--device cuda`` every stage runs on the GPU and the GPU's name and peak memory are
@@ -51,14 +60,16 @@ PIPELINES = {  # name → experiment
 SCENE_SEED, SCENE_SPACING = 0, 0.036  # the ScanNet-format scene (every 2nd frame by default)
 
 
-def _compose(experiment: str, overrides: list[str]):
+def _compose(experiment: str | None, overrides: list[str]):
+    """``conf/config.yaml`` under ``experiment`` (None = none: the default pipeline)."""
     from hydra import compose, initialize_config_dir
 
     from ovmap.config import CONF_DIR, register_configs
 
     register_configs()
+    chosen = [f"experiment={experiment}"] if experiment else []
     with initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):
-        return compose("config", [f"experiment={experiment}", *overrides])
+        return compose("config", [*chosen, *overrides])
 
 
 def scannet_overrides(root: Path, scene: str) -> list[str]:
@@ -216,6 +227,51 @@ def side_by_side_worker(root: Path, name: str, device: str, repeat: int, out: Pa
     out.write_text(json.dumps(report))
 
 
+def loaded_worker(
+    root: Path,
+    name: str,
+    device: str,
+    repeat: int,
+    load: int,
+    experiment: str | None,
+    out: Path,
+) -> None:
+    """Times one pipeline on the written scene in this process, quiet and then under ``load``
+    busy processes (``ovmap.testing.load.busy_load``), ``repeat`` runs each."""
+    import statistics
+
+    from hydra.utils import instantiate
+
+    from ovmap.testing.load import busy_load
+
+    overrides = [*scannet_overrides(root, name), "pictures=false", f"device={device}"]
+    cfg = _compose(experiment, overrides)
+    scene = instantiate(cfg.dataset).load_scene(name)
+    warm = dataclasses.replace(scene, frames=scene.frames.subset(range(8)))
+    instantiate(cfg.pipeline).run(warm, instantiate(cfg.segmenter))  # numba kernels load once
+
+    def runs() -> dict:
+        seconds = []
+        for _ in range(repeat):
+            pipeline, segmenter = instantiate(cfg.pipeline), instantiate(cfg.segmenter)
+            t0 = time.perf_counter()
+            imap = pipeline.run(scene, segmenter)
+            seconds.append(round(time.perf_counter() - t0, 3))
+        return {
+            "best_seconds": min(seconds),
+            "median_seconds": round(statistics.median(seconds), 3),
+            "seconds": seconds,
+            "instances": imap.num_instances,
+        }
+
+    quiet = runs()
+    with busy_load(load) as record:
+        loaded = runs()
+    record.pop("pids")
+    report = {"experiment": experiment, "quiet": quiet, "loaded": loaded, "load": record}
+    out.write_text(json.dumps(report))
+
+
 # ------------------------------------------------------------------- frames on the preset
 
 
@@ -329,31 +385,8 @@ def _side_by_side_table(rows: list[dict]) -> None:
         )
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--frames", type=int, nargs="*", default=[75, 150, 300])
-    parser.add_argument("--side-by-side", action=argparse.BooleanOptionalAction, default=True)
-    parser.add_argument("--colour", nargs="+", default=["480x640", "968x1296"], help="HxW")
-    parser.add_argument("--experiment", default="ovmap_paper")
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--repeat", type=int, default=3)
-    parser.add_argument("--device", default="cpu", help="cpu, cuda, cuda:<i> or auto")
-    tmp = Path(tempfile.gettempdir())
-    parser.add_argument("--cache", type=Path, default=tmp / "ovmap_bench_scannet_s0")
-    parser.add_argument("--scene-root", type=Path, default=tmp / "ovmap_bench_scannet_format")
-    parser.add_argument("--scene-stride", type=int, default=2, help="frames of the scan kept")
-    parser.add_argument(
-        "--write-scene", action="store_true", help="only write the side-by-side scenes"
-    )
-    parser.add_argument(
-        "--out", type=Path, default=ROOT / "benchmarks" / "results" / "bench_pipeline.json"
-    )
-    parser.add_argument("--worker", choices=["frames", "side"], help=argparse.SUPPRESS)
-    parser.add_argument("--worker-frames", type=int, help=argparse.SUPPRESS)
-    parser.add_argument("--worker-root", type=Path, help=argparse.SUPPRESS)
-    parser.add_argument("--worker-scene", help=argparse.SUPPRESS)
-    parser.add_argument("--worker-out", type=Path, help=argparse.SUPPRESS)
-    args = parser.parse_args()
+def _worker(args) -> None:
+    """Runs the worker ``args.worker`` names; it writes its JSON to ``args.worker_out``."""
     if args.worker == "frames":
         frames_worker(
             args.cache,
@@ -364,11 +397,63 @@ def main() -> None:
             args.device,
             args.repeat,
         )
-        return
-    if args.worker == "side":
+    elif args.worker == "side":
         side_by_side_worker(
             args.worker_root, args.worker_scene, args.device, args.repeat, args.worker_out
         )
+    else:
+        loaded_worker(
+            args.worker_root,
+            args.worker_scene,
+            args.device,
+            args.repeat,
+            args.load,
+            args.load_experiment,
+            args.worker_out,
+        )
+
+
+def main() -> None:
+    from ovmap.utils.threads import thread_policy, threads_arg
+
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--frames", type=int, nargs="*", default=[75, 150, 300])
+    parser.add_argument("--side-by-side", action=argparse.BooleanOptionalAction, default=True)
+    parser.add_argument("--colour", nargs="+", default=["480x640", "968x1296"], help="HxW")
+    parser.add_argument("--experiment", default="ovmap_paper")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--repeat", type=int, default=3)
+    parser.add_argument("--device", default="cpu", help="cpu, cuda, cuda:<i> or auto")
+    parser.add_argument(
+        "--threads", type=threads_arg, default="auto", help="auto (the cores) or a number"
+    )
+    parser.add_argument(
+        "--load", type=int, default=0, help="busy processes of the loaded row (0 = no row)"
+    )
+    parser.add_argument(
+        "--load-experiment", help="the loaded row's experiment (default: none, ovmap's own)"
+    )
+    tmp = Path(tempfile.gettempdir())
+    parser.add_argument("--cache", type=Path, default=tmp / "ovmap_bench_scannet_s0")
+    parser.add_argument("--scene-root", type=Path, default=tmp / "ovmap_bench_scannet_format")
+    parser.add_argument("--scene-stride", type=int, default=2, help="frames of the scan kept")
+    parser.add_argument(
+        "--write-scene", action="store_true", help="only write the side-by-side scenes"
+    )
+    parser.add_argument(
+        "--out", type=Path, default=ROOT / "benchmarks" / "results" / "bench_pipeline.json"
+    )
+    parser.add_argument("--worker", choices=["frames", "side", "loaded"], help=argparse.SUPPRESS)
+    parser.add_argument("--worker-frames", type=int, help=argparse.SUPPRESS)
+    parser.add_argument("--worker-root", type=Path, help=argparse.SUPPRESS)
+    parser.add_argument("--worker-scene", help=argparse.SUPPRESS)
+    parser.add_argument("--worker-out", type=Path, help=argparse.SUPPRESS)
+    args = parser.parse_args()
+    threads = thread_policy(args.threads, "ovmap")  # in every worker too
+    if args.worker is not None:
+        _worker(args)
+        done = json.loads(args.worker_out.read_text())
+        args.worker_out.write_text(json.dumps({**done, "threads": threads}))
         return
 
     import torch
@@ -382,9 +467,10 @@ def main() -> None:
             "python": platform.python_version(),
             "torch": torch.__version__,
         },
+        "threads": threads,
         "repeat": args.repeat,
     }
-    common = ["--device", args.device, "--repeat", str(args.repeat)]
+    common = ["--device", args.device, "--repeat", str(args.repeat), "--threads", str(args.threads)]
     if args.side_by_side:
         rows = []
         for colour in args.colour:
@@ -440,9 +526,36 @@ def main() -> None:
                 f"{r['instances']:>4}"
             )
         report["frames"] = {"experiment": args.experiment, "scene": info, "runs": runs}
+    if args.load:
+        report["loaded"] = _loaded_row(args, common)
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(report, indent=2) + "\n")
     print(f"wrote {args.out}")
+
+
+def _loaded_row(args, common: list[str]) -> dict:
+    """The default pipeline (or ``--load-experiment``) on the 640×480 ScanNet-format scene,
+    quiet and under ``--load`` busy processes, in one worker; prints its row."""
+    hw = (480, 640)
+    root = scene_folder(args.scene_root, hw, args.scene_stride)
+    info = write_scannet_format_scene(root, hw, args.scene_stride)
+    run = _run_worker(
+        [
+            *("--worker", "loaded", "--worker-root", str(root)),
+            *("--worker-scene", info["scene"], "--load", str(args.load), *common),
+            *(["--load-experiment", args.load_experiment] if args.load_experiment else []),
+        ]
+    )
+    q, ld, t = run["quiet"], run["loaded"], run["threads"]
+    print(
+        f"{run['experiment'] or 'default pipeline'}, {info['scene']} 640x480, "
+        f"{t['compute']} compute + {t['read_ahead']} read-ahead thread(s): quiet "
+        f"{q['best_seconds']:.2f} s (median {q['median_seconds']:.2f}), under "
+        f"{args.load} busy processes {ld['best_seconds']:.2f} s (median "
+        f"{ld['median_seconds']:.2f}, ×{ld['median_seconds'] / q['median_seconds']:.2f}); "
+        f"load average {run['load']['loadavg_before'][0]} → {run['load']['loadavg_after'][0]}"
+    )
+    return {"colour": "640x480", "scene": info, **run}
 
 
 if __name__ == "__main__":

@@ -21,6 +21,9 @@ defaults:
 
 seed: 0
 device: cpu  # where the pipeline, CLIP and SAM run: cpu | cuda | cuda:<i> | auto (CUDA if available)
+# CPU threads the job keeps busy (torch's and numba's pools + the frames read ahead): a number,
+# or auto = the cores, divided by hydra.launcher.n_jobs under the joblib launcher (ovmap.utils.threads)
+threads: auto
 save_maps: true
 pictures: true
 export_benchmark: false  # <run>/benchmark/<scene>.txt + pred_mask/ (ScanNet format, for ovmap-eval)

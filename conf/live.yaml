@@ -24,6 +24,7 @@ defaults:
 
 seed: 0
 device: cpu  # cpu | cuda | cuda:<i> | auto
+threads: auto  # torch's and numba's CPU threads: a number, or auto = 1 (ovmap.utils.threads)
 cache_dir: null  # the depth and segmenter configs read it (null = no caches)
 
 live:

@@ -11,7 +11,7 @@ from __future__ import annotations
 import logging
 import time
 from collections.abc import Iterator
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import NamedTuple
 
 import torch
@@ -35,6 +35,7 @@ from ovmap.segment2d.base import Segmenter
 from ovmap.semantic import SEMANTIC_SCORES, semantic_labels, semantic_scores
 from ovmap.utils.device import resolve_device
 from ovmap.utils.progress import progress
+from ovmap.utils.threads import thread_policy
 from ovmap.viz import save_instance_picture
 
 log = logging.getLogger("ovmap")
@@ -196,6 +197,8 @@ class Job:
         outputs: which files each scene gets.
         labeller: the instances' class ids for a semantic benchmark.
         resume: whether saved outputs may be trusted (``save_maps`` and not ``force``).
+        threads: the thread counts the job runs with (``ovmap.utils.threads``; its
+            ``metrics.json`` and each new map's provenance record them).
     """
 
     dataset: Dataset
@@ -208,17 +211,21 @@ class Job:
     outputs: OutputFlags
     labeller: Labeller
     resume: bool
+    threads: dict = field(default_factory=dict)
 
 
 def build_job(cfg: DictConfig) -> Job:
     """Builds every part of the job, so a config error comes before any file is written:
     the device (``device=cuda`` without a GPU), every dataset and stage setting, the scene
-    names (``check_scene_names``).
+    names (``check_scene_names``), ``threads``. The thread policy is applied here, before
+    anything runs (``ovmap.utils.threads``: ``threads=auto`` is the cores, shared among the
+    joblib launcher's ``n_jobs``).
 
     The caches are wrappers around their stages and are switched on here, the one place:
     2D masks under ``cache_dir``, synthetic depth under ``depth.cache_dir`` (``ovmap.caches``).
     """
     resolve_device(cfg.get("device"))  # device=cuda without a GPU fails here, not mid-scene
+    threads = thread_policy(cfg.get("threads", "auto"), "ovmap")
     dataset: Dataset = build(cfg.dataset, "dataset")
     names = shard_scenes(dataset.scene_names(), int(cfg.shard), int(cfg.num_shards))
     check_scene_names(names, benchmark=bool(cfg.export_benchmark))
@@ -249,6 +256,7 @@ def build_job(cfg: DictConfig) -> Job:
             cfg.eval.benchmark, cfg.eval.template, encoder, str(cfg.eval.semantic_score)
         ),
         resume=outputs.save_maps and not bool(cfg.force),
+        threads=threads,
     )
 
 
@@ -281,6 +289,8 @@ def map_scene(job: Job, rf: RunFolder, scene: Scene) -> InstanceMap:
     imap = job.pipeline.run(scene, job.segmenter)
     imap.config = job.config
     imap.provenance["config_key"] = job.config_key
+    if job.threads:
+        imap.provenance["threads"] = job.threads  # what its stage_seconds ran with
     return imap
 
 

@@ -5,8 +5,10 @@ viewer (``viz=``); every ``live.snapshot_every`` frames it takes a snapshot, wri
 to ``<run>/live/latest.npz`` with ``<run>/live/status.json`` (so a viewer or a script can follow
 the run) and answers ``live.queries``. At the end it writes the final map
 (``<run>/maps/<scene>.npz``), scores it when the scene has ground truth and writes
-``<run>/metrics.json``: the AP table, the per-frame latency (p50 / p95), the snapshot times and
-the peak memory.
+``<run>/metrics.json``: the AP table, the per-frame latency (p50 / p95), the snapshot times,
+the peak memory, the thread counts it ran with (``threads``, ``ovmap.utils.threads``: ``auto``
+is one thread) and the seconds the scoring took (``score_s``, after the stream: never part of
+the latency figures).
 
 Without a prior (``live.prior=false``) the final map lives on the grown cloud; it is scored
 carried to the ground-truth mesh by nearest neighbour (``ovmap.live.carry_to``), over all the
@@ -43,6 +45,7 @@ from ovmap.run import _log_warning, _os_message, _report_hydra_errors
 from ovmap.utils.cli import fail
 from ovmap.utils.io import write_json_atomic
 from ovmap.utils.progress import bar_enabled, progress
+from ovmap.utils.threads import thread_policy
 
 log = logging.getLogger("ovmap.live")
 
@@ -134,6 +137,7 @@ def run_live(cfg: DictConfig, out_dir: str | Path | None = None) -> dict:
         cfg: the composed ``conf/live.yaml`` and overrides.
         out_dir: the run folder; None = Hydra's run folder of the current job.
     """
+    threads = thread_policy(cfg.get("threads", "auto"), "live")
     torch.manual_seed(int(cfg.seed))
     out = Path(out_dir) if out_dir is not None else Path(HydraConfig.get().runtime.output_dir)
     lc = cfg.live
@@ -226,7 +230,9 @@ def run_live(cfg: DictConfig, out_dir: str | Path | None = None) -> dict:
         logger.log_map(final, None, max(n - 1, 0))
     finally:
         logger.close()
+    t0 = time.perf_counter()  # after the stream: scoring is no part of its latency
     scores = _score(cfg, mapper, final, scene)
+    score_s = time.perf_counter() - t0
     metrics = {
         "scene": name,
         "prior": bool(lc.prior),
@@ -240,6 +246,8 @@ def run_live(cfg: DictConfig, out_dir: str | Path | None = None) -> dict:
         "final_snapshot_s": round(final_s, 3),
         "embedded": mapper.embedded,
         "peak_rss_mb": round(_peak_rss_mb(), 1),
+        "threads": threads,
+        "score_s": round(score_s, 3),
         "answers": answers,
         **{k: v for k, v in scores.items() if k != "table"},
     }
@@ -261,9 +269,11 @@ def run_live(cfg: DictConfig, out_dir: str | Path | None = None) -> dict:
     print(
         f"{name}: {n} frames, {final.num_instances} instances, {metrics['points']} points; "
         f"add p50 {a['p50_ms']} ms, p95 {a['p95_ms']} ms (with reading and masks: p95 "
-        f"{f['p95_ms']} ms); final snapshot {final_s:.2f} s; peak RSS {metrics['peak_rss_mb']} MB"
+        f"{f['p95_ms']} ms); final snapshot {final_s:.2f} s; peak RSS {metrics['peak_rss_mb']} MB; "
+        f"{threads['compute']} compute thread(s)"
     )
     if "table" in scores:
+        print(f"scored in {score_s:.2f} s, after the stream")
         print(scores["table"])
         if "observed" in scores:
             o = scores["observed"]

@@ -37,6 +37,7 @@ from ovmap.stages.superpoints import Superpoints, SuperpointStage
 from ovmap.stages.vote import VotedGroups, VoteStage
 from ovmap.utils.device import resolve_device
 from ovmap.utils.progress import bar_enabled, progress
+from ovmap.utils.threads import read_ahead_workers
 
 log = logging.getLogger(__name__)
 
@@ -77,7 +78,8 @@ class PipelineTrace:
 
 
 READ_AHEAD_WORKERS = 2
-"""Threads that read (and, for file-based segmenters, segment) frames ahead of the compute."""
+"""Threads that read (and, for file-based segmenters, segment) frames ahead of the compute, at
+most; the thread policy (``threads``, ``ovmap.utils.threads``) may give fewer."""
 
 
 def iter_frame_batches(
@@ -96,16 +98,18 @@ def iter_frame_batches(
     On a terminal (stderr a TTY) a bar over the frames replaces the ``log_every`` lines.
 
     When the frame source's ``load`` is thread-safe (``FrameSource.threadsafe_load``: files
-    decoded), ``workers`` threads (None = ``READ_AHEAD_WORKERS``) read up to two batches ahead while the caller computes the
-    current one, and segment them too when the segmenter is (``Segmenter.threadsafe``:
-    precomputed or cached masks); a model segments in the calling thread. Frames come out in
-    order and an error comes out at the frame that raised it, as without threads.
+    decoded), ``workers`` threads (None = what the thread policy gives,
+    ``ovmap.utils.threads.read_ahead_workers``; ``READ_AHEAD_WORKERS`` without one) read up to
+    two batches ahead while the caller computes the current one, and segment them too when the
+    segmenter is (``Segmenter.threadsafe``: precomputed or cached masks); a model segments in
+    the calling thread. Frames come out in order and an error comes out at the frame that
+    raised it, as without threads.
     """
     n = len(scene.frames)
     if n == 0:
         raise InputError(f"scene {scene.name} has no frames")
     segmenter.prepare(scene)
-    workers = READ_AHEAD_WORKERS if workers is None else int(workers)
+    workers = read_ahead_workers(READ_AHEAD_WORKERS) if workers is None else int(workers)
     threaded = workers > 0 and scene.frames.threadsafe_load
     segment_ahead = threaded and segmenter.threadsafe
 

@@ -73,7 +73,7 @@ def _run_job(job, rf: RunFolder, benchmark, out: Path) -> float:
     timings: dict[str, float] = {}
     scored = run_scenes(job, rf, timings)
     first = next(scored, None)  # maps scene by scene; evaluation streams behind it
-    run_info = {"config_key": job.config_key, "scenes": job.names}
+    run_info = {"config_key": job.config_key, "scenes": job.names, "threads": job.threads}
     if first is None:  # the generator ran every scene and none had ground truth
         log.warning("no scene of this dataset has ground truth: maps written, nothing scored")
         rf.finish({"benchmark": None, **run_info, "scene_seconds": timings})

@@ -69,9 +69,11 @@ IO_KEYS = (
     "num_shards",
     "cache_dir",
     "benchmark_dir",
+    "threads",
     "hydra",
 )
-"""Top-level config keys that change where and what is written, never a scene's map."""
+"""Top-level config keys that change where and what is written, or how fast, never a scene's
+map."""
 
 SELECTION_KEYS = ("scenes", "split", "seeds")
 """``dataset`` keys that choose which scenes run, never what one scene's map is."""

@@ -48,6 +48,18 @@ def scripts() -> ConsoleScripts:
     return ConsoleScripts()
 
 
+@pytest.fixture(autouse=True)
+def _threads_put_back():
+    """A test that runs a job in this process (``run``, ``run_live``) applies its thread policy
+    here (``ovmap.utils.threads``); the next test starts with the pools and the read-ahead as
+    they were."""
+    from ovmap.utils.threads import restore_threads, save_threads
+
+    saved = save_threads()
+    yield
+    restore_threads(saved)
+
+
 class BadInputMatrix:
     """Outcome categories of the bad-input matrix rows (tests/test_bad_inputs.py) this session."""
 

@@ -44,6 +44,8 @@ def test_prior_stream_writes_snapshots_the_final_map_and_metrics(tmp_path, monke
     assert metrics["add"]["p95_ms"] >= metrics["add"]["p50_ms"] > 0
     assert metrics["instances"] == final.num_instances > 1
     assert 0 < metrics["all"]["ap50"] <= 1 and "observed" not in metrics
+    assert on_disk["threads"]["threads"] == "auto" and on_disk["threads"]["compute"] == 1
+    assert on_disk["threads"]["torch_intra_op"] == 1 and on_disk["score_s"] >= 0
     status = json.loads((tmp_path / "live" / "status.json").read_text())
     assert status["done"] is True and status["frames"] == 6
 
