@@ -42,6 +42,11 @@ live:
     max_depth: 4.0  # metres
     surface_tol: 0.05  # metres: a sample this close to the surface the cloud already shows adds nothing
     device: ${device}
+  # no prior: a TSDF fused with the frames beside the cloud (ovmap.ops.tsdf.TSDFMesh); each
+  # snapshot is made on its extracted mesh (experiment=live_no_prior sets it). null = the map
+  # lives on the grown cloud
+  mesh: null
+  mesh_carry: null  # metres: a mesh vertex farther from the cloud joins no group; null = 1.5 voxels
 
 hydra:
   run:

@@ -48,6 +48,7 @@ from ovmap.config import CONF_DIR, register_configs  # noqa: E402
 from ovmap.data.types import Scene  # noqa: E402
 from ovmap.job import eval_scene_of  # noqa: E402
 from ovmap.live import LiveMapper, carry_to, gt_on, observed_points  # noqa: E402
+from ovmap.live_cli import live_mapper  # noqa: E402
 from ovmap.map import InstanceMap  # noqa: E402
 from ovmap.ops.superpoints import segment_mesh  # noqa: E402
 from ovmap.stages.superpoints import Superpoints  # noqa: E402
@@ -57,18 +58,17 @@ from ovmap.utils.io import write_results  # noqa: E402
 ROWS = {
     "offline (mesh)": None,
     "live, prior (mesh)": ["live.prior=true"],
-    "live, no prior, felzenszwalb_cloud": ["experiment=[ovmap_paper,live_no_prior]"],
-    "live, no prior, no superpoints": [
-        "experiment=[ovmap_paper,live_no_prior]",
-        "superpoints=none",
-    ],
+    "live, no prior, grown mesh (live_no_prior)": ["experiment=live_no_prior"],
+    "live, no prior, cloud, felzenszwalb_cloud": ["experiment=live_no_prior_cloud"],
+    "live, no prior, cloud, no superpoints": ["experiment=live_no_prior_cloud", "superpoints=none"],
 }
+
+BASE: list[str] = []
+"""Overrides every map starts from (``--base``; none = the framework's default pipeline)."""
 
 
 def _cfg(overrides: list[str]):
-    if not any(o.startswith("experiment=") for o in overrides):
-        overrides = ["experiment=ovmap_paper", *overrides]
-    return compose("live", overrides)
+    return compose("live", [*BASE, *overrides])
 
 
 def _ap(imap: InstanceMap, gt: torch.Tensor, keep: torch.Tensor | None = None) -> dict:
@@ -87,21 +87,27 @@ def _ap(imap: InstanceMap, gt: torch.Tensor, keep: torch.Tensor | None = None) -
 
 def _scenes(args) -> list[tuple[str, object, object]]:
     out = []
-    for preset in args.presets:
-        scene = make_synthetic_scene(preset, seed=args.seed, mesh=args.mesh)
-        with initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):
-            segmenter = instantiate(_cfg([f"segmenter.errors={args.errors}"]).segmenter)
-        out.append((f"synthetic {preset} s{args.seed}", scene, segmenter))
-    if args.scannet_format:
-        from bench_pipeline import _compose, scannet_overrides, scene_folder
-        from bench_pipeline import write_scannet_format_scene as write
+    for seed in args.seeds:
+        for preset in args.presets:
+            scene = make_synthetic_scene(preset, seed=seed, mesh=args.mesh, **args.set)
+            with initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):
+                segmenter = instantiate(_cfg([f"segmenter.errors={args.errors}"]).segmenter)
+            out.append((f"synthetic {preset} s{seed}", scene, segmenter))
+        if args.scannet_format:
+            from bench_pipeline import _compose, scannet_overrides, scene_folder
+            from bench_pipeline import write_scannet_format_scene as write
 
-        root = scene_folder(args.scene_root, (480, 640), 2, args.mesh, args.errors)
-        info = write(root, (480, 640), 2, args.mesh, args.errors)
-        cfg = _compose("ovmap_paper", scannet_overrides(root, info["scene"]))
-        scene = instantiate(cfg.dataset).load_scene(info["scene"])
-        out.append((f"ScanNet-format {info['scene']}", scene, instantiate(cfg.segmenter)))
+            root = scene_folder(args.scene_root, (480, 640), 2, args.mesh, args.errors, seed)
+            info = write(root, (480, 640), 2, args.mesh, args.errors, seed)
+            cfg = _compose("ovmap_paper", scannet_overrides(root, info["scene"]))
+            scene = instantiate(cfg.dataset).load_scene(info["scene"])
+            out.append((f"ScanNet-format {info['scene']}", scene, instantiate(cfg.segmenter)))
     return out
+
+
+def _mapper(cfg, scene) -> LiveMapper:
+    """The live mapper ``cfg`` makes for ``scene`` (its prior, or a cloud and mesh grown)."""
+    return live_mapper(cfg, scene if cfg.live.prior else None)
 
 
 def _rows(name: str, scene, segmenter) -> list[dict]:
@@ -116,9 +122,8 @@ def _rows(name: str, scene, segmenter) -> list[dict]:
         if overrides is None:
             imap = instantiate(cfg.pipeline).run(scene, segmenter)
         else:
+            live = _mapper(cfg, scene)
             prior = bool(cfg.live.prior)
-            cloud = None if prior else instantiate(cfg.live.cloud)
-            live = LiveMapper(instantiate(cfg.pipeline), scene if prior else None, cloud=cloud)
             for i in range(len(scene.frames)):
                 live.add(scene.frames[i], masks[i])
             imap = live.snapshot()
@@ -163,7 +168,7 @@ def _rows(name: str, scene, segmenter) -> list[dict]:
     return rows
 
 
-NO_PRIOR = ["experiment=[ovmap_paper,live_no_prior]"]
+NO_PRIOR = ["experiment=live_no_prior_cloud"]
 CLOUD_SP = ["superpoints=felzenszwalb_cloud", "superpoints.knn=8", "superpoints.colour_weight=0.5"]
 
 
@@ -183,11 +188,9 @@ class _OracleSuperpoints:
 
 
 def _live(scene, masks, overrides: list[str], oracle: bool = False) -> LiveMapper:
-    cfg = _cfg(overrides)
-    pipeline = instantiate(cfg.pipeline)
-    live = LiveMapper(pipeline, None, cloud=instantiate(cfg.live.cloud))
+    live = _mapper(_cfg(overrides), scene)
     if oracle:
-        pipeline.superpoints = _OracleSuperpoints(pipeline.superpoints, scene)
+        live.pipeline.superpoints = _OracleSuperpoints(live.pipeline.superpoints, scene)
     for i in range(len(scene.frames)):
         live.add(scene.frames[i], masks[i])
     live.snapshot()
@@ -278,10 +281,26 @@ def _markdown(rows: list[dict]) -> str:
     return head + "\n".join(lines) + "\n"
 
 
+def _field(kv: str) -> tuple[str, object]:
+    """``FIELD=VALUE`` of ``--set`` as (field, int | float | str)."""
+    key, sep, value = kv.partition("=")
+    if not sep:
+        raise SystemExit(f"--set takes FIELD=VALUE; got {kv!r}")
+    for kind in (int, float):
+        try:
+            return key, kind(value)
+        except ValueError:
+            pass
+    return key, value
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--presets", nargs="*", default=["default", "scannet"])
-    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--seeds", type=int, nargs="*", default=[0], help="scene seeds")
+    parser.add_argument(
+        "--base", nargs="*", default=[], help="overrides under every map (none = the default)"
+    )
     parser.add_argument("--scannet-format", action="store_true")
     tmp = Path(tempfile.gettempdir())
     parser.add_argument("--scene-root", type=Path, default=tmp / "ovmap_bench_scannet_format")
@@ -294,7 +313,16 @@ def main() -> None:
         "--errors", default="iid", choices=("consistent", "iid"), help="every scene's masks"
     )
     parser.add_argument("--stem", default=None, help="results file name (default live_quality)")
+    parser.add_argument(
+        "--set",
+        nargs="*",
+        default=[],
+        metavar="FIELD=VALUE",
+        help="preset fields of the generated scenes, e.g. fuse_drift=0 frames=150",
+    )
     args = parser.parse_args()
+    args.set = dict(_field(kv) for kv in args.set)
+    BASE[:] = args.base
     register_configs()
     rows = []
     for name, scene, segmenter in _scenes(args):

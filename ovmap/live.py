@@ -15,8 +15,14 @@ Two scene modes:
   frames alike (``tests/test_live.py``).
 - **no prior** (``scene=None``): the cloud grows from the frames (``ovmap.ops.voxelmap``: one
   point per voxel of unprojected depth, ids stable as it grows); each frame's synthetic depth is
-  rendered from the cloud as it stands (the frame's own depth integrated first), and the
-  snapshot's superpoints come from the cloud's kNN graph (``superpoints=felzenszwalb_cloud``).
+  rendered from the cloud as it stands (the frame's own depth integrated first) and its masks
+  are lifted onto it. With a **grown mesh** (``mesh``, ``ovmap.ops.tsdf.TSDFMesh``: a TSDF
+  fused frame by frame beside the cloud, ``experiment=live_no_prior``) each snapshot extracts
+  the mesh, segments it with the offline Segmentator (``superpoints=felzenszwalb``), carries
+  the groups from the cloud to its vertices (each vertex joins the groups of its nearest cloud
+  point, ``ovmap.ops.groups.carry_groups``) and makes the map on the mesh, as the offline
+  pipeline does on a scan's; without one the map lives on the cloud, with superpoints of its
+  kNN graph (``superpoints=felzenszwalb_cloud``).
 
 Bounded memory: no frame is kept unless an embed stage needs it, and then only frames that are
 the best view of some group the tree holds (``TreeMerger.best_frames``); the CLIP features of
@@ -39,8 +45,10 @@ from ovmap.embed.stage import EmbedStage
 from ovmap.embed.views import best_view_crops
 from ovmap.errors import InputError
 from ovmap.map import InstanceMap
+from ovmap.ops.groups import carry_groups
 from ovmap.ops.lift import depth_visible
 from ovmap.ops.scatter import scatter_sum
+from ovmap.ops.tsdf import TSDFMesh
 from ovmap.ops.voxelmap import VoxelCloud
 from ovmap.pipeline import OVMapPipeline, instance_map
 from ovmap.query import QueryHit, TextEncoder, query_map
@@ -91,9 +99,14 @@ class LiveMapper:
             true scene).
         embed: the embed stage (``instantiate(cfg.embed)``, ``views=best``) that gives each
             snapshot's instances CLIP features; None = maps without features.
-        cloud: the growing cloud of the no-prior mode; None = ``VoxelCloud()`` (2 cm voxels) on
+        cloud: the growing cloud of the no-prior mode; None = ``VoxelCloud()`` (3 cm voxels) on
             the pipeline's device. Ignored with a prior.
         name: the map's scene name without a prior (``scene.name`` with one).
+        mesh: no prior only: a TSDF fused with the frames (``TSDFMesh``); each snapshot is then
+            made on its extracted mesh (any superpoint method but ``precomputed``; the paper's
+            ``felzenszwalb`` reads its faces). None = the map lives on the grown cloud.
+        mesh_carry: metres; a mesh vertex farther than this from every cloud point joins no
+            group (its superpoint's vote may still give it one). None = 1.5 cloud voxels.
 
     Example::
 
@@ -113,6 +126,8 @@ class LiveMapper:
         embed: EmbedStage | None = None,
         cloud: VoxelCloud | None = None,
         name: str = "live",
+        mesh: TSDFMesh | None = None,
+        mesh_carry: float | None = None,
     ):
         if not isinstance(pipeline, OVMapPipeline):
             raise InputError(
@@ -136,14 +151,27 @@ class LiveMapper:
         self.embed = embed
         self.device = resolve_device(pipeline.device)
         self.cloud: VoxelCloud | None = None
+        self.mesh: TSDFMesh | None = None
         if scene is None:
             method = pipeline.superpoints.method
-            if method not in CLOUD_SUPERPOINTS:
+            if mesh is None and method not in CLOUD_SUPERPOINTS:
                 raise InputError(
-                    f"live mapping without a prior grows a bare cloud, so superpoints={method} "
-                    f"cannot run on it; use superpoints={' or '.join(CLOUD_SUPERPOINTS)}"
+                    f"live mapping without a prior and without a grown mesh (live.mesh) has a "
+                    f"bare cloud, so superpoints={method} cannot run on it; use "
+                    f"superpoints={' or '.join(CLOUD_SUPERPOINTS)}, or grow a mesh "
+                    "(experiment=live_no_prior sets live.mesh)"
+                )
+            if mesh is not None and method == "precomputed":
+                raise InputError(
+                    "live mapping without a prior has no segs.json for its grown mesh; use "
+                    "superpoints=felzenszwalb (the paper's, on the mesh), felzenszwalb_cloud or none"
                 )
             self.cloud = cloud if cloud is not None else VoxelCloud(device=self.device)
+            self.mesh = mesh
+            carry = 1.5 * self.cloud.voxel if mesh_carry is None else float(mesh_carry)
+            if not carry > 0:
+                raise InputError(f"live.mesh_carry must be > 0 metres; got {mesh_carry}")
+            self.mesh_carry = carry
             self.name = name
         else:
             self._on_device = scene.to(self.device)
@@ -182,6 +210,7 @@ class LiveMapper:
         return {
             "merge": self._merger.nbytes(),
             "cloud": 0 if self.cloud is None else self.cloud.nbytes(),
+            "mesh": 0 if self.mesh is None else self.mesh.nbytes(),
             "kept_frames": frames,
             "features": sum(size(t) for t in self._features.values()),
         }
@@ -245,6 +274,8 @@ class LiveMapper:
             known = depth.synthetic(cloud.points, [frame])[0]  # (H, W)
         cloud.integrate(frame.depth, frame.K, frame.cam_to_world, frame.rgb, frame.rgb_K, known)
         depth.prepare_cloud(cloud.points, cloud.voxel)
+        if self.mesh is not None:
+            self.mesh.integrate(frame.depth, frame.K, frame.cam_to_world, frame.rgb, frame.rgb_K)
 
     @staticmethod
     def _unusable(frame: Frame) -> str:
@@ -273,6 +304,28 @@ class LiveMapper:
             meta={"live": "grown", "voxel": self.cloud.voxel},
         )
 
+    def _mesh_scene(self) -> tuple[Scene, Tensor]:
+        """The grown mesh as a scene (on the mapper's device) and the (M,) nearest cloud point
+        of each vertex (-1 farther than ``mesh_carry``)."""
+        from scipy.spatial import cKDTree
+
+        assert self.cloud is not None and self.mesh is not None
+        mesh = self.mesh.extract()
+        dist, nearest = cKDTree(self.cloud.points.cpu().numpy()).query(
+            mesh.points.numpy(), k=1, distance_upper_bound=self.mesh_carry
+        )
+        source = torch.from_numpy(nearest).long()
+        source[torch.from_numpy(~(dist <= self.mesh_carry))] = -1  # none found: n, inf
+        scene = Scene(
+            self.name,
+            mesh.points,
+            mesh.colors,
+            mesh.faces,
+            ListFrameSource([]),
+            meta={"live": "grown mesh", "voxel": self.mesh.voxel},
+        )
+        return scene.to(self.device), source.to(self.device)
+
     def snapshot(self) -> InstanceMap:
         """The ``InstanceMap`` of every frame added so far (the stream stays open); it is also
         kept as ``latest``, which ``query`` answers on.
@@ -285,11 +338,17 @@ class LiveMapper:
         p = self.pipeline
         if self.cloud is None:
             scene, superpoints = self._on_device, self._superpoints
+            groups = self._merger.current(superpoints.superpoint)
+        elif self.mesh is not None:  # the map on the mesh fused beside the cloud
+            scene, source = self._mesh_scene()
+            superpoints = p.superpoints.run(scene)
+            groups = carry_groups(self._merger.current(), source, self.cloud.num_points)
         else:
             scene = self._cloud_scene()
             superpoints = p.superpoints.run(scene, view_dirs=self.cloud.view_dirs)
+            groups = self._merger.current(superpoints.superpoint)
         points = scene.points
-        merged = p.merge.refine(self._merger.current(superpoints.superpoint), points)
+        merged = p.merge.refine(groups, points)
         voted = p.vote(superpoints.superpoint, merged, superpoints.num_superpoints)
         post = p.postprocess.run(points, voted.point_group)
         best = merged.best.take(post.source)
@@ -311,6 +370,7 @@ class LiveMapper:
                 "num_groups": merged.num_groups,
                 "num_superpoints": superpoints.num_superpoints,
                 "device": str(self.device),
+                **({} if self.mesh is None else {"grown": "mesh"}),
             },
         )
         if self.embed is not None:

@@ -36,12 +36,14 @@ from eval import evaluate, get_benchmark
 from eval.errors import EvalInputError
 from ovmap.config import CONF_DIR, register_configs
 from ovmap.data.types import Scene
+from ovmap.embed.stage import EmbedStage
 from ovmap.errors import InputError, OvmapError
 from ovmap.job import build, eval_scene_of
 from ovmap.live import LiveMapper, carry_to, observed_points
 from ovmap.live_viz import build_logger
 from ovmap.map import InstanceMap
 from ovmap.run import _log_warning, _os_message, _report_hydra_errors
+from ovmap.segment2d.base import Segmenter
 from ovmap.utils.cli import fail
 from ovmap.utils.io import write_json_atomic
 from ovmap.utils.progress import bar_enabled, progress
@@ -130,6 +132,41 @@ def _score(cfg: DictConfig, mapper: LiveMapper, imap: InstanceMap, scene) -> dic
     }
 
 
+def live_mapper(
+    cfg,
+    scene: Scene | None = None,
+    segmenter: Segmenter | None = None,
+    embed: EmbedStage | None = None,
+    name: str = "live",
+) -> LiveMapper:
+    """The ``LiveMapper`` of a composed ``ovmap-live`` config (``conf/live.yaml``): its pipeline
+    and, without a prior (``live.prior=false``), the cloud and the mesh grown from the frames
+    (``live.cloud``, ``live.mesh``, ``live.mesh_carry``). Build the config with the job's own
+    compose; never from a file read back.
+
+    Args:
+        cfg: the composed config.
+        scene: the prior (read only with ``live.prior=true``; then required).
+        segmenter, embed, name: as ``LiveMapper``'s.
+    """
+    pipeline = build(cfg.pipeline, "pipeline")
+    lc = cfg.live
+    if lc.prior:
+        if scene is None:
+            raise InputError("live.prior=true needs the prior scene (its cloud or mesh)")
+        return LiveMapper(pipeline, scene, segmenter, embed)
+    return LiveMapper(
+        pipeline,
+        None,
+        segmenter,
+        embed,
+        build(lc.cloud, "live.cloud"),
+        name=name,
+        mesh=None if lc.get("mesh") is None else build(lc.mesh, "live.mesh"),
+        mesh_carry=lc.get("mesh_carry"),
+    )
+
+
 def run_live(cfg: DictConfig, out_dir: str | Path | None = None) -> dict:
     """Streams ``cfg.live.scene`` (or the dataset's first scene) and returns the metrics.
 
@@ -156,12 +193,10 @@ def run_live(cfg: DictConfig, out_dir: str | Path | None = None) -> dict:
     scene = source if isinstance(source, Scene) else None  # with a cloud and maybe GT
     segmenter = build(cfg.segmenter, "segmenter")
     segmenter.prepare(source)
-    pipeline = build(cfg.pipeline, "pipeline")
     embed = build(cfg.embed, "embed") if cfg.embed and "_target_" in cfg.embed else None
     if lc.queries and embed is None:
         raise InputError("live.queries need CLIP features: add embed=clip")
-    cloud = None if lc.prior else build(lc.cloud, "live.cloud")
-    mapper = LiveMapper(pipeline, scene if lc.prior else None, None, embed, cloud, name=name)
+    mapper = live_mapper(cfg, scene, None, embed, name=name)
     (out / "live").mkdir(parents=True, exist_ok=True)
     (out / "maps").mkdir(parents=True, exist_ok=True)
     logger = build_logger(_viz_node(cfg, out))

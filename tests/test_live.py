@@ -6,6 +6,7 @@ import pytest
 import torch
 from hydra import compose, initialize_config_dir
 from hydra.utils import instantiate
+from omegaconf import OmegaConf
 
 from ovmap.config import CONF_DIR, register_configs
 from ovmap.errors import InputError
@@ -195,6 +196,37 @@ def test_no_prior_needs_cloud_superpoints_and_skips_untracked_frames():
         live.add(scene.frames[i], segmenter(scene.frames[i]))
     snap = live.snapshot()
     assert snap.num_instances > 0 and snap.provenance["num_superpoints"] > 1
+
+
+def test_no_prior_grown_mesh_gives_maps_on_the_fused_mesh():
+    """experiment=live_no_prior: a TSDF grows beside the cloud; each snapshot is a map on the
+    mesh extracted then (its vertices and faces, segmented with the offline Segmentator), and
+    the final one, carried to the scan's mesh, finds the room's objects."""
+    from ovmap.live_cli import live_mapper
+    from ovmap.ops.tsdf import TSDFMesh
+
+    with initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):
+        cfg = compose("live", ["dataset.preset=tiny", "experiment=live_no_prior"])
+    scene = make_synthetic_scene("tiny", seed=0, mesh="reconstructed")
+    segmenter = instantiate(cfg.segmenter)
+    segmenter.prepare(scene)
+    live = live_mapper(cfg, None, name="tiny-live")
+    assert isinstance(live.mesh, TSDFMesh) and live.pipeline.superpoints.method == "felzenszwalb"
+    for i, frame in enumerate(scene.frames):
+        live.add(frame, segmenter(frame))
+        if i in (4, len(scene.frames) - 1):
+            snap = live.snapshot()
+            mesh = live.mesh.extract()
+            assert torch.equal(snap.points, mesh.points)
+            assert snap.provenance["grown"] == "mesh" and snap.provenance["prior"] is False
+            assert live.mesh.num_frames == i + 1
+    assert 0 < live.nbytes()["mesh"] and snap.num_instances > 3
+    summary = _carried_ap(snap, scene).summary()
+    assert summary["ap25"] > 0.6 and summary["ap50"] > 0.6  # measured: 0.74 / 0.74
+    with pytest.raises(InputError, match=r"no segs\.json for its grown mesh"):
+        live_mapper(OmegaConf.merge(cfg, {"superpoints": {"method": "precomputed"}}), None)
+    with pytest.raises(InputError, match="mesh_carry must be > 0"):
+        live_mapper(OmegaConf.merge(cfg, {"live": {"mesh_carry": 0.0}}), None)
 
 
 @pytest.mark.parametrize("prior", [True, False])

@@ -1,16 +1,18 @@
 # @package _global_
-# ovmap-live without a prior map: the cloud grows from the frames (live.cloud, a VoxelCloud),
-# and the superpoints come from its kNN graph with normals turned towards the sensor, the
-# Segmentator's convexity rule and the colour difference added to each edge's weight
-# (superpoints=felzenszwalb_cloud with the grown cloud's view directions). k_thresh, knn and
-# colour_weight were chosen on the `default` synthetic preset, seed 0
-# (experiments/live_quality.py prints the table beside superpoints=none, the other choice that
-# works on a grown cloud).
-defaults:
-  - override /superpoints: felzenszwalb_cloud
-superpoints:
-  k_thresh: 0.05
-  knn: 8
-  colour_weight: 0.5
+# ovmap-live without a prior map: the cloud grows from the frames (live.cloud, a VoxelCloud) and
+# the masks are lifted onto it; beside it a TSDF is fused frame by frame (live.mesh, a
+# TSDFMesh), and each snapshot extracts its mesh, segments it with the offline Segmentator
+# (superpoints=felzenszwalb, the paper's), carries the groups from the cloud to the mesh's
+# vertices and makes the map there (issue 28: experiments/live_quality.py, table in
+# experiments/README.md). live.mesh=null gives the cloud map of issue 14 (its superpoints then
+# superpoints=felzenszwalb_cloud superpoints.knn=8 superpoints.colour_weight=0.5).
 live:
   prior: false
+  mesh:
+    _target_: ovmap.ops.tsdf.TSDFMesh
+    voxel: 0.02  # metres (ScanNet's vertex spacing)
+    trunc: 0.06  # metres, 3 voxels
+    max_depth: 4.0  # metres, as live.cloud.max_depth
+    stride: 1  # every depth pixel (2 lost 3–22 AP on the development scenes: issue 28)
+    min_weight: 0.5
+    block_count: 16384

@@ -127,11 +127,14 @@ class EvalConf:
 
 def live_schema() -> type:
     """The schema of ``ovmap-live``'s ``live:`` node (``conf/live.yaml``): typos and wrong types
-    fail when the config is composed. ``cloud`` is ``VoxelCloud``'s own schema."""
+    fail when the config is composed. ``cloud`` is ``VoxelCloud``'s own schema, ``mesh``
+    ``TSDFMesh``'s (null = no mesh grown beside the cloud)."""
+    from ovmap.ops.tsdf import TSDFMesh
     from ovmap.ops.voxelmap import VoxelCloud
 
-    cloud = schema_of(VoxelCloud)
+    cloud, mesh = schema_of(VoxelCloud), schema_of(TSDFMesh)
     optional_str, optional_int = _omegaconf_type(str | None), _omegaconf_type(int | None)
+    optional_float = _omegaconf_type(float | None)
     return dataclasses.make_dataclass(
         "LiveConf",
         [
@@ -143,6 +146,8 @@ def live_schema() -> type:
             ("top_k", int, field(default=3)),
             ("carry_distance", float, field(default=0.05)),
             ("cloud", cloud, field(default_factory=cloud)),
+            ("mesh", typing.Optional[mesh], field(default=None)),  # noqa: UP045 - OmegaConf
+            ("mesh_carry", optional_float, field(default=None)),
         ],
     )
 

@@ -338,3 +338,48 @@ def fold_entries(point: Tensor, group: Tensor, votes: Tensor) -> tuple[Tensor, T
     n = int(point.max()) + 1
     key, inv = torch.unique(group * n + point, return_inverse=True)  # (E',) sorted
     return key % n, key // n, scatter_sum(votes, inv, key.shape[0])
+
+
+def carry_groups(groups: Groups, source: Tensor, num_source: int) -> Groups:
+    """The groups carried to another point set: target point t joins every group its source
+    point ``source[t]`` is in, with that entry's votes (a live map's groups on its grown cloud
+    carried to the mesh fused beside it).
+
+    Args:
+        groups: canonical groups on the ``num_source`` source points.
+        source: (M,) int64 source point of each target point, in 0..num_source-1, or -1 = none
+            (the target joins no group).
+        num_source: N, the source points.
+
+    Returns:
+        Canonical groups on the M target points, the same G groups and best views (a group whose
+        source points no target takes keeps its record and no entry).
+
+    Example:
+        >>> g = make_groups(torch.tensor([0, 1, 1]), torch.tensor([0, 0, 1]), torch.ones(2),
+        ...                 torch.zeros(2, dtype=torch.int64), torch.ones(2, dtype=torch.int64))
+        >>> c = carry_groups(g, torch.tensor([1, -1, 0, 1]), 2)
+        >>> c.point_idx.tolist(), c.group_idx.tolist()
+        ([0, 2, 3, 0, 3], [0, 0, 0, 1, 1])
+    """
+    source = source.to(groups.point_idx.device, torch.int64)
+    if source.ndim != 1 or (source.numel() and int(source.max()) >= num_source):
+        raise InputError(
+            f"carry_groups: source must be (M,) ids below {num_source} or -1; got shape "
+            f"{tuple(source.shape)}"
+        )
+    m = source.shape[0]
+    target = (source >= 0).nonzero().squeeze(1)  # (M',) targets with a source
+    src = source[target]
+    order = torch.argsort(src, stable=True)
+    target, src = target[order], src[order]  # targets grouped by source point
+    counts = torch.bincount(src, minlength=num_source)  # (N,) targets per source point
+    starts = torch.cumsum(counts, 0) - counts
+    n = counts[groups.point_idx]  # (E,) targets of each entry's point
+    entry = torch.repeat_interleave(torch.arange(n.shape[0], device=n.device), n)  # (E',)
+    within = torch.arange(entry.shape[0], device=n.device) - (torch.cumsum(n, 0) - n)[entry]
+    point = target[starts[groups.point_idx[entry]] + within]
+    group = groups.group_idx[entry]
+    # each target has one source, so (group, target) pairs stay unique; sort them canonically
+    order = torch.argsort(group * max(m, 1) + point)
+    return Groups(point[order], group[order], groups.votes[entry][order], groups.best)

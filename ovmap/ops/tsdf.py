@@ -181,7 +181,8 @@ def fuse_tsdf_blocks(
     min_weight: float = 0.5,
     block_count: int = 4096,
 ) -> FusedMesh:
-    """Fuses frames into a triangle mesh with open3d's sparse ``VoxelBlockGrid`` (CPU).
+    """Fuses frames into a triangle mesh with open3d's sparse ``VoxelBlockGrid`` (CPU): a
+    ``TSDFMesh`` of every pixel, each frame integrated in order, then extracted once.
 
     Each frame updates the voxels within ``trunc`` of its depth (running weighted mean of the
     truncated SDF and of the colour, weight 1 per observation); marching cubes then extracts the
@@ -213,56 +214,173 @@ def fuse_tsdf_blocks(
         >>> bool((mesh.points[:, 2] - 1.0).abs().max() < 0.02)
         True
     """
-    if not (0 < float(voxel) <= float(trunc)) or float(max_depth) <= 0:
-        raise InputError(
-            f"fuse_tsdf_blocks needs 0 < voxel <= trunc and max_depth > 0; got voxel {voxel}, "
-            f"trunc {trunc}, max_depth {max_depth}"
-        )
-    import open3d as o3d
-
-    core = o3d.core
-    grid = o3d.t.geometry.VoxelBlockGrid(
-        attr_names=("tsdf", "weight", "color"),
-        attr_dtypes=(core.float32, core.float32, core.float32),
-        attr_channels=((1), (1), (3)),
-        voxel_size=float(voxel),
-        block_resolution=_BLOCK_RESOLUTION,
-        block_count=int(block_count),
-        device=core.Device("CPU:0"),
-    )
-    multiplier = float(trunc) / float(voxel)  # open3d states the truncation in voxels
+    volume = TSDFMesh(voxel, trunc, max_depth, 1, min_weight, block_count)
     for i in range(len(frames)):
         f = frames[i]
-        if not bool(((f.depth > 0) & (f.depth <= max_depth)).any()):
-            continue  # open3d refuses a frame that touches no block
-        depth_K = core.Tensor(f.K.to(torch.float64).cpu().numpy())
-        color_K = depth_K if f.rgb_K is None else core.Tensor(f.rgb_K.double().cpu().numpy())
-        extrinsic = core.Tensor(np.linalg.inv(f.cam_to_world.to(torch.float64).cpu().numpy()))
-        depth = o3d.t.geometry.Image(
-            core.Tensor(np.ascontiguousarray(f.depth.cpu().numpy(), dtype=np.float32))
+        volume.integrate(f.depth, f.K, f.cam_to_world, f.rgb, f.rgb_K)
+    return volume.extract()
+
+
+class TSDFMesh:
+    """A coloured triangle mesh that grows with posed RGB-D frames: open3d's sparse
+    ``VoxelBlockGrid`` TSDF (CPU), each frame integrated as it comes, the mesh extracted on
+    demand (``extract``, in the canonical order of ``fuse_tsdf_blocks``).
+
+    Live mapping without a prior (``ovmap.live``, ``live.mesh``) segments this mesh with the
+    offline Segmentator at each snapshot, so its superpoints see faces and the normals of the
+    fused surface, as a scan's mesh gives them, instead of a kNN graph of the grown cloud.
+
+    Args:
+        voxel: TSDF voxel edge in metres (2 cm ≈ ScanNet's vertex spacing).
+        trunc: SDF truncation in metres (>= voxel; 3 voxels keep every surface seen above
+            19.5°, ``ovmap.synthetic.reconstruct.TRUNCATION``).
+        max_depth: depth beyond this (metres) is ignored.
+        stride: every ``stride``-th depth row and column is integrated (the intrinsics scaled
+            to match; colour stays at its own size); 1 = every pixel.
+        min_weight: observations a voxel needs (exclusive) before it carries surface.
+        block_count: initial capacity of the block hash map (it doubles when full; each
+            8³-voxel block holds 10 KiB).
+
+    Raises:
+        InputError: bad sizes.
+
+    Example:
+        >>> K = torch.tensor([[20.0, 0, 7.5], [0, 20.0, 5.5], [0, 0, 1]])
+        >>> volume = TSDFMesh(voxel=0.02, trunc=0.06, max_depth=3.0, stride=1)
+        >>> volume.integrate(torch.full((12, 16), 1.0), K, torch.eye(4))
+        >>> mesh = volume.extract()
+        >>> bool((mesh.points[:, 2] - 1.0).abs().max() < 0.02), volume.num_frames
+        (True, 1)
+    """
+
+    def __init__(
+        self,
+        voxel: float = 0.02,
+        trunc: float = 0.06,
+        max_depth: float = 4.0,
+        stride: int = 1,
+        min_weight: float = 0.5,
+        block_count: int = 4096,
+    ):
+        if not (0 < float(voxel) <= float(trunc)) or not float(max_depth) > 0:
+            raise InputError(
+                f"the TSDF needs 0 < voxel <= trunc and max_depth > 0; got voxel {voxel}, "
+                f"trunc {trunc}, max_depth {max_depth}"
+            )
+        if isinstance(stride, bool) or not isinstance(stride, int) or stride < 1:
+            raise InputError(f"the TSDF's stride must be an int >= 1; got {stride!r}")
+        if not float(min_weight) >= 0:
+            raise InputError(f"the TSDF's min_weight must be >= 0; got {min_weight}")
+        if isinstance(block_count, bool) or not isinstance(block_count, int) or block_count < 1:
+            raise InputError(f"the TSDF's block_count must be an int >= 1; got {block_count!r}")
+        import open3d as o3d
+
+        self.voxel, self.trunc, self.max_depth = float(voxel), float(trunc), float(max_depth)
+        self.stride, self.min_weight = stride, float(min_weight)
+        self.num_frames = 0  # frames that touched the volume
+        core = o3d.core
+        self._grid = o3d.t.geometry.VoxelBlockGrid(
+            attr_names=("tsdf", "weight", "color"),
+            attr_dtypes=(core.float32, core.float32, core.float32),
+            attr_channels=((1), (1), (3)),
+            voxel_size=self.voxel,
+            block_resolution=_BLOCK_RESOLUTION,
+            block_count=int(block_count),
+            device=core.Device("CPU:0"),
+        )
+
+    @property
+    def num_blocks(self) -> int:
+        """8³-voxel blocks allocated so far."""
+        return int(self._grid.hashmap().size())
+
+    def nbytes(self) -> int:
+        """Bytes held by the allocated blocks (tsdf, weight and colour: 5 float32 a voxel)."""
+        return self.num_blocks * _BLOCK_RESOLUTION**3 * 5 * 4
+
+    def integrate(
+        self,
+        depth: Tensor,
+        K: Tensor,
+        cam_to_world: Tensor,
+        rgb: Tensor | None = None,
+        rgb_K: Tensor | None = None,
+    ) -> None:
+        """Integrates one frame (a frame without valid depth within ``max_depth`` is skipped:
+        open3d refuses a frame that touches no block).
+
+        Args:
+            depth: (H, W) metres, 0 = invalid.
+            K: (3, 3) intrinsics of ``depth``.
+            cam_to_world: (4, 4) camera-to-world pose, OpenCV axes.
+            rgb: (Hc, Wc, 3) uint8 colour; None = grey.
+            rgb_K: (3, 3) intrinsics of ``rgb``; None = ``K`` (same grid).
+        """
+        import open3d as o3d
+
+        core = o3d.core
+        depth = depth.cpu()
+        if depth.ndim != 2 or K.shape != (3, 3) or cam_to_world.shape != (4, 4):
+            raise InputError(
+                f"TSDFMesh.integrate needs depth (H, W), K (3, 3) and a (4, 4) pose; got "
+                f"{tuple(depth.shape)}, {tuple(K.shape)}, {tuple(cam_to_world.shape)}"
+            )
+        d = depth[:: self.stride, :: self.stride] if self.stride > 1 else depth
+        if not bool(((d > 0) & (d <= self.max_depth)).any()):
+            return
+        Kd = K.to(torch.float64).cpu()
+        Kc = Kd if rgb_K is None else rgb_K.to(torch.float64).cpu()
+        if self.stride > 1:  # pixel s·u' of the full grid is pixel u' of the strided one
+            Kd = Kd.clone()
+            Kd[:2] /= self.stride
+        if rgb is None:
+            rgb = torch.full((*depth.shape, 3), 128, dtype=torch.uint8)
+            Kc = K.to(torch.float64).cpu()
+        depth_K, color_K = core.Tensor(Kd.numpy()), core.Tensor(Kc.numpy())
+        extrinsic = core.Tensor(np.linalg.inv(cam_to_world.to(torch.float64).cpu().numpy()))
+        depth_img = o3d.t.geometry.Image(
+            core.Tensor(np.ascontiguousarray(d.numpy(), dtype=np.float32))
         )
         color = o3d.t.geometry.Image(
-            core.Tensor(np.ascontiguousarray(f.rgb.cpu().numpy(), dtype=np.float32))
+            core.Tensor(np.ascontiguousarray(rgb.cpu().numpy(), dtype=np.float32))
         )
-        blocks = grid.compute_unique_block_coordinates(
-            depth, depth_K, extrinsic, 1.0, float(max_depth), multiplier
+        multiplier = self.trunc / self.voxel  # open3d states the truncation in voxels
+        blocks = self._grid.compute_unique_block_coordinates(
+            depth_img, depth_K, extrinsic, 1.0, self.max_depth, multiplier
         )
-        grid.integrate(
-            blocks, depth, color, depth_K, color_K, extrinsic, 1.0, float(max_depth), multiplier
+        self._grid.integrate(
+            blocks,
+            depth_img,
+            color,
+            depth_K,
+            color_K,
+            extrinsic,
+            1.0,
+            self.max_depth,
+            multiplier,
         )
-    if grid.hashmap().size() == 0:
-        raise InputError(
-            "TSDF fusion produced no surface: check depth_scale, max_depth and the poses"
-        )
-    mesh = grid.extract_triangle_mesh(weight_threshold=float(min_weight))
-    if "positions" not in mesh.vertex or mesh.vertex.positions.shape[0] == 0:
-        raise InputError(
-            "TSDF fusion produced no surface: check depth_scale, max_depth and the poses"
-        )
-    points = mesh.vertex.positions.numpy().astype(np.float32)
-    colors = mesh.vertex.colors.numpy().astype(np.float64)
-    faces = mesh.triangle.indices.numpy().astype(np.int64)
-    return FusedMesh(*_canonical_order(points, colors, faces))
+        self.num_frames += 1
+
+    def extract(self) -> FusedMesh:
+        """The mesh of what was integrated so far (marching cubes where the weight exceeds
+        ``min_weight``), welded and in canonical order.
+
+        Raises:
+            InputError: the volume holds no surface yet (no valid depth, wrong poses).
+        """
+        if self.num_blocks == 0:
+            raise InputError(
+                "TSDF fusion produced no surface: check depth_scale, max_depth and the poses"
+            )
+        mesh = self._grid.extract_triangle_mesh(weight_threshold=self.min_weight)
+        if "positions" not in mesh.vertex or mesh.vertex.positions.shape[0] == 0:
+            raise InputError(
+                "TSDF fusion produced no surface: check depth_scale, max_depth and the poses"
+            )
+        points = mesh.vertex.positions.numpy().astype(np.float32)
+        colors = mesh.vertex.colors.numpy().astype(np.float64)
+        faces = mesh.triangle.indices.numpy().astype(np.int64)
+        return FusedMesh(*_canonical_order(points, colors, faces))
 
 
 def _canonical_order(
@@ -276,7 +394,7 @@ def _canonical_order(
     Args:
         points: (N, 3) float32; colors: (N, 3) float colours 0..255; faces: (F, 3) int64.
     """
-    order = np.lexsort((points[:, 2], points[:, 1], points[:, 0]))  # (N,) by x, then y, then z
+    order = _lexsort_rows(points)  # (N,) by x, then y, then z
     ordered = points[order]
     starts = np.ones(points.shape[0], bool)
     starts[1:] = (ordered[1:] != ordered[:-1]).any(1)  # a new position begins a vertex
@@ -294,7 +412,7 @@ def _canonical_order(
     ]
     first = np.argmin(faces, 1)[:, None]
     faces = np.take_along_axis(faces, (first + np.arange(3)) % 3, 1)  # rotation keeps orientation
-    faces = faces[np.lexsort((faces[:, 2], faces[:, 1], faces[:, 0]))]
+    faces = faces[_lexsort_rows(faces)]
     repeat = np.zeros(faces.shape[0], bool)
     repeat[1:] = (faces[1:] == faces[:-1]).all(1)
     faces = faces[~repeat]  # (F', 3) sorted rows, repeats dropped
@@ -306,3 +424,26 @@ def _canonical_order(
         torch.from_numpy(np.clip(np.rint(mean[used]), 0, 255).astype(np.uint8)),
         torch.from_numpy(np.ascontiguousarray(rank[faces], dtype=np.int64)),
     )
+
+
+_KEY_BITS = 21
+
+
+def _lexsort_rows(rows: np.ndarray) -> np.ndarray:
+    """(N,) the order of the (N, 3) rows by column 0, then 1, then 2, ties in input order:
+    ``np.lexsort`` of the columns, as one stable argsort of a 63-bit key of the columns' ranks
+    (3× faster on a room's mesh) when each column has fewer than 2²¹ distinct values.
+
+    Example:
+        >>> r = np.array([[1.0, 2, 0], [0.5, 9, 9], [1.0, 1, 5], [1.0, 2, 0]], np.float32)
+        >>> _lexsort_rows(r).tolist()
+        [1, 2, 0, 3]
+    """
+    ranks = []
+    for c in range(3):
+        values, rank = np.unique(rows[:, c], return_inverse=True)
+        if values.shape[0] >= 1 << _KEY_BITS:
+            return np.lexsort((rows[:, 2], rows[:, 1], rows[:, 0]))
+        ranks.append(rank.reshape(-1).astype(np.int64))
+    key = (ranks[0] << (2 * _KEY_BITS)) | (ranks[1] << _KEY_BITS) | ranks[2]
+    return np.argsort(key, kind="stable")

@@ -73,6 +73,7 @@ TARGETS: dict[str, tuple[str, ...]] = {
     "embed.sam": ("ovmap.embed.remask.load_point_masker",),
     "viz": ("ovmap.live_viz.NullLogger", "ovmap.live_viz.RerunLogger"),
     "live.cloud": ("ovmap.ops.voxelmap.VoxelCloud",),
+    "live.mesh": ("ovmap.ops.tsdf.TSDFMesh",),
 }
 """Where in a config a ``_target_`` may stand (the node's dotted path) and what it may name: the
 targets of this project's own config groups (``conf/``), and nothing else."""

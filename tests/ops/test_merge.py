@@ -9,6 +9,7 @@ from ovmap.errors import InputError
 from ovmap.ops.groups import (
     BestView,
     Groups,
+    carry_groups,
     check_groups,
     concat_groups,
     empty_groups,
@@ -540,3 +541,37 @@ def test_skip_empty_frames_with_every_frame_empty():
     assert stream.finish().num_groups == 0
     with pytest.raises(InputError, match="no frame"):
         stream.finish()
+
+
+def test_carry_groups_matches_a_loop_over_targets():
+    """Consistency with the definition: target t is in group g with votes v exactly when its
+    source point is; canonical order; a target without a source is in no group; best views
+    kept (checked against a loop over targets)."""
+    gen = torch.Generator().manual_seed(3)
+    n, m, g = 30, 80, 6
+    point = torch.randint(0, n, (120,), generator=gen)
+    group = torch.randint(0, g, (120,), generator=gen)
+    groups = make_groups(
+        point,
+        group,
+        torch.rand(g, generator=gen),
+        torch.arange(g),
+        torch.ones(g, dtype=torch.int64),
+    )
+    source = torch.randint(-1, n, (m,), generator=gen)
+    carried = carry_groups(groups, source, n)
+    check_groups(carried)
+    assert carried.best is groups.best
+    want = set()
+    members = {
+        (int(p), int(q)): int(v)
+        for p, q, v in zip(groups.point_idx, groups.group_idx, groups.votes)
+    }
+    for t in range(m):
+        for q in range(g):
+            if int(source[t]) >= 0 and (int(source[t]), q) in members:
+                want.add((t, q, members[int(source[t]), q]))
+    got = set(zip(carried.point_idx.tolist(), carried.group_idx.tolist(), carried.votes.tolist()))
+    assert got == want and len(want) > 50
+    with pytest.raises(InputError, match="ids below 30"):
+        carry_groups(groups, torch.tensor([30]), n)
