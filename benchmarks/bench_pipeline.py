@@ -98,11 +98,13 @@ def scene_folder(
     mesh: str = "exact",
     errors: str = "iid",
     seed: int = SCENE_SEED,
+    preset: dict | None = None,
 ) -> Path:
     """Where the side-by-side scene of one colour size, frame stride, mesh kind, mask error
-    model and generator seed lives under ``root``."""
+    model, generator seed and preset fields lives under ``root``."""
     name = f"colour{colour[0]}x{colour[1]}" + ("" if stride == 2 else f"_every{stride}")
     name += "" if (mesh, errors) == ("exact", "iid") else f"_{mesh}_{errors}"
+    name += "".join(f"_{k}{v}" for k, v in sorted((preset or {}).items()))
     return root / (name + ("" if seed == SCENE_SEED else f"_seed{seed}"))
 
 
@@ -113,11 +115,13 @@ def write_scannet_format_scene(
     mesh: str = "exact",
     errors: str = "iid",
     seed: int = SCENE_SEED,
+    preset: dict | None = None,
 ) -> dict:
     """Writes the side-by-side scene under ``root`` once (a ``done.json`` marks it complete):
     every ``stride``-th frame of the 300-frame scan of the ``scannet`` preset drawn with
     ``seed``, with the ``mesh`` kind and masks of the ``errors`` model (the speed benchmarks keep
-    seed 0, the exact mesh and per-frame errors: speed follows the sizes)."""
+    seed 0, the exact mesh and per-frame errors: speed follows the sizes); ``preset`` changes
+    fields of the preset (e.g. ``{"fuse_drift": 0.0}``)."""
     import numpy as np
     import torch
     from PIL import Image
@@ -131,7 +135,8 @@ def write_scannet_format_scene(
     if done.is_file():
         return json.loads(done.read_text())
     t0 = time.perf_counter()
-    scene = make_synthetic_scene("scannet", seed=seed, spacing=SCENE_SPACING, mesh=mesh)
+    fields = {"spacing": SCENE_SPACING, **(preset or {})}
+    scene = make_synthetic_scene("scannet", seed=seed, mesh=mesh, **fields)
 
     class Resized(FrameSource):  # colour resized to ``colour`` with its own intrinsics
         def __len__(self) -> int:

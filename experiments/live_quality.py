@@ -63,6 +63,9 @@ ROWS = {
     "live, no prior, cloud, no superpoints": ["experiment=live_no_prior_cloud", "superpoints=none"],
 }
 
+ONLY: list[str] = []
+"""The ``ROWS`` to run (``--rows``; none = all); the offline row always runs."""
+
 BASE: list[str] = []
 """Overrides every map starts from (``--base``; none = the framework's default pipeline)."""
 
@@ -85,24 +88,24 @@ def _ap(imap: InstanceMap, gt: torch.Tensor, keep: torch.Tensor | None = None) -
     return {k: round(100 * s[k], 1) for k in ("ap", "ap50", "ap25")}
 
 
-def _scenes(args) -> list[tuple[str, object, object]]:
-    out = []
+def _scenes(args):
+    """(name, scene, segmenter) of every scene, made one at a time as the caller asks."""
     for seed in args.seeds:
         for preset in args.presets:
             scene = make_synthetic_scene(preset, seed=seed, mesh=args.mesh, **args.set)
             with initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):
                 segmenter = instantiate(_cfg([f"segmenter.errors={args.errors}"]).segmenter)
-            out.append((f"synthetic {preset} s{seed}", scene, segmenter))
+            yield f"synthetic {preset} s{seed}", scene, segmenter
         if args.scannet_format:
             from bench_pipeline import _compose, scannet_overrides, scene_folder
             from bench_pipeline import write_scannet_format_scene as write
 
-            root = scene_folder(args.scene_root, (480, 640), 2, args.mesh, args.errors, seed)
-            info = write(root, (480, 640), 2, args.mesh, args.errors, seed)
+            fields = (args.scene_root, (480, 640), 2, args.mesh, args.errors, seed, args.set)
+            root = scene_folder(*fields)
+            info = write(root, *fields[1:])
             cfg = _compose("ovmap_paper", scannet_overrides(root, info["scene"]))
             scene = instantiate(cfg.dataset).load_scene(info["scene"])
-            out.append((f"ScanNet-format {info['scene']}", scene, instantiate(cfg.segmenter)))
-    return out
+            yield f"ScanNet-format {info['scene']}", scene, instantiate(cfg.segmenter)
 
 
 def _mapper(cfg, scene) -> LiveMapper:
@@ -115,8 +118,10 @@ def _rows(name: str, scene, segmenter) -> list[dict]:
     masks = [segmenter(scene.frames[i]) for i in range(len(scene.frames))]
     seen = observed_points(scene)
     gt = scene.gt.instance_ids
-    rows, offline = [], None
+    rows, offline, grown = [], None, None
     for label, overrides in ROWS.items():
+        if ONLY and label.split(" (")[0] not in ONLY and label not in ONLY:
+            continue
         cfg = _cfg(overrides or [])
         start = time.perf_counter()
         if overrides is None:
@@ -149,6 +154,8 @@ def _rows(name: str, scene, segmenter) -> list[dict]:
             )
         rows.append(row)
         print(f"{name}: {label}: {row['all']} {row['observed']}", file=sys.stderr, flush=True)
+    if grown is None:
+        return rows
     # the protocol's ceiling: every grown point takes the GT instance of its nearest mesh point,
     # and that labelling is carried back; no live map on this cloud can score higher
     ids, inst = torch.unique(gt_on(grown.points, scene), return_inverse=True)
@@ -314,20 +321,28 @@ def main() -> None:
     )
     parser.add_argument("--stem", default=None, help="results file name (default live_quality)")
     parser.add_argument(
+        "--rows", nargs="*", default=[], help="the ROWS to run (labels; none = all)"
+    )
+    parser.add_argument(
         "--set",
         nargs="*",
         default=[],
         metavar="FIELD=VALUE",
-        help="preset fields of the generated scenes, e.g. fuse_drift=0 frames=150",
+        help="preset fields of the generated and ScanNet-format scenes, e.g. fuse_drift=0",
     )
     args = parser.parse_args()
     args.set = dict(_field(kv) for kv in args.set)
     BASE[:] = args.base
+    ONLY[:] = ["offline (mesh)", *args.rows] if args.rows else []
     register_configs()
     rows = []
     for name, scene, segmenter in _scenes(args):
         with initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):
             rows.extend((_diagnosis_rows if args.diagnose else _rows)(name, scene, segmenter))
+        _write(args, rows)  # after every scene: a long run keeps what it measured
+
+
+def _write(args, rows: list[dict]) -> None:
     if args.diagnose:
         write_results(
             args.out,
