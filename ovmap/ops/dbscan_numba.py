@@ -92,18 +92,22 @@ def dbscan_pieces(xyz, inst, eps, min_samples):
         for q in range(starts[c], starts[c + 1]):
             cell_of[order[q]] = c
     eps2 = eps * eps
-    # 1. core points: neighbours within eps, the point itself included
-    count = np.zeros(n, np.int64)
+    # 1. core points: neighbours within eps, the point itself included (counted until
+    # min_samples: only whether it is reached matters)
+    core = np.zeros(n, np.bool_)
     for i in range(n):
         c = cell_of[i]
+        found = 0
         for k in range(27):
             cc = nbr[c, k]
-            if cc < 0:
+            if cc < 0 or found >= min_samples:
                 break
             for q in range(starts[cc], starts[cc + 1]):
                 if _d2(xyz, i, order[q]) <= eps2:
-                    count[i] += 1
-    core = count >= min_samples
+                    found += 1
+                    if found >= min_samples:
+                        break
+        core[i] = found >= min_samples
     # 2. clusters: union-find over core-core neighbour pairs; the root is the lowest index
     parent = np.arange(n)
     for i in range(n):

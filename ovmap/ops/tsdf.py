@@ -439,6 +439,11 @@ def _lexsort_rows(rows: np.ndarray) -> np.ndarray:
         >>> _lexsort_rows(r).tolist()
         [1, 2, 0, 3]
     """
+    if np.issubdtype(rows.dtype, np.integer) and rows.size and 0 <= rows.min():
+        if rows.max() < 1 << _KEY_BITS:  # vertex ids: the values are their own ranks
+            r = rows.astype(np.int64)
+            key = (r[:, 0] << (2 * _KEY_BITS)) | (r[:, 1] << _KEY_BITS) | r[:, 2]
+            return np.argsort(key, kind="stable")
     ranks = []
     for c in range(3):
         values, rank = np.unique(rows[:, c], return_inverse=True)

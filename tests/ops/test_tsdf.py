@@ -132,9 +132,11 @@ def test_row_order_is_numpys_lexsort():
     from ovmap.ops.tsdf import _lexsort_rows
 
     rng = np.random.default_rng(1)
-    for dtype in (np.float32, np.int64):
+    for dtype in (np.float32, np.int64, np.int32):
         rows = rng.integers(0, 40, (4000, 3)).astype(dtype)
         if dtype is np.float32:
             rows[::7, 0], rows[::11, 1] = -0.0, 0.0
         want = np.lexsort((rows[:, 2], rows[:, 1], rows[:, 0]))
         assert np.array_equal(_lexsort_rows(rows), want)
+    big = rng.integers(0, 1 << 22, (500, 3))  # beyond the key's 21 bits: lexsort itself
+    assert np.array_equal(_lexsort_rows(big), np.lexsort((big[:, 2], big[:, 1], big[:, 0])))
