@@ -1,17 +1,19 @@
 """Live mapping: per-frame latency of ``LiveMapper.add``, snapshots and memory, with and without a prior.
 
 Masks are given (2D segmentation is not timed), frames are read before they are timed. The
-config is ``ovmap-live``'s own (``conf/live.yaml``: the framework's pipeline; ``--experiment``
-adds one, e.g. ``ovmap_paper``). Two modes: ``prior`` (the scene's own mesh) and ``no prior``
-(the cloud grown from the frames, ``experiment=live_no_prior``). Scenes: the ``scannet``
-preset from ``bench_pipeline.py``'s memory-mapped frame cache (147k vertices, 300 frames) and
-its ScanNet-format scene (98k vertices, 150 frames, read through ``dataset=scannet
-segmenter=precomputed``). Reports the
-p50 / p95 / max latency of ``add`` (no prior: cloud growth and its rendering too; depth, lift,
-the merge tree's push), the time of a ``snapshot()`` every ``--every`` frames and at the end,
-the anonymous resident memory after every frame (plotted against frames beside the JSON,
-``<out>.rss.png``; file-backed pages of the memory-mapped frame cache left out), what the mapper
-itself holds (``LiveMapper.nbytes``) and the cloud's size. Prints a table and writes JSON.
+config and the mapper are ``ovmap-live``'s own (``conf/live.yaml``, the framework's pipeline,
+``ovmap.live_cli.live_mapper``; ``--experiment`` adds one, e.g. ``ovmap_paper``). Modes
+(``MODES``): ``prior`` (the scene's own mesh), ``no prior`` (the cloud grown from the frames and
+a mesh fused beside it, ``experiment=live_no_prior``) and ``no prior cloud`` (the map on the
+grown cloud, ``experiment=live_no_prior_cloud``). Scenes: the ``scannet`` preset from
+``bench_pipeline.py``'s memory-mapped frame cache (147k vertices, 300 frames) and its
+ScanNet-format scene (98k vertices, 150 frames, read through ``dataset=scannet
+segmenter=precomputed``). Reports the p50 / p95 / max latency of ``add`` (no prior: cloud growth
+and its rendering too, and the mesh's fusion; depth, lift, the merge tree's push), the time of a
+``snapshot()`` every ``--every`` frames and at the end, the anonymous resident memory after every
+frame (plotted against frames beside the JSON, ``<out>.rss.png``; file-backed pages of the
+memory-mapped frame cache left out), what the mapper itself holds (``LiveMapper.nbytes``) and the
+cloud's size. Prints a table and writes JSON.
 
 Threads follow the thread policy (``--threads``, as ``threads=`` of ``ovmap-live``: ``auto`` is
 one compute thread; ``ovmap.utils.threads``). ``--load N [M ...]`` times every row under each
@@ -116,21 +118,20 @@ def plot_rss(rows: list[dict], path: Path) -> None:
 MODES = {
     "prior": [],
     "no prior": ["experiment=live_no_prior"],
+    "no prior cloud": ["experiment=live_no_prior_cloud"],
 }
-"""The two scene modes: the scene's mesh as the prior, or the cloud grown from the frames
-(``conf/experiment/live_no_prior.yaml``: felzenszwalb_cloud superpoints)."""
+"""The scene modes: the scene's mesh as the prior, or the cloud grown from the frames with a mesh
+fused beside it (``conf/experiment/live_no_prior.yaml``), or the map on the grown cloud itself
+(``live_no_prior_cloud``: felzenszwalb_cloud superpoints)."""
 
 
 def _stream(
     cfg, scene, segmenter, every: int, prior: bool, device: str, max_frames: int | None = None
 ) -> dict:
-    from hydra.utils import instantiate
+    from ovmap.live_cli import live_mapper
 
-    from ovmap.live import LiveMapper
-
-    def mapper():
-        cloud = None if prior else instantiate(cfg.live.cloud, device=device)
-        return LiveMapper(instantiate(cfg.pipeline), scene if prior else None, cloud=cloud)
+    def mapper():  # as ovmap-live builds it: no prior, the cloud and the mesh grown beside it
+        return live_mapper(cfg, scene if prior else None)
 
     warm = mapper()  # numba kernels load once
     for i in range(4):
@@ -198,7 +199,7 @@ def main() -> None:
         "--scene-stride", type=int, default=2, help="frames of the ScanNet-format scan kept"
     )
     parser.add_argument(
-        "--modes", default="prior,no prior", help="comma-separated: prior, no prior"
+        "--modes", default="prior,no prior", help="comma-separated, of: " + ", ".join(MODES)
     )
     parser.add_argument(
         "--experiment", help="an experiment under the mode's (default: ovmap-live's own config)"
@@ -244,7 +245,7 @@ def main() -> None:
                     file=sys.stderr,
                 )
     print(
-        f"{'scene':32} {'mode':>8} {'load':>4} {'thr':>3} {'frames':>6} {'add p50':>8} "
+        f"{'scene':32} {'mode':>14} {'load':>4} {'thr':>3} {'frames':>6} {'add p50':>8} "
         f"{'p95':>7} {'max':>7} {'final s':>7} {'points':>8} {'RSS GB':>7} {'held MB':>8}  "
         "snapshots (frames: s)"
     )
@@ -252,7 +253,7 @@ def main() -> None:
         a = r["add_ms"]
         snaps = ", ".join(f"{s['frames']}: {s['seconds']:.2f}" for s in r["snapshots"])
         print(
-            f"{r['scene']:32} {r['mode']:>8} {r['load']['processes']:>4} "
+            f"{r['scene']:32} {r['mode']:>14} {r['load']['processes']:>4} "
             f"{r['threads']['compute']:>3} {r['frames']:>6} {a['p50']:>8.1f} {a['p95']:>7.1f} "
             f"{a['max']:>7.1f} {r['snapshots'][-1]['seconds']:>7.3f} {r['points'][-1]:>8} "
             f"{r['rss_gb'][-1]:>7.2f} {r['held_mb'][-1]:>8.1f}  {snaps}"

@@ -146,7 +146,7 @@ def _fresh_process(code: str) -> dict:
 
 
 _APPLY = """
-    import json, logging, numba, torch
+    import importlib.util, json, logging, numba, torch
     from ovmap.pipeline import READ_AHEAD_WORKERS
     from ovmap.utils.threads import apply_threads, read_ahead_workers, resolve_threads
 
@@ -165,6 +165,7 @@ _APPLY = """
     seen["again"] = now(apply_threads(resolve_threads(3, "live", cores=2)))
     seen["warnings"] = got
     seen["numba_max"] = numba.config.NUMBA_NUM_THREADS
+    seen["open3d"] = importlib.util.find_spec("open3d") is not None
     print(json.dumps(seen))
 """
 
@@ -175,11 +176,32 @@ def test_apply_sets_torch_and_numba_and_the_read_ahead():
     inter-op pool keeps its first size, warned about once."""
     seen = _fresh_process(_APPLY)
     assert seen["default_read_ahead"] == 2  # no policy applied: READ_AHEAD_WORKERS
-    assert seen["live"] == [1, 1, 1, 0, [1, 1, 1]]
+    tbb = (lambda n: n) if seen["open3d"] else (lambda n: None)
+    assert seen["live"] == [1, 1, 1, 0, [1, 1, 1, tbb(1)]]
     two, three = min(2, seen["numba_max"]), min(3, seen["numba_max"])
-    assert seen["ovmap"] == [2, 1, two, 2, [2, 1, two]]  # 4 = 2 compute + 2 readers
-    assert seen["again"] == [3, 1, three, 0, [3, 1, three]]
+    assert seen["ovmap"] == [2, 1, two, 2, [2, 1, two, tbb(2)]]  # 4 = 2 compute + 2 readers
+    assert seen["again"] == [3, 1, three, 0, [3, 1, three, tbb(3)]]
     assert len(seen["warnings"]) == 1 and "inter-op pool keeps 1" in seen["warnings"][0]
+
+
+def test_open3d_starts_no_tbb_worker_under_one_thread():
+    """open3d's tensor ops run on its TBB pool (the live mesh's fusion among them): with one
+    thread applied they run in the calling thread alone."""
+    pytest.importorskip("open3d")
+    seen = _fresh_process(
+        """
+        import json, os
+        from ovmap.utils.threads import thread_policy
+        cap = thread_policy(1, "live")["tbb"]
+        import open3d as o3d
+        before = len(os.listdir("/proc/self/task"))
+        a = o3d.core.Tensor.ones((4_000_000,), o3d.core.float32)
+        for _ in range(5):
+            a = (a + a) * a
+        print(json.dumps([cap, before, len(os.listdir("/proc/self/task"))]))
+        """
+    )
+    assert seen[0] == 1 and seen[2] == seen[1]
 
 
 def test_read_ahead_follows_the_applied_policy():

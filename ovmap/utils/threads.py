@@ -21,11 +21,15 @@ in its own loop, so all its budget is compute.
 ``apply_threads`` sets the pools once per job; torch's inter-op pool can be sized only before
 any inter-op work starts, so a later change is refused by torch and warned about once (the run
 goes on with the pool it has). numba's count is per calling thread and at most
-``numba.config.NUMBA_NUM_THREADS``.
+``numba.config.NUMBA_NUM_THREADS``. open3d's TBB pool (the live mesh's fusion,
+``ovmap.ops.tsdf.TSDFMesh``) is capped too, through oneTBB's ``global_control`` entry points
+in the ``libtbb.so.12`` open3d ships (``_cap_tbb``; left alone where that library is missing).
 """
 
 from __future__ import annotations
 
+import ctypes
+import functools
 import logging
 import os
 from typing import NamedTuple
@@ -69,6 +73,7 @@ class AppliedThreads(NamedTuple):
     torch_intra: int
     torch_interop: int
     numba: int
+    tbb: int | None = None  # open3d's TBB pool's cap (None: no open3d TBB found)
 
     def record(self) -> dict:
         """The plain dict a run's ``metrics.json`` or a benchmark's JSON records.
@@ -90,6 +95,7 @@ class AppliedThreads(NamedTuple):
             "torch_intra_op": self.torch_intra,
             "torch_inter_op": self.torch_interop,
             "numba": self.numba,
+            "tbb": self.tbb,
         }
 
 
@@ -191,8 +197,9 @@ def resolve_threads(
 
 
 def apply_threads(budget: ThreadBudget) -> AppliedThreads:
-    """Sizes torch's intra-op and inter-op pools and numba's to ``budget.compute`` and the
-    read-ahead to ``budget.read_ahead`` (``read_ahead_workers``); returns what is in effect.
+    """Sizes torch's intra-op and inter-op pools, numba's and open3d's TBB pool to
+    ``budget.compute`` and the read-ahead to ``budget.read_ahead`` (``read_ahead_workers``);
+    returns what is in effect.
 
     torch refuses a new inter-op size once inter-op work has started or the size was set
     before: then it keeps its pool, warned about once per process.
@@ -218,9 +225,71 @@ def apply_threads(budget: ThreadBudget) -> AppliedThreads:
                 )
                 _warned_interop = True
     _applied = AppliedThreads(
-        budget, torch.get_num_threads(), torch.get_num_interop_threads(), numba.get_num_threads()
+        budget,
+        torch.get_num_threads(),
+        torch.get_num_interop_threads(),
+        numba.get_num_threads(),
+        _cap_tbb(n),
     )
     return _applied
+
+
+class _GlobalControl(ctypes.Structure):
+    """oneTBB's ``tbb::detail::d1::global_control``: value, a reserved word, the parameter."""
+
+    _fields_ = (("value", ctypes.c_size_t), ("reserved", ctypes.c_void_p), ("param", ctypes.c_int))
+
+
+_TBB_MAX_ALLOWED_PARALLELISM = 0  # global_control::parameter
+_TBB_CREATE = "_ZN3tbb6detail2r16createERNS0_2d114global_controlE"  # r1::create(global_control&)
+_TBB_DESTROY = "_ZN3tbb6detail2r17destroyERNS0_2d114global_controlE"
+_TBB_ACTIVE = "_ZN3tbb6detail2r127global_control_active_valueEi"
+_tbb_control: _GlobalControl | None = None  # alive while it caps TBB (TBB holds its address)
+
+
+@functools.cache
+def _open3d_tbb() -> ctypes.CDLL | None:
+    """open3d's ``libtbb.so.12``, loaded (the same library open3d loads later), or None."""
+    import importlib.util
+
+    spec = importlib.util.find_spec("open3d")
+    if spec is None or not spec.submodule_search_locations:
+        return None
+    for folder in spec.submodule_search_locations:
+        path = os.path.join(folder, "libtbb.so.12")
+        if os.path.isfile(path):
+            try:
+                lib = ctypes.CDLL(path)
+                getattr(lib, _TBB_CREATE), getattr(lib, _TBB_DESTROY), getattr(lib, _TBB_ACTIVE)
+            except (OSError, AttributeError):
+                return None
+            return lib
+    return None
+
+
+def _cap_tbb(n: int) -> int | None:
+    """Caps open3d's TBB pool at ``n`` threads (the caller's included); the cap now in
+    effect, or None without open3d's TBB. A cap set before is replaced (TBB keeps the smallest
+    of the live ones)."""
+    global _tbb_control
+    lib = _open3d_tbb()
+    if lib is None:
+        return None
+    _uncap_tbb()
+    control = _GlobalControl(n, None, _TBB_MAX_ALLOWED_PARALLELISM)
+    getattr(lib, _TBB_CREATE)(ctypes.byref(control))
+    _tbb_control = control
+    active = getattr(lib, _TBB_ACTIVE)
+    active.restype = ctypes.c_size_t
+    return int(active(_TBB_MAX_ALLOWED_PARALLELISM))
+
+
+def _uncap_tbb() -> None:
+    """Lifts the cap ``_cap_tbb`` set (TBB's default again: every core)."""
+    global _tbb_control
+    if _tbb_control is not None:
+        getattr(_open3d_tbb(), _TBB_DESTROY)(ctypes.byref(_tbb_control))
+        _tbb_control = None
 
 
 def thread_policy(value: object, job: str, **resolve_kwargs) -> dict:
@@ -262,11 +331,16 @@ def save_threads() -> SavedThreads:
 
 
 def restore_threads(saved: SavedThreads) -> None:
-    """Puts back what ``save_threads`` saw (torch's inter-op pool excepted: it is sized once)."""
+    """Puts back what ``save_threads`` saw (torch's inter-op pool excepted: it is sized once;
+    open3d's TBB cap as the saved policy left it)."""
     global _applied
     import numba
     import torch
 
     numba.set_num_threads(saved.numba)
     torch.set_num_threads(saved.torch_intra)
+    if saved.applied is None:
+        _uncap_tbb()
+    elif saved.applied.tbb is not None:
+        _cap_tbb(saved.applied.tbb)
     _applied = saved.applied
