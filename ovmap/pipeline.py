@@ -37,7 +37,7 @@ from ovmap.stages.superpoints import Superpoints, SuperpointStage
 from ovmap.stages.vote import VotedGroups, VoteStage
 from ovmap.utils.device import resolve_device
 from ovmap.utils.progress import bar_enabled, progress
-from ovmap.utils.threads import read_ahead_workers
+from ovmap.utils.threads import READ_AHEAD_WORKERS, read_ahead_workers
 
 log = logging.getLogger(__name__)
 
@@ -75,11 +75,6 @@ class PipelineTrace:
     merged: MergedGroups
     voted: VotedGroups
     post: PostprocessResult
-
-
-READ_AHEAD_WORKERS = 2
-"""Threads that read (and, for file-based segmenters, segment) frames ahead of the compute, at
-most; the thread policy (``threads``, ``ovmap.utils.threads``) may give fewer."""
 
 
 def iter_frame_batches(

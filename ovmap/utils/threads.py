@@ -13,7 +13,7 @@ its compute (torch's intra-op and inter-op pools, numba's) and the frames read a
 - a number is taken as it is, per job.
 
 The read-ahead threads of ``ovmap.pipeline.iter_frame_batches`` (at most
-``ovmap.pipeline.READ_AHEAD_WORKERS``) count in the budget: they get ``min(READ_AHEAD_WORKERS,
+``READ_AHEAD_WORKERS``) count in the budget: they get ``min(READ_AHEAD_WORKERS,
 threads - 1)``, the compute the rest (at least 1), so ``threads=1`` reads frames in the calling
 thread and ``threads=2`` is one reader beside one compute thread. ``ovmap-live`` reads its frames
 in its own loop, so all its budget is compute.
@@ -37,6 +37,26 @@ from typing import NamedTuple
 from ovmap.errors import InputError
 
 log = logging.getLogger("ovmap")
+
+
+def _openmp_first() -> None:
+    """numba's threading layer: OpenMP first (the runtime torch's pools and open3d's kernels
+    use), then TBB, then its own workqueue. numba's default tries TBB first, and where open3d's
+    ``libtbb.so.12`` (oneTBB 2021.5, older than the 2021.6 numba's TBB layer accepts) is already
+    loaded it warns and falls back, a ``NumbaWarning`` that warnings-as-errors turns into a
+    failure. A layer the user picked (``NUMBA_THREADING_LAYER``) is left alone; set before numba
+    starts its pool (this module is imported by the pipeline, the jobs and the tests' conftest)."""
+    import numba
+
+    if numba.config.THREADING_LAYER == "default":
+        numba.config.THREADING_LAYER_PRIORITY = ["omp", "tbb", "workqueue"]
+
+
+_openmp_first()
+
+READ_AHEAD_WORKERS = 2
+"""Threads that read (and, for file-based segmenters, segment) frames ahead of the compute, at
+most; the thread policy (``threads``) may give fewer."""
 
 LIVE_THREADS = 1
 """``threads=auto`` for a live run: one compute thread (measured in ``benchmarks/README.md``)."""
@@ -179,8 +199,6 @@ def resolve_threads(
         >>> resolve_threads("auto", "live", cores=8).total
         1
     """
-    from ovmap.pipeline import READ_AHEAD_WORKERS  # here: the pipeline imports this module
-
     value = check_threads(value)
     if job not in JOB_KINDS:
         raise InputError(f"job must be one of {', '.join(JOB_KINDS)}; got {job!r}")
