@@ -110,7 +110,8 @@ class LiveMapper:
 
     Example::
 
-        live = LiveMapper(instantiate(cfg.pipeline), None, segmenter, embed)
+        live = LiveMapper(instantiate(cfg.pipeline), None, segmenter, embed,
+                          cloud=VoxelCloud(), mesh=TSDFMesh())  # ovmap.live_cli.live_mapper(cfg)
         for frame in stream:
             live.add(frame)
             if frame.index % 50 == 0:
