@@ -332,8 +332,7 @@ def _scoring(scene, frames: int, repeat: int, tolerance: float = 0.05) -> dict:
 
 
 def main() -> None:
-    from bench_pipeline import _compose, scannet_overrides, scene_folder, write_scannet_format_scene
-    from hydra.utils import instantiate
+    from bench_pipeline import read_scannet_format_scene
 
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--frames", type=int, default=150)
@@ -358,11 +357,7 @@ def main() -> None:
     args = parser.parse_args()
     torch.set_num_threads(1)
     _warm_floors()
-    root = scene_folder(args.scene_root, (480, 640))
-    info = write_scannet_format_scene(root, (480, 640))
-    cfg = _compose("ovmap_paper", scannet_overrides(root, info["scene"]))
-    scene = instantiate(cfg.dataset).load_scene(info["scene"])
-    segmenter = instantiate(cfg.segmenter)
+    scene, segmenter, info = read_scannet_format_scene(args.scene_root)
     segmenter.prepare(scene)
     overrides = [f"live.cloud.backend={args.cloud_backend}", *args.overrides]
     live_cfg = live_no_prior_config(overrides, args.experiment)

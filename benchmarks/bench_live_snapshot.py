@@ -199,8 +199,7 @@ def plot(rows: list[dict], a: float, b: float, path: Path) -> None:
 
 def main() -> None:
     from bench_live_floors import live_no_prior_config
-    from bench_pipeline import _compose, scannet_overrides, scene_folder, write_scannet_format_scene
-    from hydra.utils import instantiate
+    from bench_pipeline import read_scannet_format_scene
 
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--every", type=int, default=10, help="snapshot every N frames")
@@ -226,11 +225,7 @@ def main() -> None:
     )
     args = parser.parse_args()
     torch.set_num_threads(1)
-    root = scene_folder(args.scene_root, (480, 640), args.scene_stride)
-    info = write_scannet_format_scene(root, (480, 640), args.scene_stride)
-    cfg = _compose("ovmap_paper", scannet_overrides(root, info["scene"]))
-    scene = instantiate(cfg.dataset).load_scene(info["scene"])
-    segmenter = instantiate(cfg.segmenter)
+    scene, segmenter, info = read_scannet_format_scene(args.scene_root, args.scene_stride)
     segmenter.prepare(scene)
     load_before = os.getloadavg()
     rows = []

@@ -173,6 +173,28 @@ def write_scannet_format_scene(
     return info
 
 
+def read_scannet_format_scene(
+    root: Path,
+    stride: int = 2,
+    mesh: str = "exact",
+    errors: str = "iid",
+    seed: int = SCENE_SEED,
+    preset: dict | None = None,
+    colour: tuple[int, int] = (480, 640),
+):
+    """The side-by-side scene of these settings as a user reads it: written once under
+    ``root`` (``scene_folder``, ``write_scannet_format_scene``), then loaded through
+    ``dataset=scannet segmenter=precomputed``. Returns (scene, its segmenter, the write info)."""
+    from hydra.utils import instantiate
+
+    fields = (colour, stride, mesh, errors, seed, preset)
+    folder = scene_folder(root, *fields)
+    info = write_scannet_format_scene(folder, *fields)
+    cfg = _compose("ovmap_paper", scannet_overrides(folder, info["scene"]))
+    scene = instantiate(cfg.dataset).load_scene(info["scene"])
+    return scene, instantiate(cfg.segmenter), info
+
+
 def side_by_side_worker(root: Path, name: str, device: str, repeat: int, out: Path) -> None:
     """Times the three pipelines on the written scene in this one process."""
     import torch

@@ -97,15 +97,12 @@ def _scenes(args):
                 segmenter = instantiate(_cfg([f"segmenter.errors={args.errors}"]).segmenter)
             yield f"synthetic {preset} s{seed}", scene, segmenter
         if args.scannet_format:
-            from bench_pipeline import _compose, scannet_overrides, scene_folder
-            from bench_pipeline import write_scannet_format_scene as write
+            from bench_pipeline import read_scannet_format_scene
 
-            fields = (args.scene_root, (480, 640), 2, args.mesh, args.errors, seed, args.set)
-            root = scene_folder(*fields)
-            info = write(root, *fields[1:])
-            cfg = _compose("ovmap_paper", scannet_overrides(root, info["scene"]))
-            scene = instantiate(cfg.dataset).load_scene(info["scene"])
-            yield f"ScanNet-format {info['scene']}", scene, instantiate(cfg.segmenter)
+            scene, segmenter, info = read_scannet_format_scene(
+                args.scene_root, 2, args.mesh, args.errors, seed, args.set
+            )
+            yield f"ScanNet-format {info['scene']}", scene, segmenter
 
 
 def _mapper(cfg, scene) -> LiveMapper:
