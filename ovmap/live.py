@@ -47,6 +47,7 @@ from ovmap.errors import InputError
 from ovmap.map import InstanceMap
 from ovmap.ops.groups import carry_groups
 from ovmap.ops.lift import depth_visible
+from ovmap.ops.nearest_numba import nearest_within
 from ovmap.ops.scatter import scatter_sum
 from ovmap.ops.tsdf import TSDFMesh
 from ovmap.ops.voxelmap import VoxelCloud
@@ -308,15 +309,9 @@ class LiveMapper:
     def _mesh_scene(self) -> tuple[Scene, Tensor]:
         """The grown mesh as a scene (on the mapper's device) and the (M,) nearest cloud point
         of each vertex (-1 farther than ``mesh_carry``)."""
-        from scipy.spatial import cKDTree
-
         assert self.cloud is not None and self.mesh is not None
         mesh = self.mesh.extract()
-        dist, nearest = cKDTree(self.cloud.points.cpu().numpy()).query(
-            mesh.points.numpy(), k=1, distance_upper_bound=self.mesh_carry
-        )
-        source = torch.from_numpy(nearest).long()
-        source[torch.from_numpy(~(dist <= self.mesh_carry))] = -1  # none found: n, inf
+        _, source = nearest_within(self.cloud.points, mesh.points, self.mesh_carry)
         scene = Scene(
             self.name,
             mesh.points,

@@ -151,6 +151,8 @@ def split_disconnected(
     if n == 0:
         return out
     num_pieces = int(label.max()) + 1
+    if num_pieces == 0:  # every point noise
+        return out
 
     # Pieces → instances ordered by (instance, first point), optionally dropping small ones.
     piece_ids, first = _first_index(label)  # pieces present, their lowest point position

@@ -201,3 +201,46 @@ def std_sort_order(w: np.ndarray) -> np.ndarray:
     if nan:
         raise InputError(f"w must have no NaN (std::sort is undefined then); got {nan} NaN")
     return _std_sort_perm(np.ascontiguousarray(w))
+
+
+def float_order_key(w: np.ndarray) -> np.ndarray:
+    """(n,) uint32 keys in the order of the (n,) float32 ``w``: the bits with negatives flipped
+    and -0.0 taken as 0.0, so equal floats get equal keys and a positive NaN sorts last.
+
+    Example:
+        >>> k = float_order_key(np.array([1.5, -2.0, -0.0, 0.0, -1.0], np.float32))
+        >>> np.argsort(k, kind="stable").tolist()
+        [1, 4, 2, 3, 0]
+    """
+    u = (w + np.float32(0)).view(np.uint32)  # + 0 turns -0.0 into 0.0
+    return np.where(u >> np.uint32(31), ~u, u | np.uint32(1 << 31))
+
+
+def stable_argsort_u32(key: np.ndarray) -> np.ndarray:
+    """``np.argsort(key, kind="stable")`` of (n,) uint32 keys, n < 2³², ~10× faster: each key
+    packed above its index into one uint64, which an unstable ``np.sort`` (numpy's vectorised
+    quicksort) orders exactly as the stable argsort does (ties by index).
+
+    Example:
+        >>> stable_argsort_u32(np.array([3, 1, 3, 0], np.uint32)).tolist()
+        [3, 1, 0, 2]
+    """
+    packed = (key.astype(np.uint64) << np.uint64(32)) | np.arange(key.shape[0], dtype=np.uint64)
+    packed.sort()
+    return (packed & np.uint64(0xFFFFFFFF)).astype(np.int64)
+
+
+def stable_argsort(w: np.ndarray) -> np.ndarray:
+    """``np.argsort(w, kind="stable")``, ~10× faster for (n,) float32 keys (``float_order_key``
+    then ``stable_argsort_u32``); other dtypes and shapes, and 2³² keys or more, take the stable
+    argsort itself. NaN goes last, as numpy's (a positive NaN: keys with a negative NaN are not
+    meant for it).
+
+    Example:
+        >>> w = np.array([0.5, -1.0, 0.5, -0.0, 0.0], np.float32)
+        >>> stable_argsort(w).tolist(), np.argsort(w, kind="stable").tolist()
+        ([1, 3, 4, 0, 2], [1, 3, 4, 0, 2])
+    """
+    if w.ndim != 1 or w.dtype != np.float32 or w.shape[0] >= 1 << 32:
+        return np.argsort(w, kind="stable")
+    return stable_argsort_u32(float_order_key(w))

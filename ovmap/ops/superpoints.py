@@ -58,7 +58,7 @@ from torch import Tensor
 
 from ovmap.errors import InputError
 from ovmap.ops.scatter import scatter_min
-from ovmap.ops.stdsort import std_sort_order
+from ovmap.ops.stdsort import stable_argsort, std_sort_order
 
 TIE_ORDERS = ("stable", "std_sort")
 
@@ -393,7 +393,7 @@ def segment_mesh(
     p, normals = _normals_np(points, faces)
     face_np = np.ascontiguousarray(faces.detach().cpu().numpy())
     a, b, w = _edges_numba(np.ascontiguousarray(p), face_np, normals)  # (3F,) each
-    order = np.argsort(w, kind="stable") if tie_order == "stable" else std_sort_order(w)
+    order = stable_argsort(w) if tie_order == "stable" else std_sort_order(w)
     roots = _felzenszwalb_roots(
         p.shape[0], a[order], b[order], w[order], w.dtype.type(k_thresh), int(seg_min_verts)
     )
@@ -667,7 +667,7 @@ def segment_cloud(
         rgb,
         float(colour_weight),
     )
-    order = np.argsort(weight, kind="stable")
+    order = stable_argsort(weight)
     roots = _felzenszwalb_roots(
         n, a[order], b[order], weight[order], np.float32(k_thresh), int(seg_min_verts)
     )

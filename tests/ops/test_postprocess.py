@@ -83,6 +83,25 @@ def test_split_disconnected_matches_naive_dbscan(seed, min_fraction, backend):
     assert got.tolist() == _naive_dbscan(points, inst, 0.15, 4, min_fraction)
 
 
+@pytest.mark.parametrize("seed", range(4))
+def test_split_kernel_dense_cells_match_the_kdtree_path(seed):
+    """Dense clouds (many points in a half-eps cell: the kernel's pair-free core and union
+    shortcuts) and sparse ones (neighbour scans): the numba kernel gives the k-d-tree path's
+    clusters, border points and noise (consistency of our two implementations)."""
+    g = torch.Generator().manual_seed(seed)
+    n = 6000 if seed % 2 else 1500
+    points = torch.rand(n, 3, generator=g) * torch.tensor([2.0, 1.0, 0.4 + seed])
+    inst = torch.randint(-1, 4, (n,), generator=g)
+    for eps, min_samples in ((0.05, 3), (0.12, 8), (0.3, 40)):
+        a, b = (
+            split_disconnected(points, inst, eps, min_samples, backend=x)
+            for x in ("numba", "kdtree")
+        )
+        assert torch.equal(a, b)
+    for backend in ("numba", "kdtree"):  # every point noise: no piece, no crash
+        assert (split_disconnected(points, inst, 0.001, 50, 0.6, backend=backend) == -1).all()
+
+
 def test_split_backends_agree_on_a_room():
     """The voxel-grid kernel and the k-d-tree path on a synthetic room cut into its GT
     instances, then with the instances merged pairwise (so pieces must split)."""

@@ -151,3 +151,21 @@ def test_std_sort_order_rejects_bad_input():
         std_sort_order([1.0, 2.0])
     with pytest.raises(InputError, match="no NaN"):
         std_sort_order(np.array([1.0, np.nan], np.float32))
+
+
+def test_stable_argsort_is_numpys_stable_argsort():
+    """The packed-key sort equals ``np.argsort(kind="stable")`` on float32 with many ties,
+    negatives, -0.0 beside 0.0, infinities and NaN; other dtypes take the argsort itself."""
+    from ovmap.ops.stdsort import stable_argsort, stable_argsort_u32
+
+    rng = np.random.default_rng(0)
+    w = (rng.integers(-50, 50, 20000) / 7).astype(np.float32)
+    w[::13], w[::17], w[::101], w[::103], w[::211] = -0.0, 0.0, np.inf, -np.inf, np.nan
+    assert np.array_equal(stable_argsort(w), np.argsort(w, kind="stable"))
+    tiny = np.array([1e-38, -1e-45, 1e-45, -1e-38, 0.0], np.float32)  # subnormals
+    assert np.array_equal(stable_argsort(tiny), np.argsort(tiny, kind="stable"))
+    wide = rng.random(500)  # float64: the argsort itself
+    assert np.array_equal(stable_argsort(wide), np.argsort(wide, kind="stable"))
+    keys = rng.integers(0, 1 << 32, 5000, dtype=np.uint64).astype(np.uint32)
+    keys[::3] = keys[0]
+    assert np.array_equal(stable_argsort_u32(keys), np.argsort(keys, kind="stable"))

@@ -140,3 +140,22 @@ def test_row_order_is_numpys_lexsort():
         assert np.array_equal(_lexsort_rows(rows), want)
     big = rng.integers(0, 1 << 22, (500, 3))  # beyond the key's 21 bits: lexsort itself
     assert np.array_equal(_lexsort_rows(big), np.lexsort((big[:, 2], big[:, 1], big[:, 0])))
+
+
+def test_row_order_of_negative_and_spread_floats_and_unique_rows():
+    """The float rows' key order (the bits, negatives flipped) equals ``np.lexsort`` on
+    negative, tiny and huge values with -0.0 beside 0.0; ``_unique_rows`` equals the sorted
+    distinct rows (``np.unique(axis=0)``), on the key path and beyond its 21 bits."""
+    from ovmap.ops.tsdf import _lexsort_rows, _unique_rows
+
+    rng = np.random.default_rng(2)
+    for scale in (1e-6, 0.5, 1e6):
+        rows = (rng.integers(-20, 20, (3000, 3)) * scale).astype(np.float32)
+        rows[::5, 1] = -0.0
+        rows[::9, 1] = 0.0
+        want = np.lexsort((rows[:, 2], rows[:, 1], rows[:, 0]))
+        assert np.array_equal(_lexsort_rows(rows), want)
+    for high in (50, 1 << 23):
+        faces = rng.integers(0, high, (3000, 3))
+        faces = np.concatenate([faces, faces[:400]])  # repeated rows
+        assert np.array_equal(_unique_rows(faces), np.unique(faces, axis=0))
