@@ -7,9 +7,13 @@ Three tables, masks precomputed in each (2D segmentation is not timed):
    second frame: 150 frames of 640×480 depth; colour at 640×480 and at ScanNet's 1296×968 with
    its own intrinsics; simulated CropFormer-like masks as ``masks2d/<frame>.png`` + scores), read
    through ``dataset=scannet segmenter=precomputed`` exactly as a user's scene would be. In one
-   worker process, on the same frames and masks: ``experiment=ovmap_paper``,
+   worker process, on the same frames and masks: the default pipeline (``ovmap`` as the
+   README's quick start runs it; the "× ovmap" column divides by it), ``experiment=ovmap_paper``
+   (the paper's lift: the released unprojection with its per-mask cleanup),
    ``experiment=baseline_sam3d`` (SAM3D's released algorithm: raw depth, its own frame clouds
-   and merge) and ``experiment=frame_baseline``, each after a warm-up run on 8 frames (numba's
+   and merge), ``experiment=baseline_maskclustering`` (MaskClustering's released algorithm: raw
+   depth, its back-projection and ball query, view-consensus clustering, post-processing) and
+   ``experiment=frame_baseline``, each after a warm-up run on 8 frames (numba's
    compiled kernels are loaded once per process; that one-off cost is reported on its own).
    Also timed: reading and decoding the frames and masks alone in one thread (what the
    read-ahead threads do beside the compute).
@@ -52,9 +56,11 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-PIPELINES = {  # name → experiment
-    "ovmap": "ovmap_paper",
+PIPELINES = {  # name → experiment (None: the default pipeline, conf/config.yaml as ``ovmap`` runs it)
+    "ovmap": None,
+    "ovmap_paper": "ovmap_paper",
     "sam3d": "baseline_sam3d",
+    "maskclustering": "baseline_maskclustering",
     "frame_baseline": "frame_baseline",
 }
 SCENE_SEED, SCENE_SPACING = 0, 0.036  # the ScanNet-format scene (every 2nd frame by default)
@@ -196,7 +202,7 @@ def read_scannet_format_scene(
 
 
 def side_by_side_worker(root: Path, name: str, device: str, repeat: int, out: Path) -> None:
-    """Times the three pipelines on the written scene in this one process."""
+    """Times the pipelines (``PIPELINES``) on the written scene in this one process."""
     import torch
     from hydra.utils import instantiate
 
@@ -235,7 +241,7 @@ def side_by_side_worker(root: Path, name: str, device: str, repeat: int, out: Pa
             if best is None or total < best["total_seconds"]:
                 stages = imap.provenance.get("stage_seconds", {})
                 best = {
-                    "experiment": experiment,
+                    "experiment": experiment or "(default)",
                     "total_seconds": round(total, 3),
                     "stage_seconds": {k: round(v, 3) for k, v in stages.items()},
                     "instances": imap.num_instances,
@@ -387,7 +393,8 @@ def _run_worker(args: list[str]) -> dict:
 
 def _side_by_side_table(rows: list[dict]) -> None:
     stages = ["load+segment", "depth", "lift", "frame_clouds", "merge", "transfer"]
-    stages += ["keep best", "superpoints", "vote", "postprocess"]
+    stages += ["keep best", "superpoints", "vote", "postprocess", "backproject"]
+    stages += ["cluster+postprocess"]
     print(
         f"{'colour':>9} {'pipeline':>14} "
         + " ".join(f"{s[:12]:>12}" for s in stages)

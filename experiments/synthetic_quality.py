@@ -32,10 +32,11 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+import numpy as np  # noqa: E402
 from hydra import compose, initialize_config_dir  # noqa: E402
 from hydra.utils import instantiate  # noqa: E402
 
-from eval import evaluate, get_benchmark  # noqa: E402
+from eval import EvalScene, evaluate, get_benchmark  # noqa: E402
 from ovmap.config import CONF_DIR, register_configs  # noqa: E402
 from ovmap.data.scannet import ScanNetDataset  # noqa: E402
 from ovmap.run import eval_scene_of  # noqa: E402
@@ -85,6 +86,14 @@ CONFIGS: dict[str, tuple[list[str], str]] = {
         ["experiment=baseline_sam3d_ensemble"],
         "SAM3D as released with its superpoint ensemble",
     ),
+    "baseline_maskclustering": (
+        ["experiment=baseline_maskclustering"],
+        "MaskClustering as released, the map (a point in several objects to the smallest)",
+    ),
+    "baseline_maskclustering_objects": (
+        ["experiment=baseline_maskclustering"],
+        "MaskClustering as released, its objects as it scores them (they may overlap)",
+    ),
     "ovmap_with_sam3d_ratio": (
         ["experiment=ovmap_with_sam3d_ratio"],
         "OV-MAP's tree and matching with SAM3D's min-ratio >= 0.5",
@@ -122,8 +131,13 @@ def _compose(overrides: list[str]):
         return compose("config", overrides)
 
 
+NOISE = [1.0]
+"""The masks' noise (``segmenter.noise``; ``--noise 0`` = perfect masks), set by ``main``."""
+
+
 def _segmenter(errors: str):
-    return instantiate(_compose([f"segmenter.errors={errors}"]).segmenter)
+    overrides = [f"segmenter.errors={errors}", f"segmenter.noise={NOISE[0]}"]
+    return instantiate(_compose(overrides).segmenter)
 
 
 def _synthetic_scenes(preset: str, seeds: list[int], cache_root: Path, mesh: str, errors: str):
@@ -172,8 +186,19 @@ def _scannet_scenes(preset: str, seeds: list[int], cache_root: Path, mesh: str, 
     return [(data.load_scene(n), masks) for n in names]
 
 
-def score(overrides: list[str], scenes) -> dict:
-    """Class-agnostic AP of one configuration over the scenes, and seconds per scene."""
+def objects_scene(imap, objects, gt_ids) -> EvalScene:
+    """The evaluator's view of MaskClustering's objects as the release writes them: one
+    (possibly overlapping) boolean mask each, every score 1.0."""
+    masks = np.zeros((len(objects), gt_ids.shape[0]), dtype=bool)
+    for i, ids in enumerate(objects):
+        masks[i, ids] = True
+    k = len(objects)
+    return EvalScene(imap.scene_name, gt_ids.numpy(), masks, np.zeros(k, np.int64), np.ones(k))
+
+
+def score(overrides: list[str], scenes, objects: bool = False) -> dict:
+    """Class-agnostic AP of one configuration over the scenes, and seconds per scene;
+    ``objects``: MaskClustering's objects as they are (``pipeline.trace``), not its map."""
     cfg = _compose(overrides)
     pipeline = instantiate(cfg.pipeline)
     t0 = time.perf_counter()
@@ -181,7 +206,10 @@ def score(overrides: list[str], scenes) -> dict:
     def gen():
         for scene, segmenter in scenes:  # the cached masks in the config's id order
             imap = pipeline.run(scene, with_id_order(segmenter, cfg.segmenter.id_order))
-            yield eval_scene_of(imap, scene.gt.instance_ids, cfg.eval.uniform_scores)
+            if objects:
+                yield objects_scene(imap, pipeline.trace.objects, scene.gt.instance_ids)
+            else:
+                yield eval_scene_of(imap, scene.gt.instance_ids, cfg.eval.uniform_scores)
 
     result = evaluate(gen(), get_benchmark(cfg.eval.benchmark, base=cfg.eval.base)).summary()
     return {
@@ -214,7 +242,9 @@ def main() -> None:
     parser.add_argument("--stem", default=None, help="results file name (default below)")
     parser.add_argument("--mesh", default="reconstructed", choices=("reconstructed", "exact"))
     parser.add_argument("--errors", default="consistent", choices=("consistent", "iid"))
+    parser.add_argument("--noise", type=float, default=1.0, help="segmenter.noise; 0 = perfect")
     args = parser.parse_args()
+    NOISE[0] = args.noise
     register_configs()
     make = _synthetic_scenes if args.format == "synthetic" else _scannet_scenes
     scenes = make(args.preset, args.seeds, args.cache, args.mesh, args.errors)
@@ -224,6 +254,7 @@ def main() -> None:
         "format": args.format,
         "mesh": args.mesh,
         "errors": args.errors,
+        "noise": args.noise,
         "configs": {},
         "merge_threshold": {},
     }
@@ -234,7 +265,9 @@ def main() -> None:
     )
     lines = [
         f"Synthetic `{args.preset}` scenes, seeds {args.seeds}, {source}, "
-        f"`dataset.mesh={args.mesh}`, `segmenter.errors={args.errors}`; class-agnostic AP (%), "
+        f"`dataset.mesh={args.mesh}`, `segmenter.errors={args.errors}`"
+        + ("" if args.noise == 1.0 else f", `segmenter.noise={args.noise}`")
+        + "; class-agnostic AP (%), "
         "every prediction scored 1.0.",
         "",
         "| config | AP | AP50 | AP25 | s / scene | what |",
@@ -242,7 +275,7 @@ def main() -> None:
     ]
     for name in args.configs:
         overrides, what = CONFIGS[name]
-        m = score(overrides, scenes)
+        m = score(overrides, scenes, objects=name.endswith("_objects"))
         results["configs"][name] = {**m, "overrides": overrides}
         lines.append(_row(name, m, what))
         print(lines[-1], flush=True)
@@ -263,6 +296,8 @@ def main() -> None:
     stem = f"quality_{args.format}_{args.preset}"
     if (args.mesh, args.errors) != ("exact", "iid"):
         stem += f"_{args.mesh}_{args.errors}"
+    if args.noise != 1.0:
+        stem += f"_noise{args.noise:g}"
     stem = args.stem or stem
     (args.out / f"{stem}.json").write_text(json.dumps(results, indent=2) + "\n")
     (args.out / f"{stem}.md").write_text("\n".join(lines) + "\n")

@@ -17,6 +17,7 @@ from collections.abc import Iterator
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 from torch import Tensor
 
@@ -29,6 +30,11 @@ from ovmap.ops.scatter import scatter_max
 from ovmap.segment2d.base import Segmenter
 from ovmap.stages.depth import DepthStage
 from ovmap.stages.lift import LiftStage, groups_per_frame, labels_on_depth_grid
+from ovmap.stages.maskclustering import (
+    MaskClusteringResult,
+    MaskClusteringStage,
+    representative,
+)
 from ovmap.stages.merge import MergedGroups, MergeStage
 from ovmap.stages.postprocess import PostprocessResult, PostprocessStage
 from ovmap.stages.sam3d import SAM3DMergeStage
@@ -63,6 +69,15 @@ def instance_map(
         best_view=best.frame.long().cpu(),
         best_label=best.label.long().cpu(),
         provenance=provenance,
+    )
+
+
+def no_best_view(k: int) -> BestView:
+    """K records of a baseline without scores or best views: score 1.0, frame and label -1."""
+    return BestView(
+        torch.ones(k, dtype=torch.float32),
+        torch.full((k,), -1, dtype=torch.int64),
+        torch.full((k,), -1, dtype=torch.int64),
     )
 
 
@@ -300,6 +315,13 @@ class OVMapPipeline:
                 "experiment=baseline_sam3d for SAM3D as released. OV-MAP's tree with SAM3D's "
                 "min-ratio overlap is merge.rule=min_ratio."
             )
+        if isinstance(merge, MaskClusteringStage):
+            raise InputError(
+                "merge=maskclustering is MaskClustering's whole released method (its own "
+                "back-projection, clustering and post-processing) and runs only in its own "
+                "pipeline: use pipeline=maskclustering, or experiment=baseline_maskclustering. "
+                "Its view-consensus clustering inside OV-MAP is merge=consensus."
+            )
         self.depth = depth
         self.lift = lift
         self.merge = merge
@@ -468,21 +490,122 @@ class SAM3DPipeline:
         point_instance = self.merge.finish(merged, points, superpoint).cpu()  # (N,)
         timer.add("transfer", t)
         k = int(point_instance.max()) + 1 if point_instance.numel() else 0
-        no_view = BestView(  # SAM3D has no scores and no best view
-            torch.ones(k, dtype=torch.float32),
-            torch.full((k,), -1, dtype=torch.int64),
-            torch.full((k,), -1, dtype=torch.int64),
-        )
         return instance_map(
             scene,
             point_instance,
-            no_view,
+            no_best_view(k),  # SAM3D has no scores and no best view
             {
                 "pipeline": self.name,
                 "num_frames": len(scene.frames),
                 "num_frame_clouds": num_clouds,
                 "num_merged_points": merged.num_points,
                 "ensemble": self.merge.ensemble,
+                "device": str(device),
+                "stage_seconds": {k_: round(v, 4) for k_, v in timer.seconds.items()},
+            },
+        )
+
+
+class MaskClusteringPipeline:
+    """MaskClustering as released (``PKU-EPIC/MaskClustering``, CVPR 2024): every frame's 2D
+    masks back-projected with the depth and claimed on the scene points by its ball query,
+    clustered by view consensus over all frames at once, split, point-filtered and cleaned
+    (``MaskClusteringStage``, ``ovmap.ops.maskclustering``).
+
+    Its objects may overlap (a point claimed by two objects' masks); the ``InstanceMap`` gives
+    a point in several to the smallest of them (the earliest on a tie), and ``trace`` keeps the
+    objects as they are (``MaskClusteringResult``), which is what the release writes and scores.
+    Every object scores 1.0 and has no best view (-1): its features come from its own
+    representative masks (``embed=clip embed.views=masks``).
+
+    Args:
+        depth: which depth the masks are back-projected with (the release: ``raw``; its
+            ScanNet++ runs use depth rendered from the mesh: ``depth=synthetic``).
+        merge: ``merge=maskclustering`` (a ``MaskClusteringStage``).
+        batch_size: frames read together.
+        log_every: progress line every this many frames (0 = none).
+        device: where the depth stage runs; the rest runs on the CPU.
+    """
+
+    name = "maskclustering"
+
+    def __init__(
+        self,
+        depth: DepthStage,
+        merge: MaskClusteringStage,
+        batch_size: int = 8,
+        log_every: int = 50,
+        device: str = "cpu",
+    ):
+        if not isinstance(merge, MaskClusteringStage):
+            raise InputError(
+                "pipeline=maskclustering runs MaskClustering as released and needs "
+                f"merge=maskclustering; got {type(merge).__name__} "
+                "(use experiment=baseline_maskclustering)"
+            )
+        if isinstance(batch_size, bool) or not isinstance(batch_size, int) or batch_size < 1:
+            raise InputError(f"pipeline.batch_size must be an int >= 1; got {batch_size!r}")
+        self.depth = depth
+        self.merge = merge
+        self.batch_size = batch_size
+        self.log_every = log_every
+        self.device = device
+        self.trace: MaskClusteringResult | None = None
+
+    def run(self, scene: Scene, segmenter: Segmenter) -> InstanceMap:
+        """Builds the instance map of ``scene`` with masks from ``segmenter``."""
+        timer = StageTimer()
+        t = time.perf_counter()
+        device = resolve_device(self.device)
+        on_device = scene.to(device)
+        self.depth.prepare(on_device)
+        grid = self.merge.prepare(scene.points)
+        t = timer.add("depth", t)
+        batches = iter_frame_batches(scene, segmenter, self.batch_size, self.log_every, device)
+        while True:
+            batch = next(batches, None)
+            t = timer.add("load+segment", t)
+            if batch is None:
+                break
+            frames, masks = batch
+            depth = self.depth(on_device.points, frames)  # (B, H, W)
+            t = timer.add("depth", t)
+            for b, (frame, m) in enumerate(zip(frames, masks)):
+                labels = self.merge.depth_labels(m, frame)
+                self.merge.add(grid, labels, depth[b], frame.K, frame.cam_to_world, frame.index)
+            t = timer.add("backproject", t)
+        result = self.merge.finish(scene.points)
+        timer.add("cluster+postprocess", t)
+        self.trace = result
+        n = scene.num_points
+        k = len(result.objects)
+        point_instance = torch.full((n,), -1, dtype=torch.int64)
+        size = torch.tensor([o.shape[0] for o in result.objects], dtype=torch.int64)
+        # the smallest object holding a point takes it (the earliest of equal sizes)
+        for i in sorted(range(k), key=lambda i: (-int(size[i]), -i)):
+            point_instance[torch.from_numpy(result.objects[i])] = i
+        in_several = 0
+        if k:
+            counts = torch.bincount(torch.from_numpy(np.concatenate(result.objects)), minlength=n)
+            in_several = int((counts > 1).sum())
+        return instance_map(
+            scene,
+            point_instance,
+            no_best_view(k),
+            {
+                "pipeline": self.name,
+                "num_frames": len(scene.frames),
+                "num_masks": result.num_masks,
+                "num_undersegmented": result.num_undersegmented,
+                "num_clusters": len(result.nodes),
+                "num_objects": k,
+                "points_in_several_objects": in_several,
+                # each object's 5 masks of highest coverage (its features' views: the
+                # release's find_represent_mask), as [frame index, 2D mask id, coverage]
+                "representative_masks": [
+                    [[int(f), int(m), round(float(c), 6)] for f, m, c in representative(masks)]
+                    for masks in result.object_masks
+                ],
                 "device": str(device),
                 "stage_seconds": {k_: round(v, 4) for k_, v in timer.seconds.items()},
             },

@@ -48,8 +48,8 @@ def test_every_group_option_composes_and_instantiates(group):
             overrides.append("dataset.preset=tiny")
         if group == "segmenter" and option == "sam":  # no checkpoint here: a random-weight model
             overrides.append("segmenter.random_weights=true")
-        if group == "pipeline" and option == "sam3d":  # SAM3D's pipeline runs SAM3D's merge
-            overrides.append("merge=sam3d")
+        if group == "pipeline" and option in ("sam3d", "maskclustering"):  # their own merges
+            overrides.append(f"merge={option}")
         if group == "embed" and option == "clip":  # random weights: nothing to download
             overrides += ["embed.encoder.model=ViT-B-32", "embed.encoder.pretrained=null"]
         cfg = _compose(overrides)

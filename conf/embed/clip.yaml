@@ -1,4 +1,4 @@
-# Per-instance CLIP features (ovmap.embed). Two view policies:
+# Per-instance CLIP features (ovmap.embed). Three view policies:
 #   views=best (default, the paper, Sec. III-C): each instance's best view (score α·pixels + β·points),
 #     one crop of its best 2D mask (crop=mask_box); the paper uses ViT-H-14.
 #   views=topk: the released code's extractor (OpenMask3D's FeaturesExtractor): the top-5 frames by
@@ -6,6 +6,9 @@
 #     The release runs it with ViT-L/14@336px and SAM ViT-H:
 #       embed.views=topk embed.encoder.model=ViT-L-14-336 embed.encoder.pretrained=openai
 #       embed.sam.checkpoint=/weights/sam_vit_h_4b8939.pth
+#   views=masks: MaskClustering's (semantics/get_open-voc_features.py), for maps of
+#     experiment=baseline_maskclustering: each object's 5 representative 2D masks, 3 crops each
+#     padded to white squares, the mean over masks of the mean crop feature; ViT-H-14 as here.
 # Weights are read from local checkpoints or the local cache only; nothing is downloaded.
 defaults:
   - /embed_clip_schema@_here_
@@ -17,14 +20,14 @@ encoder:
   checkpoint: null  # a local weights file; takes precedence over the cache
   cache_dir: null  # a Hugging Face hub cache already holding the weights
   device: ${device}
-views: best  # best (the paper) | topk (the released code / OpenMask3D)
+views: best  # best (the paper) | topk (the released code / OpenMask3D) | masks (MaskClustering's)
 # views=best only: mask_box = box of the best 2D mask (the paper's "crops corresponding to the g mask
 # area") | mask_box_masked = that box, pixels outside the mask black | points = box of the visible
 # projected points (ovmap's rule before best_label). best_label -1 → the points' box.
 crop: mask_box
 top_k: 5  # views=topk: views per instance (OpenMask3D: 5)
-levels: null  # crops per view, each expanded by int(side·expand)·level; null = best 1 (paper), topk 3 (OpenMask3D)
-expand: 0.1  # OpenMask3D's multi_level_expansion_ratio
+levels: null  # crops per view, each expanded by int(side·expand)·level; null = best 1 (paper), topk and masks 3
+expand: 0.1  # OpenMask3D's multi_level_expansion_ratio (MaskClustering's too)
 batch_size: 64  # crops per CLIP forward pass
 min_points: 5  # views=best, points' box: visible points it needs (ovmap's)
 depth_tol: 0.25  # views=best, points' box: one-sided occlusion tolerance, metres (ovmap's)

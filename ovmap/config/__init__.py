@@ -186,13 +186,19 @@ def register_configs() -> None:
     from ovmap.data.scannet import ScanNetDataset
     from ovmap.embed.stage import EmbedStage
     from ovmap.live_viz import NullLogger, RerunLogger
-    from ovmap.pipeline import FrameBaselinePipeline, OVMapPipeline, SAM3DPipeline
+    from ovmap.pipeline import (
+        FrameBaselinePipeline,
+        MaskClusteringPipeline,
+        OVMapPipeline,
+        SAM3DPipeline,
+    )
     from ovmap.segment2d import PrecomputedSegmenter
     from ovmap.segment2d.sam import SamSegmenter
     from ovmap.stages import (
         ConsensusMergeStage,
         DepthStage,
         LiftStage,
+        MaskClusteringStage,
         MergeStage,
         PostprocessStage,
         SAM3DMergeStage,
@@ -218,11 +224,13 @@ def register_configs() -> None:
     cs.store(name="pipeline_frame_baseline_schema", node=schema_of(FrameBaselinePipeline))
     cs.store(name="pipeline_ovmap_schema", node=schema_of(OVMapPipeline))
     cs.store(name="pipeline_sam3d_schema", node=schema_of(SAM3DPipeline))
+    cs.store(name="pipeline_maskclustering_schema", node=schema_of(MaskClusteringPipeline))
     cs.store(name="depth_schema", node=schema_of(DepthStage))
     cs.store(name="lift_projection_schema", node=schema_of(LiftStage))
     cs.store(name="lift_unproject_schema", node=schema_of(UnprojectLiftStage))
     cs.store(name="merge_schema", node=schema_of(MergeStage))
     cs.store(name="merge_sam3d_schema", node=schema_of(SAM3DMergeStage))
+    cs.store(name="merge_maskclustering_schema", node=schema_of(MaskClusteringStage))
     cs.store(name="merge_consensus_schema", node=schema_of(ConsensusMergeStage))
     cs.store(name="superpoints_schema", node=schema_of(SuperpointStage))
     cs.store(name="vote_schema", node=schema_of(VoteStage))

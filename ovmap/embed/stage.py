@@ -22,9 +22,12 @@ from ovmap.embed.remask import PointPromptMasker
 from ovmap.embed.views import (
     CROPS,
     DEPTH_TOL,
+    REPRESENTATIVE_MASKS,
     VIS_THRESHOLD,
     ViewCrops,
     best_view_crops,
+    mask_view_crops,
+    representative_masks,
     topk_view_crops,
 )
 from ovmap.errors import InputError
@@ -33,6 +36,9 @@ from ovmap.ops.scatter import scatter_sum
 from ovmap.segment2d.base import Segmenter
 
 log = logging.getLogger(__name__)
+
+VIEWS = ("best", "topk", "masks")
+"""``embed.views``: the paper's best view, the released OpenMask3D extractor, MaskClustering's."""
 
 
 class EmbedStage:
@@ -48,15 +54,18 @@ class EmbedStage:
         views: ``"best"`` = the paper's best-scoring view (``InstanceMap.best_view``);
             ``"topk"`` = the released code's extractor (OpenMask3D's): the top-k frames by
             distinct visible depth pixels, SAM re-masking, multi-level crops
-            (``ovmap.embed.views``).
+            (``ovmap.embed.views``); ``"masks"`` = MaskClustering's: each object's
+            representative 2D masks (listed by a ``pipeline=maskclustering`` map), each cut at
+            ``levels`` levels around the mask's box, padded to a white square
+            (``ovmap.embed.views.mask_view_crops``); needs ``segmenter`` in the call.
         crop: for ``"best"``: ``"mask_box"`` = the box of the best 2D mask (the paper's "crops
             corresponding to the g mask area"), ``"mask_box_masked"`` = that box with pixels
             outside the mask black, ``"points"`` = the box of the visible projected points.
             The mask crops need ``segmenter`` in the call.
         top_k: views per instance for ``"topk"`` (OpenMask3D: 5).
         levels: multi-level crops per view; None = the policy's own (``"best"`` 1, the paper's
-            single crop; ``"topk"`` 3, OpenMask3D's).
-        expand: box expansion per level (OpenMask3D: 0.1).
+            single crop; ``"topk"`` 3, OpenMask3D's; ``"masks"`` 3, MaskClustering's).
+        expand: box expansion per level (OpenMask3D and MaskClustering: 0.1).
         batch_size: crops per forward pass.
         min_points: visible instance points a points' box needs (``"best"`` only).
         depth_tol: one-sided occlusion tolerance (metres) of the points' boxes; None = off.
@@ -90,8 +99,8 @@ class EmbedStage:
         frame_batch: int = 8,
         preprocess_workers: int = 0,
     ):
-        if views not in ("best", "topk"):
-            raise InputError(f"views must be 'best' or 'topk'; got {views!r}")
+        if views not in VIEWS:
+            raise InputError(f"views must be one of {', '.join(VIEWS)}; got {views!r}")
         if crop not in CROPS:
             raise InputError(f"crop must be one of {', '.join(CROPS)}; got {crop!r}")
         if isinstance(preprocess_workers, bool) or not (
@@ -99,7 +108,7 @@ class EmbedStage:
         ):
             raise InputError(f"preprocess_workers must be an int >= 0; got {preprocess_workers!r}")
         if levels is None:
-            levels = 1 if views == "best" else 3
+            levels = 1 if views == "best" else 3  # topk: OpenMask3D's; masks: CROP_SCALES
         if batch_size < 1 or top_k < 1 or levels < 1 or frame_batch < 1:
             raise InputError(
                 "batch_size, top_k, levels and frame_batch must be >= 1; got "
@@ -127,9 +136,19 @@ class EmbedStage:
         """The crops the stage embeds (M of them), each shrunk by the encoder as it is cut.
 
         ``segmenter`` (the one that made the map) gives the best frames' 2D masks to
-        ``crop="mask_box"`` / ``"mask_box_masked"``; it is prepared for ``scene`` here.
+        ``crop="mask_box"`` / ``"mask_box_masked"`` and the representative masks to
+        ``views="masks"``; it is prepared for ``scene`` here.
         """
         kw = dict(levels=self.levels, expand=self.expand, shrink=self.encoder.shrink)
+        if self.views == "masks":
+            representative_masks(imap)  # a map without them fails before any work
+            if segmenter is None:
+                raise InputError(
+                    "embed.views=masks cuts each object's representative 2D masks and needs the "
+                    "segmenter that made the map: call the stage as stage(imap, scene, segmenter)"
+                )
+            segmenter.prepare(scene)
+            return mask_view_crops(imap, scene.frames, segmenter, **kw)
         if self.views == "topk":
             return topk_view_crops(
                 imap,
@@ -141,11 +160,15 @@ class EmbedStage:
                 **kw,
             )
         if imap.num_instances and bool((imap.best_view < 0).all()):
+            masks = REPRESENTATIVE_MASKS in (imap.provenance or {})
             log.warning(
-                "embed: map %r records no instance's best view (a map of pipeline=sam3d, say): "
-                "every feature is zero with embed.views=best; embed.views=topk finds the views "
-                "from the instances' points",
+                "embed: map %r records no instance's best view (a map of pipeline=sam3d or "
+                "maskclustering, say): every feature is zero with embed.views=best; "
+                "embed.views=topk finds the views from the instances' points%s",
                 imap.scene_name,
+                ", embed.views=masks from its objects' representative masks (MaskClustering's)"
+                if masks
+                else "",
             )
         if segmenter is not None and self.crop != "points":
             segmenter.prepare(scene)
@@ -195,10 +218,12 @@ class EmbedStage:
 
         Args:
             imap: the map; ``views="best"`` reads ``imap.best_view`` / ``best_label`` (each
-                instance's eq. 5 winner, -1 = none), ``"topk"`` its points and instances.
+                instance's eq. 5 winner, -1 = none), ``"topk"`` its points and instances,
+                ``"masks"`` its provenance's representative masks.
             scene: the scene the map was made of (its frames are cropped).
-            segmenter: the 2D mask source that made ``imap``; used only by the mask crops of
-                ``views="best"`` (their best frames are segmented again, once each).
+            segmenter: the 2D mask source that made ``imap``; used by the mask crops of
+                ``views="best"`` and by ``views="masks"`` (their frames are segmented again,
+                once each).
 
         Returns:
             (K, C) float32 L2-normalised features, on the CPU; zero rows for instances
@@ -207,6 +232,9 @@ class EmbedStage:
         vc = self.crops(imap, scene, segmenter)
         feats = torch.nn.functional.normalize(self.encode_crops(vc.crops), dim=-1)
         k = imap.num_instances
+        # views="masks": every listed mask gives exactly `levels` crops (mask_view_crops), so
+        # this sum is levels · n_masks times the release's mean over masks of each mask's mean
+        # crop feature, and normalising drops that factor: its object feature's direction.
         summed = scatter_sum(feats, vc.instance, k)
         out = torch.nn.functional.normalize(summed, dim=-1)  # zero rows stay zero
         missing = k - int(torch.unique(vc.instance).numel())

@@ -11,6 +11,9 @@ Two view policies (DESIGN.md, "CLIP"):
   (``best_label`` −1) is cropped by its points' box.
 - the released code's (OpenMask3D's ``FeaturesExtractor``, used by OV-MAP's release):
   ``topk_view_crops``, described below.
+- MaskClustering's (``semantics/get_open-voc_features.py`` of PKU-EPIC/MaskClustering):
+  ``mask_view_crops``, each object's representative 2D masks (a map of
+  ``pipeline=maskclustering`` lists them in its provenance), described at the function.
 
 Frame indices are positions in ``frames``. Multi-level crops are OpenMask3D's
 (``mask2box_multi_level``): a box expanded on each side by ``int(side · expand) · l`` for level
@@ -45,6 +48,7 @@ encoding cost at most about the model input's size each, not a piece of a 1296×
 
 from __future__ import annotations
 
+import itertools
 import logging
 from collections.abc import Callable, Iterator, Sequence
 from typing import NamedTuple
@@ -75,6 +79,8 @@ class ViewCrops(NamedTuple):
         frame: (M,) int64 frame index (position in ``frames``) of each crop.
         level: (M,) int64 expansion level of each crop.
         boxes: (M, 4) int64 ``(x0, y0, x1, y1)`` colour-pixel box, x1/y1 exclusive.
+        mask: (M,) int64 2D mask id (in its frame's segmenter labels) each crop was cut
+            around, for ``mask_view_crops``; None for the other policies.
     """
 
     crops: list[Tensor]
@@ -82,6 +88,7 @@ class ViewCrops(NamedTuple):
     frame: Tensor
     level: Tensor
     boxes: Tensor
+    mask: Tensor | None = None
 
 
 # --------------------------------------------------------------------------------------------
@@ -709,6 +716,166 @@ def best_view_crops(
             absent,
         )
     return out.done()
+
+
+# --------------------------------------------------------------------------------------------
+# MaskClustering's representative masks.
+
+REPRESENTATIVE_MASKS = "representative_masks"
+"""The provenance key under which a ``pipeline=maskclustering`` map lists each object's masks."""
+
+
+def representative_masks(imap: InstanceMap) -> list[list[tuple[int, int]]]:
+    """Each instance's representative 2D masks as ``(frame index, mask id)``, from the map's
+    provenance (``[frame index, mask id, coverage]`` per mask, as ``MaskClusteringPipeline``
+    records them: the object's masks of highest coverage, the release's ``repre_mask_list``).
+
+    Raises:
+        InputError: the map lists no representative masks (it was not made by
+            ``pipeline=maskclustering``), or not one list per instance.
+    """
+    reps = (imap.provenance or {}).get(REPRESENTATIVE_MASKS)
+    if reps is None:
+        made_by = (imap.provenance or {}).get("pipeline", "unknown")
+        raise InputError(
+            "embed.views=masks needs a map of pipeline=maskclustering (experiment="
+            "baseline_maskclustering), whose provenance lists each object's representative 2D "
+            f"masks; map {imap.scene_name!r} has none (pipeline={made_by}): use embed.views=best "
+            "or embed.views=topk"
+        )
+    if not isinstance(reps, list) or len(reps) != imap.num_instances:
+        got = len(reps) if isinstance(reps, list) else type(reps).__name__
+        raise InputError(
+            f"map {imap.scene_name!r}: provenance[{REPRESENTATIVE_MASKS!r}] must hold one list "
+            f"per instance ({imap.num_instances}); got {got}"
+        )
+    out = []
+    for i, masks in enumerate(reps):
+        try:
+            out.append([(int(m[0]), int(m[1])) for m in masks])
+        except (TypeError, ValueError, IndexError):
+            raise InputError(
+                f"map {imap.scene_name!r}: instance {i}'s representative masks must be "
+                f"[frame index, mask id, coverage] lists; got {masks!r}"
+            ) from None
+    return out
+
+
+def white_square(crop: Tensor) -> Tensor:
+    """``crop`` (h, w, 3) pasted on a white (255) square of side max(h, w), at column offset
+    (side − w) // 2 and row offset (side − h) // 2 (MaskClustering's ``pad_into_square``). An
+    empty crop (0 × 0) gives one white pixel (the release cannot preprocess it).
+
+    Example:
+        >>> white_square(torch.zeros(1, 3, 3, dtype=torch.uint8))[..., 0].tolist()
+        [[255, 255, 255], [0, 0, 0], [255, 255, 255]]
+    """
+    h, w = crop.shape[:2]
+    side = max(h, w, 1)
+    out = torch.full((side, side, crop.shape[2]), 255, dtype=crop.dtype)
+    top, left = (side - h) // 2, (side - w) // 2
+    out[top : top + h, left : left + w] = crop
+    return out
+
+
+def mask_view_crops(
+    imap: InstanceMap,
+    frames: Sequence[Frame],
+    segmenter: Callable[[Frame], Masks2D],
+    levels: int = 3,
+    expand: float = 0.1,
+    shrink: Callable[[Tensor], Tensor] | None = None,
+) -> ViewCrops:
+    """MaskClustering's crops (``semantics/get_open-voc_features.py``): for each instance, each
+    of its representative 2D masks (``representative_masks``), cut at ``levels`` levels out of
+    its frame's full colour image.
+
+    Per mask (id ``m`` of frame ``f``): the mask is ``segmenter(frames[f]).labels == m`` on the
+    colour grid (labels of another size are first resized as OpenCV's nearest, as the release
+    resizes its mask to the RGB image); top/bottom are its least and greatest row, left/right
+    its least and greatest column. Level l's box expands each side by ``int((right − left) ·
+    expand) · l`` columns and ``int((bottom − top) · expand) · l`` rows, clipped to the image,
+    and the crop is ``rgb[top:bottom, left:right]``: half-open, so at level 0 the mask's last
+    row and column are left out, as in the release (``boxes`` holds these bounds, x1/y1
+    exclusive). The background is kept (not blanked). Each crop is pasted on a white square
+    (``white_square``) and then given to ``shrink``.
+
+    Each listed mask gives exactly ``levels`` crops (a box of a non-empty mask always exists,
+    even when a one-row or one-column mask makes the crop itself empty: it is then all white).
+    So the stage's feature — the renormalised sum of the crops' normalised features — is the
+    release's: the sum over masks of ``levels`` times each mask's mean crop feature is
+    ``levels`` · (number of masks) times the mean over masks of the mask features, and the
+    scale is lost in the normalisation, leaving the direction of the release's unnormalised
+    object feature (its ``softmax(100 · sim)`` argmax ranks classes by the same cosine).
+    A mask whose id covers no pixel of its frame (not the segmenter that made the map) gives
+    no crop and is left out of its instance's mean, with a warning; the release would fail.
+
+    Args:
+        imap: a map of ``pipeline=maskclustering`` (its provenance is read).
+        frames: the scene's frames (lazy); the masks' frame indices are positions in it.
+        segmenter: the 2D mask source that made the map, prepared for the scene.
+        levels: crops per mask (the release's ``CROP_SCALES``: 3).
+        expand: expansion ratio per level (the release's 0.1).
+        shrink: applied to each padded crop as it is cut (``ClipEncoder.shrink``).
+
+    Returns:
+        ``ViewCrops`` ordered by frame, then instance, then the mask's place in the instance's
+        list, then level, with ``mask`` set. Each needed frame is read and segmented once; a
+        mask listed by several instances is cut once and its crops shared.
+    """
+    if levels < 1:
+        raise InputError(f"levels must be >= 1; got {levels}")
+    reps = representative_masks(imap)
+    t = len(frames)
+    entries = sorted((f, i, j, m) for i, masks in enumerate(reps) for j, (f, m) in enumerate(masks))
+    bad = [f for f, _, _, _ in entries if not 0 <= f < t]
+    if bad:
+        raise InputError(
+            f"map {imap.scene_name!r}: representative masks name frame {bad[0]}, but the scene "
+            f"has {t} frames (is it the scene, with the frame stride, that made the map?)"
+        )
+    crops, inst, frame_of, level, boxes, mask_of = [], [], [], [], [], []
+    absent = 0
+    pad = white_square if shrink is None else (lambda c: shrink(white_square(c)))
+    for f, group in itertools.groupby(entries, key=lambda e: e[0]):
+        here = list(group)
+        frame = frames[f]
+        labels = segmenter(frame).labels.cpu()
+        size = tuple(frame.rgb.shape[:2])
+        if tuple(labels.shape) != size:
+            from ovmap.stages.maskclustering import released_nearest_resize
+
+            labels = released_nearest_resize(labels, size)
+        top = max(m for _, _, _, m in here)
+        lab_boxes = label_boxes(labels, max(top, 0))
+        cut: dict[int, list] = {}
+        for _, i, _, m in here:
+            if m not in cut:
+                b = lab_boxes[m].tolist() if 1 <= m <= top else [0, 0, 0, 0]
+                if b[2] <= b[0]:
+                    cut[m] = []
+                else:  # the release's box: right/bottom = the greatest column/row itself
+                    box = (b[0], b[1], b[2] - 1, b[3] - 1)
+                    cut[m] = _level_crops(frame.rgb, box, levels, expand, pad)
+            if not cut[m]:
+                absent += 1
+            for lev, bx, crop in cut[m]:
+                crops.append(crop)
+                inst.append(i)
+                frame_of.append(f)
+                level.append(lev)
+                boxes.append(bx)
+                mask_of.append(m)
+    if absent:
+        log.warning(
+            "embed: %d of %d representative masks cover no pixel of their frame's masks (is "
+            "the segmenter the one that made the map?): left out of their objects' features",
+            absent,
+            len(entries),
+        )
+    return _view_crops(crops, inst, frame_of, level, boxes)._replace(
+        mask=torch.tensor(mask_of, dtype=torch.int64)
+    )
 
 
 # --------------------------------------------------------------------------------------------

@@ -239,6 +239,117 @@ def _nearest_float32(ref: np.ndarray, qry: np.ndarray) -> tuple[np.ndarray, np.n
     return out_i, out_d
 
 
+# ------------------------------------------------------------------ pytorch3d.ops.ball_query on the CPU
+class BallQueryResult(NamedTuple):
+    """What ``pytorch3d.ops.ball_query`` returns (its ``_KNN`` named tuple)."""
+
+    dists: Tensor  # (N, P1, K) float32 squared distances, 0 where idx is -1
+    idx: Tensor  # (N, P1, K) int64 neighbour indices into p2[n], -1 padded
+    knn: Tensor | None  # (N, P1, K, D) the neighbours (0 where idx is -1); None unless return_nn
+
+
+def _float32_sq_sum(diff: np.ndarray) -> np.ndarray:
+    """``dist2 = 0; dist2 += diff[d] * diff[d]`` over the last axis in float32, in that order,
+    as pytorch3d's ball-query kernels sum it (fused as ``fma`` when ``FUSED_D2``: see there)."""
+    diff = np.asarray(diff, dtype=np.float32)
+    out = np.zeros(diff.shape[:-1], np.float32)
+    for d in range(diff.shape[-1]):
+        x = diff[..., d]
+        if FUSED_D2:  # fma(x, x, out): the float64 product of float32 values is exact
+            out = (x.astype(np.float64) * x + out).astype(np.float32)
+        else:
+            out = (out + x * x).astype(np.float32)
+    return out
+
+
+def _ball_pairs(qry: np.ndarray, ref: np.ndarray, r2: np.float32) -> tuple[np.ndarray, ...]:
+    """(i, j, d2) of every ``qry[i]``, ``ref[j]`` pair whose float32 squared distance is
+    ``< r2``, ordered by i then j. Candidates come from a float64 KD-tree search with the
+    radius widened by 1e-5 relative (a float32 sum of three squares is within ~4e-7 relative
+    of the exact one, so no pair that passes in float32 is missed), then rescored."""
+    bound = float(np.sqrt(np.float64(r2))) * (1.0 + 1e-5) + 1e-12
+    pairs = cKDTree(qry.astype(np.float64)).sparse_distance_matrix(
+        cKDTree(ref.astype(np.float64)), bound, output_type="ndarray"
+    )
+    i = pairs["i"].astype(np.int64)
+    j = pairs["j"].astype(np.int64)
+    d2 = _float32_sq_sum(qry[i] - ref[j])
+    keep = d2 < r2
+    i, j, d2 = i[keep], j[keep], d2[keep]
+    order = np.lexsort((j, i))
+    return i[order], j[order], d2[order]
+
+
+def ball_query(
+    p1,
+    p2,
+    lengths1=None,
+    lengths2=None,
+    K: int = 500,
+    radius: float = 0.2,
+    return_nn: bool = True,
+) -> BallQueryResult:
+    """``pytorch3d.ops.ball_query`` on the CPU, exactly as its kernels (CPU and CUDA alike)
+    compute it: for each of the first ``lengths1[n]`` points of ``p1[n]``, the **first** ``K``
+    of the first ``lengths2[n]`` points of ``p2[n]`` in index order (not the nearest) whose
+    float32 squared distance (``0 + dx² + dy² + dz²`` summed in that order) is strictly below
+    ``radius²`` (the float32 product of the float32 radius with itself); idx -1 and dists 0 in
+    the unused slots.
+
+    Args:
+        p1: (N, P1, D) queries (zero padded; read as float32).
+        p2: (N, P2, D) reference points (zero padded).
+        lengths1: (N,) valid rows of ``p1`` per batch; None = P1 each.
+        lengths2: (N,) valid rows of ``p2``; None = P2 each.
+        K: neighbours kept per query.
+        radius: the ball's radius.
+        return_nn: also gather the neighbours' coordinates.
+
+    Returns:
+        ``BallQueryResult(dists, idx, knn)``, as pytorch3d returns ``_KNN``.
+
+    Example:
+        >>> q = torch.tensor([[[0.0, 0.0, 0.0]]])
+        >>> r = torch.tensor([[[0.5, 0, 0], [0.01, 0, 0], [0.03, 0, 0], [0.0, 0.02, 0]]])
+        >>> ball_query(q, r, K=20, radius=0.03, return_nn=False).idx[0, 0, :3].tolist()
+        [1, 3, -1]
+    """
+    a = np.ascontiguousarray(torch.as_tensor(p1).detach().cpu().numpy(), dtype=np.float32)
+    b = np.ascontiguousarray(torch.as_tensor(p2).detach().cpu().numpy(), dtype=np.float32)
+    if a.shape[0] != b.shape[0]:
+        raise ValueError("pts1 and pts2 must have the same batch dimension.")
+    if a.shape[2] != b.shape[2]:
+        raise ValueError("pts1 and pts2 must have the same point dimension.")
+    n, p, dim = a.shape
+    l1 = np.full(n, p, np.int64) if lengths1 is None else _as_int64(lengths1)
+    l2 = np.full(n, b.shape[1], np.int64) if lengths2 is None else _as_int64(lengths2)
+    r2 = np.float32(np.float32(radius) * np.float32(radius))
+    idx = np.full((n, p, K), -1, np.int64)
+    dists = np.zeros((n, p, K), np.float32)
+    for k in range(n):
+        qry, ref = a[k, : l1[k]], b[k, : l2[k]]
+        if K <= 0 or len(qry) == 0 or len(ref) == 0:
+            continue
+        i, j, d2 = _ball_pairs(qry, ref, r2)
+        first = np.searchsorted(i, i, side="left")  # each pair's query's first pair
+        rank = np.arange(len(i)) - first
+        keep = rank < K
+        idx[k, i[keep], rank[keep]] = j[keep]
+        dists[k, i[keep], rank[keep]] = d2[keep]
+    knn = None
+    if return_nn:  # the neighbours' coordinates, 0 in the unused slots
+        gathered = np.zeros((n, p, K, dim), np.float32)
+        for k in range(n):
+            used = idx[k] >= 0
+            gathered[k][used] = b[k][idx[k][used]]
+        knn = torch.from_numpy(gathered)
+    return BallQueryResult(torch.from_numpy(dists), torch.from_numpy(idx), knn)
+
+
+def _as_int64(x) -> np.ndarray:
+    return np.asarray(torch.as_tensor(x).detach().cpu().numpy(), dtype=np.int64).reshape(-1)
+
+
 # ------------------------------------------------------------------ the release's environment
 class SerialPool:
     """``multiprocessing.Pool`` run in this process, in order: ``imap`` / ``map`` give the

@@ -18,6 +18,8 @@ from ovmap.ops.merge import merge_tree
 from ovmap.stages import (
     LiftResult,
     LiftStage,
+    MaskClusteringResult,
+    MaskClusteringStage,
     MergedGroups,
     MergeStage,
     PostprocessResult,
@@ -45,6 +47,7 @@ RECORDS = {
     SuperpointStage: (Superpoints, "ovmap.stages.superpoints"),
     VoteStage: (VotedGroups, "ovmap.stages.vote"),
     PostprocessStage: (PostprocessResult, "ovmap.stages.postprocess"),
+    MaskClusteringStage: (MaskClusteringResult, "ovmap.stages.maskclustering"),
 }
 
 
