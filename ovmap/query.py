@@ -211,11 +211,19 @@ def text_encoder_for(
     and a checkpoint it names is loaded weights-only (open_clip's ``torch.load(...,
     weights_only=True)`` or safetensors), never unpickled as code.
 
+    A map made with ``embed=simulated`` gets the simulated encoder it names (its plain settings
+    only; ``SimulatedEncoder.from_config``) unless the overrides name a CLIP model.
+
     Raises:
         InputError: no model is named by the map or the overrides, or a value is not a string.
     """
     embed = dict(config.get("embed") or {}) if isinstance(config, Mapping) else {}
     nested = embed.get("encoder")  # e.g. {_target_: ovmap.embed.clip.load_open_clip, model: ...}
+    from ovmap.embed.simulated import TARGET, SimulatedEncoder
+
+    named = any(v is not None for k, v in (overrides or {}).items() if k in EMBED_KEYS)
+    if isinstance(nested, Mapping) and nested.get("_target_") == TARGET and not named:
+        return SimulatedEncoder.from_config(nested)  # embed=simulated: its text side, as data
     if isinstance(nested, Mapping) and "model" not in embed:
         embed = dict(nested)
     chosen = {k: embed.get(k) for k in EMBED_KEYS}

@@ -54,22 +54,24 @@ def test_tables_1_and_3_on_scannet_format(tiny, tmp_path):
     out = tmp_path / "out"
     assert paper_tables.main(["1", "--root", str(root), "--out", str(out), "--", *extra]) == 0
     rows = _rows(out, 1)
-    ours = {r["model"]: r for r in rows[-4:]}
+    ours = {r["model"]: r for r in rows[-5:]}
     assert list(ours) == [
         "OV-MAP, the paper's pipeline (this run)",
         "OV-MAP, the released settings (this run)",
         "SAM3D as released (this run)",
+        "MaskClustering as released (this run)",
         "ovmap_plus (this run)",
     ]
-    assert rows[-5]["model"] == "OV-MAP (paper)" and rows[-5]["ap"] == "11.90"
+    assert rows[-6]["model"] == "OV-MAP (paper)" and rows[-6]["ap"] == "11.90"
     assert all(0.0 <= float(r["ap25"]) <= 100.0 for r in ours.values())
-    # four different runs (random CLIP weights: their APs say nothing, their maps differ), and
-    # SAM3D's instances get features (its maps have no best view: top-k views, see runs())
+    # five different runs (random CLIP weights: their APs say nothing, their maps differ), and
+    # SAM3D's and MaskClustering's instances get features (their maps have no best view: top-k
+    # views and the representative masks, see runs())
     maps = [
-        InstanceMap.load(next((out / f"table1_run{i}" / "maps").glob("*.npz"))) for i in range(4)
+        InstanceMap.load(next((out / f"table1_run{i}" / "maps").glob("*.npz"))) for i in range(5)
     ]
-    assert len({(m.num_instances, m.point_instance.sum().item()) for m in maps}) == 4
-    assert (maps[2].features.norm(dim=1) > 0).all()
+    assert len({(m.num_instances, m.point_instance.sum().item()) for m in maps}) == 5
+    assert (maps[2].features.norm(dim=1) > 0).all() and (maps[3].features.norm(dim=1) > 0).all()
     assert "| head (AP) |" in (out / "table1.md").read_text()
     argv = ["3", "--root", str(root), "--out", str(out)]
     argv += ["--experiments", "ovmap_plus", "--", *extra]  # the others: composed below
@@ -87,7 +89,7 @@ def test_every_row_of_tables_1_and_3_composes_with_its_depth():
 
     register_configs()
     rows = paper_tables.runs(3, list(paper_tables.EXPERIMENTS))
-    assert len(rows) == 3 * len(paper_tables.EXPERIMENTS) == 12
+    assert len(rows) == 3 * len(paper_tables.EXPERIMENTS) == 15
     for name, overrides in {**paper_tables.runs(1, list(paper_tables.EXPERIMENTS)), **rows}.items():
         with initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):
             cfg = compose("config", [*overrides, "dataset.root=/nowhere"])
@@ -96,6 +98,9 @@ def test_every_row_of_tables_1_and_3_composes_with_its_depth():
             assert cfg.depth.mode == name.split(": ")[1].split()[0], name
         if name.startswith("SAM3D"):
             assert cfg.embed.views == "topk" and cfg.pipeline._target_.endswith("SAM3DPipeline")
+        if name.startswith("MaskClustering"):
+            assert cfg.embed.views == "masks"
+            assert cfg.pipeline._target_.endswith("MaskClusteringPipeline")
 
 
 @pytest.mark.slow
@@ -118,3 +123,44 @@ def test_table_2_on_replica_format(tiny, tmp_path):
     assert paper_tables.main(["2", "--root", str(root), "--out", str(out), "--", *extra]) == 0
     rows = _rows(out, 2)
     assert rows[-1]["model"] == "ovmap (this run)" and rows[-2]["ap50"] == "19.60"
+
+
+@pytest.mark.slow
+def test_table_1_simulated_on_the_tiny_scene(tmp_path, capsys, monkeypatch):
+    rows = {k: v for i, (k, v) in enumerate(paper_tables.SIMULATED.items()) if i in (1, 3)}
+    monkeypatch.setattr(paper_tables, "SIMULATED", rows)  # two rows: every one composes below
+    out = tmp_path / "simulated"
+    extra = ["dataset.preset=tiny", "segmenter.noise=0", "pictures=false", "save_maps=false"]
+    argv = ["1", "--simulated", "--seeds", "0", "--out", str(out), "--", *extra]
+    assert paper_tables.main(argv) == 0
+    text = (out / "table1.md").read_text()
+    assert "OV-MAP (paper) | 11.9 |" in text and "not CLIP" in text
+    table = list(csv.reader((out / "table1.csv").read_text().splitlines()))[1:]
+    ours = [r for r in table if r[0].endswith("(simulated)")]
+    assert [r[0].removesuffix(" (simulated)") for r in ours] == list(rows)
+    for row in ours:  # AP, AP50, AP25, head, common measured (the tiny scene has no tail class)
+        assert all(0.0 <= float(v) <= 100.0 for v in row[1:6]), row
+        assert float(row[1]) > 30.0, row  # perfect masks: most objects labelled right
+    assert "rows marked (simulated)" in capsys.readouterr().out.lower()
+
+
+def test_every_simulated_row_composes():
+    from hydra import compose, initialize_config_dir
+
+    from ovmap.config import CONF_DIR, register_configs
+
+    register_configs()
+    for name, overrides in paper_tables.simulated_runs(["dataset.preset=tiny"]).items():
+        with initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):
+            cfg = compose("config", overrides)
+        assert cfg.embed.encoder._target_ == "ovmap.embed.simulated.SimulatedEncoder", name
+        assert cfg.eval.benchmark == "scannet200", name
+
+
+def test_simulated_needs_no_root_and_refuses_one(tmp_path):
+    with pytest.raises(SystemExit):
+        paper_tables.main(["1", "--simulated", "--root", str(tmp_path)])
+    with pytest.raises(SystemExit):
+        paper_tables.main(["2", "--simulated"])
+    with pytest.raises(SystemExit):
+        paper_tables.main(["1"])

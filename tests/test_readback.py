@@ -307,6 +307,7 @@ def test_every_registered_schema_target_is_allowed():
     }
     registered.discard(None)
     nested = {"ovmap.embed.clip.load_open_clip", "ovmap.embed.remask.load_point_masker"}
+    nested |= {"ovmap.embed.simulated.SimulatedEncoder"}  # embed=simulated's encoder
     nested |= {"ovmap.ops.voxelmap.VoxelCloud", "ovmap.ops.tsdf.TSDFMesh"}  # live.cloud, live.mesh
     allowed = {t for targets in TARGETS.values() for t in targets}
     assert allowed == registered | nested

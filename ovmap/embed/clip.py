@@ -20,6 +20,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from ovmap.data.types import Scene
 from ovmap.errors import InputError
 from ovmap.utils.device import resolve_device
 
@@ -53,6 +54,13 @@ class ClipEncoder(abc.ABC):
         The default keeps the crop as it is.
         """
         return crop
+
+    def crop_source(self, scene: Scene) -> Scene:
+        """The scene whose frames' colour the embed stage cuts its crops from: ``scene`` itself
+        for CLIP; the simulated encoder's paints the ground truth there
+        (``ovmap.embed.simulated``). The 2D masks are always those of ``scene``'s frames: a
+        source other than ``scene`` has frames with ``real_frame(frame)`` giving them back."""
+        return scene
 
     @abc.abstractmethod
     def encode_images(self, images: Tensor) -> Tensor:

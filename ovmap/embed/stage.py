@@ -140,6 +140,12 @@ class EmbedStage:
         ``views="masks"``; it is prepared for ``scene`` here.
         """
         kw = dict(levels=self.levels, expand=self.expand, shrink=self.encoder.shrink)
+        source = self.encoder.crop_source(scene)
+        if source is not scene:
+            if segmenter is not None:
+                segmenter.prepare(scene)
+                segmenter = _RealFrames(segmenter, source.frames)
+            scene = source
         if self.views == "masks":
             representative_masks(imap)  # a map without them fails before any work
             if segmenter is None:
@@ -241,3 +247,18 @@ class EmbedStage:
         if missing:
             log.info("embed: %d of %d instances have no visible crop (zero feature)", missing, k)
         return out
+
+
+class _RealFrames:
+    """A segmenter prepared for a scene, called on the scene's own frame of a crop frame (the
+    crops of ``ClipEncoder.crop_source``'s scene are cut around the real frames' masks)."""
+
+    def __init__(self, segmenter: Segmenter, frames):
+        self.segmenter = segmenter
+        self.frames = frames
+
+    def prepare(self, scene: Scene) -> None:  # prepared for the real scene already
+        pass
+
+    def __call__(self, frame):
+        return self.segmenter(self.frames.real_frame(frame))

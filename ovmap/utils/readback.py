@@ -71,7 +71,7 @@ TARGETS: dict[str, tuple[str, ...]] = {
     **STAGES,
     **{f"pipeline.{stage}": targets for stage, targets in STAGES.items()},
     "embed": ("ovmap.embed.stage.EmbedStage",),
-    "embed.encoder": ("ovmap.embed.clip.load_open_clip",),
+    "embed.encoder": ("ovmap.embed.clip.load_open_clip", "ovmap.embed.simulated.SimulatedEncoder"),
     "embed.sam": ("ovmap.embed.remask.load_point_masker",),
     "viz": ("ovmap.live_viz.NullLogger", "ovmap.live_viz.RerunLogger"),
     "live.cloud": ("ovmap.ops.voxelmap.VoxelCloud",),
