@@ -26,7 +26,7 @@ import numpy as np
 import torch
 
 from ovmap.ops.groups import make_groups
-from ovmap.ops.merge import TreeMerger, merge_tree
+from ovmap.ops.merge import TreeMerger
 from ovmap.ops.vote import vote_superpoints
 
 DEFAULT_OUT = Path(__file__).resolve().parent / "results" / "bench_merge.json"
@@ -121,24 +121,24 @@ def bench_postprocess(points, point_group, source: str, repeat: int) -> list[dic
     return rows
 
 
+def merge_frames(frames, rule: str = "ovmap", backend: str | None = None):
+    """The scene's groups: every frame pushed through a ``TreeMerger``."""
+    merger = TreeMerger(rule=rule, backend=backend)
+    for f in frames:
+        merger.push(f)
+    return merger.finish()
+
+
 def bench(frames, superpoint, num_points: int, source: str, repeat: int) -> list[dict]:
     rows = []
     entries = sum(f.num_entries for f in frames)
     groups_in = sum(f.num_groups for f in frames)
     # Warm the numba kernels (compiled or loaded from cache) outside the timing.
-    merge_tree(frames[:3])
-
-    def streaming(rule: str):
-        m = TreeMerger(rule=rule)
-        for f in frames:
-            m.push(f)
-        return m.finish()
-
+    merge_frames(frames[:3])
     configs = [
-        ("merge_tree", "ovmap", None, lambda: merge_tree(frames, rule="ovmap")),
-        ("TreeMerger", "ovmap", None, lambda: streaming("ovmap")),
-        ("merge_tree", "sam3d", None, lambda: merge_tree(frames, rule="sam3d")),
-        ("merge_tree[torch]", "ovmap", "torch", lambda: merge_tree(frames, backend="torch")),
+        ("TreeMerger", "ovmap", None, lambda: merge_frames(frames, rule="ovmap")),
+        ("TreeMerger", "min_ratio", None, lambda: merge_frames(frames, rule="min_ratio")),
+        ("TreeMerger[torch]", "ovmap", "torch", lambda: merge_frames(frames, backend="torch")),
     ]
     for name, rule, backend, fn in configs:
         reps = 1 if backend == "torch" else repeat
@@ -187,7 +187,7 @@ def main(argv: list[str] | None = None) -> list[dict]:
             extra[f"render_segment_lift_{args.preset}_s"] = time.perf_counter() - start
             source = f"lift:{args.preset}"
             rows += bench(frames, sp, points.shape[0], source, args.repeat)
-            voted = vote_superpoints(sp, merge_tree(frames), int(sp.max()) + 1).dominant[sp]
+            voted = vote_superpoints(sp, merge_frames(frames), int(sp.max()) + 1).dominant[sp]
             rows += bench_postprocess(points, voted, source, args.repeat)
 
     head = [

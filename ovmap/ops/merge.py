@@ -10,8 +10,6 @@ SAM3D's own merge, which works on per-frame point clouds instead, is ``ovmap.ops
 
 from __future__ import annotations
 
-from collections.abc import Sequence
-
 import numba
 import numpy as np
 import torch
@@ -31,6 +29,7 @@ from ovmap.ops.groups import (
 from ovmap.ops.matching import greedy_match
 from ovmap.ops.overlap import RATIOS, as_numpy, overlap_ratio, overlaps_with_offsets, use_numba
 from ovmap.ops.scatter import scatter_count, scatter_sum
+from ovmap.ops.tree import PairwiseTree
 
 RULES = (*RATIOS, "none")
 """Merge rules: an overlap ratio (``ovmap.ops.overlap.RATIOS``) or no merging."""
@@ -159,61 +158,13 @@ def merge_frame_pair(
     return Groups(point, group, votes, best)
 
 
-def merge_tree(
-    frames: Sequence[Groups],
-    threshold: float | None = None,
-    rule: str = "ovmap",
-    backend: str | None = None,
-    compare: str = "gt",
-) -> Groups:
-    """The paper's hierarchical merge: frames merged pairwise (2t, 2t+1) level by level.
-
-    At level l, node j covers frames [j·2^l, (j+1)·2^l); an odd last node passes through to the
-    next level unchanged. ``rule="none"`` concatenates every frame's groups.
-
-    Args:
-        frames: T >= 1 canonical ``Groups``, one per frame, in frame order (empty ones allowed).
-        threshold, rule, backend, compare: see ``merge_frame_pair``.
-
-    Returns:
-        Canonical ``Groups`` of the whole scene.
-
-    Example:
-        >>> t, one = torch.tensor, torch.ones(1)
-        >>> f = [make_groups(t([0, 1, 2]), t([0, 0, 0]), one * s, t([s]), t([1])) for s in range(3)]
-        >>> g = merge_tree(f)
-        >>> g.num_groups, g.votes.tolist(), g.best_frame.tolist()
-        (1, [3, 3, 3], [2])
-    """
-    threshold = check_merge_args(rule, threshold, compare)
-    if len(frames) == 0:
-        raise InputError("merge_tree needs at least one frame's groups; got none")
-    for i, f in enumerate(frames):
-        check_groups(f, f"frames[{i}]")
-    if rule == "none":
-        return concat_groups(list(frames))
-    nodes = list(frames)
-    while len(nodes) > 1:
-        nxt = [
-            merge_frame_pair(nodes[i], nodes[i + 1], threshold, rule, backend, compare)
-            for i in range(0, len(nodes) - 1, 2)
-        ]
-        if len(nodes) % 2:
-            nxt.append(nodes[-1])
-        nodes = nxt
-    return nodes[0]
-
-
 class TreeMerger:
-    """Streaming ``merge_tree``: push one frame's groups at a time, hold only O(log T) nodes.
+    """The paper's hierarchical merge, streamed: frames' groups merged pairwise (2t, 2t+1)
+    level by level (``ovmap.ops.tree.PairwiseTree``, which holds O(log T) nodes and proves the
+    streaming pairing is the level-by-level one).
 
-    The stack holds complete nodes of strictly decreasing level (a binary counter of the frames
-    pushed): a new level-0 node merges with the top while their levels agree. ``finish``
-    reproduces ``merge_tree``'s pairing exactly for any T: at level l, ``merge_tree``'s last
-    node [⌊T/2^l⌋·2^l, T) is partial when T mod 2^l ≠ 0; it merges (as the right side) with the
-    full node before it exactly when bit l of T is set — that full node is the stack's level-l
-    node — and otherwise passes up. So the flush walks the stack from the lowest level up,
-    carrying the partial node and merging ``(stack node, carry)`` at each stack entry.
+    Push one frame's groups at a time; ``current()`` is the merge of the frames so far,
+    ``finish()`` the scene's. With ``rule="none"`` every frame's groups are kept side by side.
 
     Args:
         threshold, rule, backend, compare: see ``merge_frame_pair``.
@@ -227,8 +178,9 @@ class TreeMerger:
         >>> m = TreeMerger()
         >>> for s in range(3):
         ...     m.push(make_groups(t([0, 1, 2]), t([0, 0, 0]), one * s, t([s]), t([1])))
-        >>> m.finish().votes.tolist()
-        [3, 3, 3]
+        >>> g = m.finish()
+        >>> g.num_groups, g.votes.tolist(), g.best_frame.tolist()
+        (1, [3, 3, 3], [2])
     """
 
     def __init__(
@@ -245,7 +197,7 @@ class TreeMerger:
         self.compare = compare
         self.skip_empty = bool(skip_empty)
         self.num_frames = 0
-        self._stack: list[tuple[int, Groups]] = []
+        self._tree: PairwiseTree[Groups] = PairwiseTree(self._merge)
         self._skipped: Groups | None = None  # the answer when every frame was skipped
 
     def _merge(self, left: Groups, right: Groups) -> Groups:
@@ -254,7 +206,7 @@ class TreeMerger:
     @property
     def num_nodes(self) -> int:
         """Partial nodes held now (<= log2(T) + 1)."""
-        return len(self._stack)
+        return self._tree.num_nodes
 
     def push(self, groups: Groups) -> None:
         """Adds the next frame's canonical groups (frames in order, empty groups allowed)."""
@@ -263,16 +215,11 @@ class TreeMerger:
         if self.skip_empty and groups.num_groups == 0:
             self._skipped = groups
             return
-        node, level = groups, 0
-        while self._stack and self._stack[-1][0] == level:
-            _, left = self._stack.pop()
-            node = self._merge(left, node)
-            level += 1
-        self._stack.append((level, node))
+        self._tree.push(groups)
 
     def nbytes(self) -> int:
         """Bytes of the tensors the held nodes keep."""
-        return groups_nbytes([node for _, node in self._stack])
+        return groups_nbytes(self._tree.nodes())
 
     def best_frames(self) -> Tensor:
         """(B,) int64 frame indices of the best views of the groups held now (with repeats).
@@ -280,7 +227,7 @@ class TreeMerger:
         Every group of ``current()`` (and of ``finish()``) takes its best view from one of
         these, so a frame outside them can no longer be any group's best view (live mapping
         drops its crops' source then)."""
-        nodes = [node for _, node in self._stack]
+        nodes = self._tree.nodes()
         if not nodes and self._skipped is not None:
             nodes = [self._skipped]
         if not nodes:
@@ -288,24 +235,21 @@ class TreeMerger:
         return torch.cat([n.best.frame.long() for n in nodes])
 
     def current(self, superpoint: Tensor | None = None) -> Groups:
-        """``merge_tree`` of the frames pushed so far, leaving the stream open (an online map).
+        """The merge of the frames pushed so far, leaving the stream open (an online map).
 
         ``superpoint`` is unread (the tree reads no superpoints; ``ConsensusMerger``'s
         interface, which can, is the same)."""
-        if not self._stack:
+        if not self._tree.num_nodes:
             if self._skipped is not None:
                 return self._skipped
             raise InputError("TreeMerger: no frame was pushed")
-        carry = None
-        for _, node in reversed(self._stack):  # lowest level first
-            carry = node if carry is None else self._merge(node, carry)
-        return carry
+        return self._tree.fold()
 
     def finish(self, superpoint: Tensor | None = None) -> Groups:
-        """Merges what is held into the scene's groups (same as ``merge_tree``) and resets
-        (``superpoint`` unread, as ``current``'s)."""
+        """Merges what is held into the scene's groups and resets (``superpoint`` unread, as
+        ``current``'s)."""
         out = self.current()
-        self._stack = []
+        self._tree.clear()
         self._skipped = None
         self.num_frames = 0
         return out

@@ -20,7 +20,6 @@ the lowest-index one. Nearest neighbours come from scipy's ``cKDTree`` on the CP
 
 from __future__ import annotations
 
-from collections.abc import Sequence
 from typing import NamedTuple
 
 import numpy as np
@@ -30,6 +29,7 @@ from torch import Tensor
 from ovmap.errors import InputError
 from ovmap.ops.camera import unproject_depth
 from ovmap.ops.scatter import scatter_count, scatter_max, scatter_min
+from ovmap.ops.tree import PairwiseTree
 
 _FNV_OFFSET = 14695981039346656037 - 2**64  # the release's uint64 offset basis, as an int64
 _FNV_PRIME = 1099511628211
@@ -524,58 +524,14 @@ def merge_cloud_pair(
     return LabelledCloud(coord[keep], group[keep])
 
 
-def merge_cloud_tree(
-    clouds: Sequence[LabelledCloud],
-    voxel_size: float = 0.05,
-    match_radius: float = 1.5,
-    ratio: float = 0.5,
-    min_group_points: int = 50,
-) -> LabelledCloud:
-    """Merges T frame clouds pairwise (2t, 2t+1) level by level until one is left (``seg_pcd``).
-
-    An odd last node passes up to the next level unchanged (and unfiltered).
-
-    Args:
-        clouds: T >= 1 clouds in frame order (empty frames already left out, as the release
-            leaves them out of its list).
-        voxel_size, match_radius, ratio, min_group_points: see ``merge_cloud_pair``.
-
-    Returns:
-        The scene's merged cloud, before the final small-group removal.
-
-    Example:
-        >>> c = LabelledCloud(torch.tensor([[0.0, 0, 0]]), torch.tensor([0]))
-        >>> merge_cloud_tree([c, c, c], min_group_points=1).group.tolist()
-        [0]
-    """
-    nodes = list(clouds)
-    if not nodes:
-        raise InputError("merge_cloud_tree needs at least one cloud")
-    while len(nodes) > 1:
-        nxt = [
-            merge_cloud_pair(
-                nodes[i], nodes[i + 1], voxel_size, match_radius, ratio, min_group_points
-            )
-            for i in range(0, len(nodes) - 1, 2)
-        ]
-        if len(nodes) % 2:
-            nxt.append(nodes[-1])
-        nodes = nxt
-    return nodes[0]
-
-
 class CloudTreeMerger:
-    """Streaming ``merge_cloud_tree``: push one frame cloud at a time, hold O(log T) nodes.
+    """SAM3D's tree (the release's ``seg_pcd``), streamed: frame clouds merged pairwise
+    (2t, 2t+1) level by level until one is left (``ovmap.ops.tree.PairwiseTree``, which holds
+    O(log T) nodes and proves the streaming pairing is the level-by-level one).
 
-    The stack is a binary counter of the clouds pushed: a new level-0 node merges (as the right
-    side) with the top while their levels agree, so after T pushes it holds the complete nodes
-    of the set bits of T. ``current`` folds the stack from the lowest level up, merging
-    ``(stack node, carry)``: at level l, ``merge_cloud_tree``'s last node is the partial one
-    (frames past the last full block of 2^l); it merges with the full node before it exactly
-    when bit l of T is set — that full node is the stack's level-l node — and otherwise passes
-    up. A node that passes up is not filtered at that level, but it is filtered (in
-    ``merge_cloud_pair``) when it is finally paired, and the filter is idempotent, so the two
-    give identical clouds.
+    An odd last node passes up a level unchanged and unfiltered in the release; here it is
+    filtered (in ``merge_cloud_pair``) when it is finally paired, and the small-group filter is
+    idempotent, so the two give identical clouds.
 
     Args:
         voxel_size, match_radius, ratio, min_group_points: see ``merge_cloud_pair``.
@@ -600,40 +556,38 @@ class CloudTreeMerger:
         _check_ratio(ratio)
         _check_min_points("min_group_points", min_group_points)
         self.args = (voxel_size, match_radius, ratio, min_group_points)
-        self.num_clouds = 0
-        self._stack: list[tuple[int, LabelledCloud]] = []
+        self._tree: PairwiseTree[LabelledCloud] = PairwiseTree(self._merge)
+
+    def _merge(self, left: LabelledCloud, right: LabelledCloud) -> LabelledCloud:
+        return merge_cloud_pair(left, right, *self.args)
+
+    @property
+    def num_clouds(self) -> int:
+        """Clouds pushed since the last ``finish``."""
+        return self._tree.num_leaves
 
     @property
     def num_nodes(self) -> int:
         """Nodes held now (<= log2(T) + 1)."""
-        return len(self._stack)
+        return self._tree.num_nodes
 
     def push(self, cloud: LabelledCloud) -> None:
         """Adds the next frame's cloud (frames in order; leave out empty clouds, as the release
         does, so the pairing is the release's)."""
         _check_cloud(f"cloud {self.num_clouds}", cloud)
-        node, level = cloud, 0
-        while self._stack and self._stack[-1][0] == level:
-            _, left = self._stack.pop()
-            node = merge_cloud_pair(left, node, *self.args)
-            level += 1
-        self._stack.append((level, node))
-        self.num_clouds += 1
+        self._tree.push(cloud)
 
     def current(self) -> LabelledCloud:
-        """``merge_cloud_tree`` of the clouds pushed so far, leaving the stream open."""
-        if not self._stack:
+        """The merged cloud of the clouds pushed so far (before the final small-group removal),
+        leaving the stream open."""
+        if not self._tree.num_nodes:
             raise InputError("CloudTreeMerger: no cloud was pushed")
-        carry = None
-        for _, node in reversed(self._stack):  # lowest level first
-            carry = node if carry is None else merge_cloud_pair(node, carry, *self.args)
-        return carry
+        return self._tree.fold()
 
     def finish(self) -> LabelledCloud:
-        """The merged cloud (same as ``merge_cloud_tree``); resets the merger."""
+        """The scene's merged cloud, before the final small-group removal; resets the merger."""
         out = self.current()
-        self._stack = []
-        self.num_clouds = 0
+        self._tree.clear()
         return out
 
 

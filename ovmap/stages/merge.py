@@ -15,7 +15,7 @@ from ovmap.ops.consensus import (
     check_evidence,
 )
 from ovmap.ops.groups import BestView, Groups
-from ovmap.ops.merge import TreeMerger, check_merge_args, merge_tree, refine_voxel
+from ovmap.ops.merge import TreeMerger, check_merge_args, refine_voxel
 
 
 @dataclass
@@ -141,11 +141,12 @@ class MergeStage:
             superpoint: unread (the tree reads no superpoints; the interface is
                 ``ConsensusMergeStage``'s).
         """
-        if self.skip_empty_frames and any(f.num_groups for f in frames):
-            frames = [f for f in frames if f.num_groups]
-        return self.refine(
-            merge_tree(frames, self.threshold, self.rule, compare=self.compare), points
-        )
+        if not frames:
+            raise InputError("the merge stage needs at least one frame's groups; got none")
+        merger = self.start()
+        for groups in frames:
+            merger.push(groups)
+        return self.refine(merger.finish(), points)
 
 
 class ConsensusMergeStage:

@@ -15,7 +15,6 @@ from ovmap.ops.sam3d import (
     LabelledCloud,
     ensemble_superpoints,
     frame_clouds,
-    merge_cloud_tree,
     remove_small_groups,
     renumber_groups,
     transfer_labels,
@@ -162,10 +161,10 @@ class SAM3DMergeStage:
         kept = [c for c in clouds if c.num_points]
         if not kept:
             raise InputError("SAM3D's merge needs at least one frame with valid depth")
-        merged = merge_cloud_tree(
-            kept, self.voxel_size, self.match_radius, self.ratio, self.min_group_points
-        )
-        return self.finish(merged, points, superpoint)
+        merger = self.start()
+        for cloud in kept:
+            merger.push(cloud)
+        return self.finish(merger.finish(), points, superpoint)
 
     def __repr__(self) -> str:
         return (

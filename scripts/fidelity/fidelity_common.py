@@ -50,6 +50,18 @@ class FidelityError(RuntimeError):
     """A fidelity run cannot go on (a missing package, a clone that is not the release)."""
 
 
+def tree_levels(leaves: list, merge: Callable) -> list[list]:
+    """Every level of the pairwise frame tree, leaves first, as the releases build it: (2t, 2t+1)
+    merged at each level, an odd last node passing up unchanged (``ovmap.ops.tree``'s streaming
+    form gives the last level's one node; the releases' traces are compared level by level)."""
+    levels = [list(leaves)]
+    while len(levels[-1]) > 1:
+        nodes = levels[-1]
+        nxt = [merge(nodes[j], nodes[j + 1]) for j in range(0, len(nodes) - 1, 2)]
+        levels.append(nxt + nodes[len(nodes) - len(nodes) % 2 :])
+    return levels
+
+
 def check_release_modules(extra: dict[str, str] | None = None) -> None:
     """Raises ``FidelityError`` naming what to ``pip install`` when a module the release
     needs is missing. Nothing is installed: the project's own environment stays as it is."""

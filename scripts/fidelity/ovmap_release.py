@@ -72,6 +72,7 @@ from fidelity_common import (  # noqa: E402
     release_mask_ids,
     same_partition,
     stable_argsort,
+    tree_levels,
     write_release_mask_png,
     write_release_scene,
 )
@@ -292,21 +293,14 @@ def run_ours(cfg, args) -> dict:
         leaves_equal &= [set(g) for g in leaf_sets] == [set(g.tolist()) for g in groups]
         frames.append(FrameStages(frame.name, groups=groups, **rec))
         leaves.append(leaf)
-    # the merge tree, level by level (merge_tree's pairing, with the stage's settings)
+    # the merge tree, level by level (TreeMerger's pairing, with the stage's settings)
     nodes = [g for g in leaves if g.num_groups] if merge.skip_empty_frames else list(leaves)
-    levels = [[_groups_as_votes(g) for g in nodes]]
-    while len(nodes) > 1:
-        nxt = [
-            merge_frame_pair(
-                nodes[j], nodes[j + 1], merge.threshold, merge.rule, compare=merge.compare
-            )
-            for j in range(0, len(nodes) - 1, 2)
-        ]
-        if len(nodes) % 2:
-            nxt.append(nodes[-1])
-        nodes = nxt
-        levels.append([_groups_as_votes(g) for g in nodes])
-    merged = merge.refine(nodes[0], points)
+    tree = tree_levels(
+        nodes,
+        lambda a, b: merge_frame_pair(a, b, merge.threshold, merge.rule, compare=merge.compare),
+    )
+    levels = [[_groups_as_votes(g) for g in level] for level in tree]
+    merged = merge.refine(tree[-1][0], points)
     voted = pipeline.vote(sp.superpoint, merged, sp.num_superpoints)
     post = pipeline.postprocess.run(points, voted.point_group)
     stage_seconds = time.perf_counter() - t0

@@ -87,6 +87,7 @@ from fidelity_common import (  # noqa: E402
     release_stubs,
     same_partition,
     stable_argsort,
+    tree_levels,
     trusted_torch_load,
     write_release_mask_png,
     write_release_scene,
@@ -295,15 +296,15 @@ def unprojected_cloud(depth, labels, K, c2w) -> tuple[np.ndarray, np.ndarray]:
 
 def run_ours(cfg) -> dict:
     """ovmap's SAM3D stage by stage (the ops of ``ovmap.ops.sam3d`` with the instantiated
-    merge stage's settings, the tree level by level as ``merge_cloud_tree`` pairs it) and the
+    merge stage's settings, the tree level by level as ``CloudTreeMerger`` pairs it) and the
     pipeline end to end on a fresh instantiation; plus each frame's masks for the release."""
     from hydra.utils import instantiate
 
     from ovmap.ops.sam3d import (
+        CloudTreeMerger,
         LabelledCloud,
         ensemble_superpoints,
         merge_cloud_pair,
-        merge_cloud_tree,
         remove_small_groups,
         renumber_groups,
         transfer_labels,
@@ -349,15 +350,9 @@ def run_ours(cfg) -> dict:
         if cloud64.num_points:
             clouds64.append(cloud64)
     args = (merge.voxel_size, merge.match_radius, merge.ratio, merge.min_group_points)
-    nodes = list(clouds)
-    levels = [[_np_cloud(*c) for c in nodes]]
-    while len(nodes) > 1:
-        nxt = [merge_cloud_pair(nodes[j], nodes[j + 1], *args) for j in range(0, len(nodes) - 1, 2)]
-        if len(nodes) % 2:
-            nxt.append(nodes[-1])
-        nodes = nxt
-        levels.append([_np_cloud(*c) for c in nodes])
-    merged = nodes[0]
+    tree = tree_levels(clouds, lambda a, b: merge_cloud_pair(a, b, *args))
+    levels = [[_np_cloud(*c) for c in level] for level in tree]
+    merged = tree[-1][0]
     kept = LabelledCloud(
         merged.coord, renumber_groups(remove_small_groups(merged.group, merge.min_group_points))
     )
@@ -380,7 +375,10 @@ def run_ours(cfg) -> dict:
             transfer, superpoint, merge.ensemble_min_points, merge.ensemble_ratio
         ).numpy()
     # the same ops on the depth as the release reads it: what is left once that one differs
-    merged64 = merge_cloud_tree(clouds64, *args)
+    tree64 = CloudTreeMerger(*args)
+    for cloud in clouds64:
+        tree64.push(cloud)
+    merged64 = tree64.finish()
     out["final_depth64"] = transfer_labels(
         points,
         LabelledCloud(

@@ -23,8 +23,8 @@ from ovmap.ops.consensus import (
     superpoint_evidence,
 )
 from ovmap.ops.groups import BestView, Groups, check_groups, fold_entries
-from ovmap.ops.merge import merge_tree
 from ovmap.stages import ConsensusMergeStage
+from tests.ops.tree_oracle import merge_tree
 
 
 def _frame(masks: list[list[int]], frame: int, scores=None) -> Groups:

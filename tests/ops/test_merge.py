@@ -17,15 +17,11 @@ from ovmap.ops.groups import (
 )
 from ovmap.ops.lift import LiftedMasks
 from ovmap.ops.matching import greedy_match
-from ovmap.ops.merge import (
-    TreeMerger,
-    merge_frame_pair,
-    merge_tree,
-    refine_voxel,
-)
+from ovmap.ops.merge import TreeMerger, merge_frame_pair, refine_voxel
 from ovmap.ops.overlap import overlap_counts, overlap_ratio
 from ovmap.stages.lift import LiftResult, groups_from_lift, groups_per_frame
 from ovmap.stages.merge import MergeStage
+from tests.ops.tree_oracle import merge_tree
 
 BACKENDS = ["numba", "torch"]
 
@@ -422,9 +418,9 @@ def test_errors():
         merge_frame_pair(a, a, compare=">")
     for bad in (0.0, 1.5, -0.1):
         with pytest.raises(InputError, match="\\(0, 1\\]"):
-            merge_tree([a], threshold=bad)
+            TreeMerger(threshold=bad)
     with pytest.raises(InputError, match="at least one"):
-        merge_tree([])
+        MergeStage()([])
     with pytest.raises(InputError, match="no frame was pushed"):
         TreeMerger().finish()
     with pytest.raises(InputError, match="ovmap\\|min_ratio\\|iou\\|none"):

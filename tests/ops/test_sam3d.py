@@ -23,7 +23,6 @@ from ovmap.ops.sam3d import (
     frame_clouds,
     match_points,
     merge_cloud_pair,
-    merge_cloud_tree,
     nearest_neighbors,
     relabel_by_overlap,
     remove_small_groups,
@@ -34,6 +33,7 @@ from ovmap.ops.sam3d import (
 )
 from ovmap.stages.sam3d import SAM3DMergeStage
 from ovmap.testing import fake_cuda
+from tests.ops.tree_oracle import merge_cloud_tree
 
 V = 0.05  # SAM3D's voxel
 
@@ -499,8 +499,8 @@ def test_bad_inputs_raise_input_errors():
         frame_clouds(
             torch.ones(1, 4, 4), torch.ones(1, 4, 3).long(), torch.eye(3), torch.eye(4)[None]
         )
-    with pytest.raises(InputError, match="at least one cloud"):
-        merge_cloud_tree([])
+    with pytest.raises(InputError, match="at least one frame"):
+        SAM3DMergeStage()([], torch.zeros(1, 3))
     with pytest.raises(InputError, match="no cloud was pushed"):
         CloudTreeMerger().finish()
     with pytest.raises(InputError, match="superpoint ids must be >= 0"):

@@ -14,7 +14,6 @@ import ovmap.stages
 from ovmap.embed.stage import EmbedStage
 from ovmap.ops.groups import BestView, Groups, make_groups
 from ovmap.ops.lift import LiftedMasks, mask_scores
-from ovmap.ops.merge import merge_tree
 from ovmap.stages import (
     LiftResult,
     LiftStage,
@@ -31,6 +30,7 @@ from ovmap.stages import (
     VoteStage,
 )
 from ovmap.stages.lift import groups_from_lift, groups_per_frame
+from tests.ops.tree_oracle import merge_tree
 
 STAGES = [getattr(ovmap.stages, n) for n in ovmap.stages.__all__ if n.endswith("Stage")]
 STAGES.append(EmbedStage)
