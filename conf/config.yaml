@@ -10,7 +10,7 @@ defaults:
   - superpoints: felzenszwalb
   - vote: dominant
   - postprocess: default
-  - score: eq5
+  - score: default
   - pipeline: ovmap
   - embed: none
   - eval: class_agnostic

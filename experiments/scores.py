@@ -1,14 +1,14 @@
 """Instance confidences (issue 16): class-agnostic AP of `experiment=ovmap_paper` and
-`experiment=ovmap_plus` with each `score=` method, with noisy (the simulated CropFormer-like)
+`experiment=ovmap_plus` with each `score.method`, with noisy (the simulated CropFormer-like)
 and perfect 2D masks, over several seeds of the synthetic presets and over ScanNet-format
 scenes written by the tests' writer.
 
 Every method is scored from one run's evidence per scene and experiment
-(``ScoreStage.last_support`` of a ``score=detection`` run, which also collects the frames'
+(``ScoreStage.last_support`` of a ``score.method=detection`` run, which also collects the frames'
 visibility, through ``ovmap.stages.score.scores_of``, the function the stage itself returns):
 the maps of the methods differ only in their scores, so one run gives them all. The ranking is
 the evaluator's (``eval.uniform_scores=false``); ``uniform`` is the paper's evaluation. The
-``oracle`` column is no ``score=`` option: it ranks each instance by its IoU with its best GT
+``oracle`` column is no ``score.method``: it ranks each instance by its IoU with its best GT
 instance, which needs the ground truth — near the best any score can do on that map, so
 ``oracle`` − ``support_retention`` is what ranking could still gain and perfect − noisy under ``oracle`` is
 what the noisy masks cost the instances themselves.
@@ -73,7 +73,7 @@ OWN_SCORE = {
 """The score each experiment ranks by itself (the paper: 1.0 each)."""
 MASK_FOLDERS = {"noisy": "masks2d", "perfect": "masks2d_perfect"}
 COLUMNS = (*SCORE_METHODS, "oracle")
-"""The table's columns: every ``score=`` method, then the GT-ranked ceiling (``oracle_scores``)."""
+"""The table's columns: every ``score.method``, then the GT-ranked ceiling (``oracle_scores``)."""
 SCANNET_PRESET = "scannet"
 SCANNET_OVERRIDES = {"spacing": 0.036}  # ~98k vertices, as benchmarks/bench_pipeline.py's scene
 SCANNET_STRIDE = 2
@@ -117,7 +117,7 @@ def _run(
 ) -> dict[str, float]:
     """Class-agnostic AP (%) of every score method on one scene (``extra``: more overrides)."""
     preset, seed = spec.split(":")
-    overrides = [f"experiment={experiment}", *extra, "score=detection"]
+    overrides = [f"experiment={experiment}", *extra, "score.method=detection"]
     if preset == "scannet-format":
         name = write_scannet_format(scannet_root, int(seed), mesh, errors)
         from bench_pipeline import scannet_overrides  # a user's scene: every frame, its masks
@@ -150,7 +150,7 @@ def _run(
 
 def oracle_scores(point_instance, gt, num_instances: int):
     """(K,) each instance's IoU with the GT instance it overlaps best (0 for none): a ranking
-    that knows the answer, the ceiling of the ``score=`` methods on one map."""
+    that knows the answer, the ceiling of the ``score.method`` methods on one map."""
     iou = compare_instances(point_instance, gt, num_instances=num_instances).iou  # (K, G)
     return iou.max(1).values if iou.shape[1] else torch.zeros(num_instances)
 
@@ -221,7 +221,7 @@ def _write(out: Path, stem: str, rows: list[dict], setting: str) -> None:
         rows,
         _markdown(rows),
         "Class-agnostic AP (%) of `experiment=ovmap_paper`, `ovmap_plus` and "
-        "`ovmap_plus_consensus` with each `score=` method and the GT-ranked oracle "
+        "`ovmap_plus_consensus` with each `score.method` and the GT-ranked oracle "
         f"(`experiments/scores.py`), {setting}; * = a scene the scores and ovmap_plus were "
         "chosen on (issue 16).",
     )

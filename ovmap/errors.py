@@ -23,3 +23,8 @@ class InputError(OvmapError, ValueError):
     def __init__(self, message: str, path: str | Path | None = None):
         self.path = None if path is None else Path(path)
         super().__init__(f"{path}: {message}" if path is not None else message)
+
+
+class MissingExtraError(OvmapError, ImportError):
+    """A feature's optional dependency is not installed; the message names the extra of
+    ``pyproject.toml`` that installs it (``ovmap.utils.extras``)."""

@@ -29,6 +29,7 @@ from ovmap.errors import InputError
 from ovmap.export import export_benchmark, export_ply
 from ovmap.map import InstanceMap
 from ovmap.ops.geometry import vertex_normals
+from ovmap.pipeline import OVMapPipeline, Pipeline
 from ovmap.query import text_encoder_for
 from ovmap.run_folder import RunFolder, SceneOutputs, config_key, listed_masks
 from ovmap.segment2d.base import Segmenter
@@ -203,7 +204,7 @@ class Job:
 
     dataset: Dataset
     segmenter: Segmenter
-    pipeline: object
+    pipeline: Pipeline
     embedder: object | None
     names: list[str]
     config: dict
@@ -231,14 +232,19 @@ def build_job(cfg: DictConfig) -> Job:
     check_scene_names(names, benchmark=bool(cfg.export_benchmark))
     segmenter = cached_segmenter(build(cfg.segmenter, "segmenter"), cfg.cache_dir)
     pipeline = cache_depth_of(build(cfg.pipeline, "pipeline"))
+    if not isinstance(pipeline, Pipeline):
+        raise InputError(
+            f"pipeline: {type(pipeline).__name__} has no run(scene, segmenter); the pipeline "
+            "config must build one (ovmap.pipeline.OVMapPipeline, SAM3DPipeline, ...)"
+        )
     if getattr(pipeline, "device", None) is not None:
         resolve_device(pipeline.device)
     embedder = build(cfg.embed, "embed") if cfg.embed and "_target_" in cfg.embed else None
     outputs = OutputFlags.of(cfg)
-    method = getattr(getattr(pipeline, "score", None), "method", "eq5")
+    method = pipeline.score.method if isinstance(pipeline, OVMapPipeline) else "eq5"
     if outputs.uniform_scores and method not in ("uniform", "eq5"):
         log.warning(
-            "score=%s gives every instance a confidence, but eval.uniform_scores=true scores every "
+            "score.method=%s gives every instance a confidence, but eval.uniform_scores=true scores every "
             "prediction 1.0 (the paper's evaluation): add eval.uniform_scores=false to rank by it",
             method,
         )

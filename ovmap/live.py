@@ -1,10 +1,11 @@
 """Live mapping: frames in one at a time, the instance map of everything seen so far on demand.
 
-``LiveMapper`` runs the OV-MAP pipeline's own stages (``ovmap.pipeline.OVMapPipeline``) on a
-stream: each ``add(frame)`` splats the frame's synthetic depth, lifts its masks and pushes its
-groups into the streaming tree merger (O(log T) nodes held); ``snapshot()`` merges what the tree
-holds without closing it (``TreeMerger.current``), votes it into the superpoints,
-post-processes it and, with an embed stage, gives CLIP features to the instances whose best view
+``LiveMapper`` composes the OV-MAP pipeline's own scene builder (``ovmap.pipeline.OVMapBuilder``,
+what ``OVMapPipeline.run`` drives): each ``add(frame)`` is the builder's ``step`` on one frame
+(the frame's synthetic depth, the lift of its masks, its groups pushed into the streaming tree,
+O(log T) nodes held); ``snapshot()`` merges what the tree holds without closing it
+(``TreeMerger.current``) and runs the builder's tail (``OVMapBuilder.assemble``: vote into the
+superpoints, post-process, score) and, with an embed stage, gives CLIP features to the instances whose best view
 is new; ``query(texts)`` answers on the latest snapshot.
 
 Two scene modes:
@@ -54,7 +55,6 @@ from ovmap.ops.voxelmap import VoxelCloud
 from ovmap.pipeline import OVMapPipeline, instance_map
 from ovmap.query import QueryHit, TextEncoder, query_map
 from ovmap.segment2d.base import Segmenter
-from ovmap.stages.lift import groups_per_frame
 from ovmap.utils.device import resolve_device
 
 log = logging.getLogger(__name__)
@@ -143,8 +143,8 @@ class LiveMapper:
             )
         if pipeline.score.needs_frames:
             raise InputError(
-                f"score={pipeline.score.method} counts the frames that see each instance, which a "
-                "live map does not keep; use score=views, support, agreement, confidence, eq5 or "
+                f"score.method={pipeline.score.method} counts the frames that see each instance, which a "
+                "live map does not keep; use score.method=views, support, agreement, confidence, eq5 or "
                 "uniform"
             )
         self.pipeline = pipeline
@@ -175,14 +175,14 @@ class LiveMapper:
                 raise InputError(f"live.mesh_carry must be > 0 metres; got {mesh_carry}")
             self.mesh_carry = carry
             self.name = name
-        else:
-            self._on_device = scene.to(self.device)
-            self._superpoints = pipeline.superpoints.run(self._on_device)  # (N,) ids 0..S-1
-            pipeline.depth.prepare(self._on_device)
+        # the offline pipeline's builder: with a prior it computes the superpoints and prepares
+        # the depth on the scene; without one the cloud's points go to each step
+        self._builder = pipeline.start(scene)
+        self._merger = self._builder.merger
+        if scene is not None:
             if segmenter is not None:
                 segmenter.prepare(scene)
             self.name = scene.name
-        self._merger = pipeline.merge.start()
         self._kept: dict[int, _Kept] = {}  # frames that are a held group's best view (embed)
         self._features: dict[tuple[int, int], Tensor] = {}  # (frame, label) → (C,) feature
         self._last_index: int | None = None
@@ -195,7 +195,10 @@ class LiveMapper:
     @property
     def points(self) -> Tensor:
         """(N, 3) the cloud the masks are lifted onto: the prior's, or the grown one so far."""
-        return self._on_device.points if self.cloud is None else self.cloud.points
+        if self.cloud is not None:
+            return self.cloud.points
+        assert self._builder.on_device is not None
+        return self._builder.on_device.points
 
     def nbytes(self) -> dict[str, int]:
         """Bytes held now: the merge tree's nodes, the grown cloud, the kept frames (their
@@ -255,11 +258,7 @@ class LiveMapper:
         on_dev, masks_dev = frame.to(self.device), masks.to(self.device)
         if self.cloud is not None:
             self._grow(on_dev)
-        points = self.points
-        depth = self.pipeline.depth(points, [on_dev])  # (1, H, W)
-        lifted = self.pipeline.lift(points, [on_dev], [masks_dev], depths=list(depth))
-        for groups in groups_per_frame(lifted, num_frames=1):
-            self._merger.push(groups)
+        self._builder.step([on_dev], [masks_dev], self.points)
         if keep is not None:
             self._kept[frame.index] = _Kept(keep.to("cpu"), masks.to("cpu"))
             self._prune()
@@ -333,7 +332,8 @@ class LiveMapper:
             raise InputError(f"{self.name}: no frame with valid depth and pose was added yet")
         p = self.pipeline
         if self.cloud is None:
-            scene, superpoints = self._on_device, self._superpoints
+            scene, superpoints = self._builder.on_device, self._builder.superpoints
+            assert scene is not None and superpoints is not None
             groups = self._merger.current(superpoints.superpoint)
         elif self.mesh is not None:  # the map on the mesh fused beside the cloud
             scene, source = self._mesh_scene()
@@ -343,22 +343,12 @@ class LiveMapper:
             scene = self._cloud_scene()
             superpoints = p.superpoints.run(scene, view_dirs=self.cloud.view_dirs)
             groups = self._merger.current(superpoints.superpoint)
-        points = scene.points
-        merged = p.merge.refine(groups, points)
-        voted = p.vote(superpoints.superpoint, merged, superpoints.num_superpoints)
-        post = p.postprocess.run(points, voted.point_group)
-        best = merged.best.take(post.source)
-        scores = p.score(
-            post.point_instance,
-            best,
-            superpoints.superpoint,
-            voted.support,
-            group_points=merged.group_points(post.source),
-        )
+        trace, best = self._builder.assemble(scene.points, superpoints, groups)
+        merged, post = trace.merged, trace.post
         imap = instance_map(
             self.scene if self.cloud is None else scene.to("cpu"),
             post.point_instance,
-            best._replace(score=scores.to(best.score.device)),
+            best,
             {
                 "pipeline": f"{p.name}-live",
                 "prior": self.cloud is None,

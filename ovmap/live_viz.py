@@ -35,6 +35,7 @@ from torch import Tensor
 from ovmap.data.types import Frame, Masks2D, check_tensor
 from ovmap.errors import InputError
 from ovmap.map import InstanceMap
+from ovmap.utils.extras import require
 from ovmap.viz import instance_palette
 
 if TYPE_CHECKING:
@@ -151,9 +152,7 @@ def _numpy(t: Tensor) -> np.ndarray:
 def _rerun() -> Any:
     # Imported on first use: ``ovmap`` runs with viz=none (and the config schemas, which import
     # this module) never pay for it.
-    import rerun
-
-    return rerun
+    return require("rerun", "ovmap-live viz=rerun")
 
 
 class RerunLogger:

@@ -6,6 +6,13 @@ that makes it: ``Superpoints`` (``stages/superpoints.py``) → the lift's ``Lift
 (``stages/merge.py``) → the voted map ``VotedGroups`` (``stages/vote.py``) →
 ``PostprocessResult`` (``stages/postprocess.py``) → the ``InstanceMap``, whose best views
 (``scores``, ``best_view``, ``best_label``) the embed stage (``ovmap.embed.stage``) crops.
+
+Every pipeline streams a scene the same way: ``builder = pipeline.start(scene)``, then
+``builder.step(frames, masks)`` for each batch of ``iter_frame_batches``, then
+``builder.finish()`` for the map (``run`` does exactly this, through ``drive``). The builder
+owns the stage timer and the provenance; ``OVMapBuilder.current()`` gives the map of the frames
+so far, and live mapping (``ovmap.live.LiveMapper``) composes the same builder, adding only the
+grown cloud and its snapshots.
 """
 
 from __future__ import annotations
@@ -13,9 +20,10 @@ from __future__ import annotations
 import logging
 import time
 from collections import deque
-from collections.abc import Iterator
+from collections.abc import Iterable, Iterator
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
+from typing import Protocol, runtime_checkable
 
 import numpy as np
 import torch
@@ -24,7 +32,7 @@ from torch import Tensor
 from ovmap.data.types import Frame, Masks2D, Scene
 from ovmap.errors import InputError
 from ovmap.map import InstanceMap
-from ovmap.ops.groups import BestView
+from ovmap.ops.groups import BestView, Groups
 from ovmap.ops.postprocess import relabel_instances
 from ovmap.ops.scatter import scatter_max
 from ovmap.segment2d.base import Segmenter
@@ -38,7 +46,7 @@ from ovmap.stages.maskclustering import (
 from ovmap.stages.merge import MergedGroups, MergeStage
 from ovmap.stages.postprocess import PostprocessResult, PostprocessStage
 from ovmap.stages.sam3d import SAM3DMergeStage
-from ovmap.stages.score import ScoreStage
+from ovmap.stages.score import ScoreStage, SeenFrames
 from ovmap.stages.superpoints import Superpoints, SuperpointStage
 from ovmap.stages.vote import VotedGroups, VoteStage
 from ovmap.utils.device import resolve_device
@@ -179,7 +187,119 @@ def iter_frame_batches(
         raise InputError(f"scene {scene.name}: none of its {n} frames has valid depth")
 
 
-class FrameBaselinePipeline:
+class StageTimer:
+    """Accumulates wall time per stage name (seconds) for the run's provenance and benchmarks."""
+
+    def __init__(self) -> None:
+        self.seconds: dict[str, float] = {}
+
+    def add(self, name: str, start: float) -> float:
+        now = time.perf_counter()
+        self.seconds[name] = self.seconds.get(name, 0.0) + now - start
+        return now
+
+
+class SceneBuilder(Protocol):
+    """One scene's map, built batch by batch (``StreamingPipeline.start``)."""
+
+    device: torch.device
+
+    def lap(self, stage: str) -> None:
+        """Charges the time since the last lap to ``stage``."""
+
+    def step(self, frames: list[Frame], masks: list[Masks2D]) -> None:
+        """Adds the next batch of frames (in order, on ``device``) and their masks."""
+
+    def finish(self) -> InstanceMap:
+        """The scene's map (CPU), from every batch stepped."""
+
+
+@runtime_checkable
+class Pipeline(Protocol):
+    """What the main job needs of a pipeline (``ovmap.job.Job``)."""
+
+    def run(self, scene: Scene, segmenter: Segmenter) -> InstanceMap:
+        """Builds the instance map of ``scene`` with masks from ``segmenter``."""
+
+
+def drive(
+    builder: SceneBuilder, batches: Iterable[tuple[list[Frame], list[Masks2D]]]
+) -> InstanceMap:
+    """Feeds every batch to ``builder`` (reading them is timed as ``load+segment``) and returns
+    its map: the one frame loop every pipeline runs."""
+    batches = iter(batches)
+    while True:
+        batch = next(batches, None)
+        builder.lap("load+segment")
+        if batch is None:
+            break
+        builder.step(*batch)
+    return builder.finish()
+
+
+class BuilderBase:
+    """A builder's timer, device and provenance (each pipeline's builder extends it).
+
+    Args:
+        name: the pipeline's name (the provenance's ``pipeline``).
+        scene: the scene mapped (its frames count in the provenance).
+        device: where the pipeline runs (``resolve_device``'s argument).
+    """
+
+    def __init__(self, name: str, scene: Scene | None, device: str | torch.device):
+        self.timer = StageTimer()
+        self._t = time.perf_counter()
+        self.name = name
+        self.scene = scene
+        self.device = resolve_device(device)
+
+    def lap(self, stage: str) -> None:
+        """Charges the time since the last lap to ``stage``."""
+        self._t = self.timer.add(stage, self._t)
+
+    def provenance(self, **counts: object) -> dict[str, object]:
+        """The map's provenance: the pipeline, the frames, ``counts``, the device and each
+        stage's seconds so far."""
+        return {
+            "pipeline": self.name,
+            "num_frames": len(self.scene.frames),
+            **counts,
+            "device": str(self.device),
+            "stage_seconds": {k: round(v, 4) for k, v in self.timer.seconds.items()},
+        }
+
+
+class StreamingPipeline:
+    """A pipeline whose ``run`` drives its builder over the scene's frame batches.
+
+    Subclasses set ``name``, ``batch_size``, ``log_every`` and ``device`` and define ``start``.
+    """
+
+    name = "pipeline"
+    batch_size = 8
+    log_every = 50
+    device = "cpu"
+
+    def start(self, scene: Scene) -> SceneBuilder:
+        """The builder of ``scene``'s map."""
+        raise NotImplementedError
+
+    def run(self, scene: Scene, segmenter: Segmenter) -> InstanceMap:
+        """Builds the instance map of ``scene`` with masks from ``segmenter``."""
+        builder = self.start(scene)
+        batches = iter_frame_batches(
+            scene, segmenter, self.batch_size, self.log_every, builder.device
+        )
+        return drive(builder, batches)
+
+
+def _check_batch_size(batch_size: object) -> int:
+    if isinstance(batch_size, bool) or not isinstance(batch_size, int) or batch_size < 1:
+        raise InputError(f"pipeline.batch_size must be an int >= 1; got {batch_size!r}")
+    return batch_size
+
+
+class FrameBaselinePipeline(StreamingPipeline):
     """The trivial baseline: every frame's masks lifted without merging.
 
     Each point keeps the highest-scoring 3D mask that covers it over all frames; each surviving
@@ -210,66 +330,53 @@ class FrameBaselinePipeline:
         self.log_every = log_every
         self.device = device
 
-    def run(self, scene: Scene, segmenter: Segmenter) -> InstanceMap:
-        """Builds the instance map of ``scene`` with masks from ``segmenter``."""
-        timer = StageTimer()
-        t = time.perf_counter()
-        device = resolve_device(self.device)
-        points = scene.points.to(device)
+    def start(self, scene: Scene) -> FrameBaselineBuilder:
+        """The builder of ``scene``'s map."""
+        return FrameBaselineBuilder(self, scene)
+
+
+class FrameBaselineBuilder(BuilderBase):
+    """``FrameBaselinePipeline``'s map of one scene: the best-scoring mask of each point so far."""
+
+    def __init__(self, pipeline: FrameBaselinePipeline, scene: Scene):
+        super().__init__(pipeline.name, scene, pipeline.device)
+        self.pipeline = pipeline
+        self.points = scene.points.to(self.device)
         n = scene.num_points
-        best_score = torch.full((n,), -1.0, device=device)
-        best_mask = torch.full((n,), -1, dtype=torch.int64, device=device)
-        views: list[BestView] = []  # each mask's eq. 5 record, masks numbered over all batches
-        offset = 0
-        batches = iter_frame_batches(scene, segmenter, self.batch_size, self.log_every, device)
-        while True:
-            batch = next(batches, None)
-            t = timer.add("load+segment", t)
-            if batch is None:
-                break
-            frames, masks = batch
-            res = self.lift(points, frames, masks)
-            t = timer.add("lift", t)
-            g = res.lifted.num_masks
-            entry_score = res.scores[res.lifted.mask_idx]  # (E,)
-            score, arg = scatter_max(entry_score, res.lifted.point_idx, n, fill=-1.0)
-            better = score > best_score
-            best_score = torch.where(better, score, best_score)
-            winner = offset + res.lifted.mask_idx[arg.clamp_min(0)]
-            best_mask = torch.where(better, winner, best_mask)
-            views.append(res.best)
-            offset += g
-            t = timer.add("keep best", t)
-        best = BestView.cat(views).to("cpu") if views else BestView.empty()
-        point_instance, kept = relabel_instances(best_mask.cpu(), offset, self.min_points)
-        timer.add("keep best", t)
+        self.best_score = torch.full((n,), -1.0, device=self.device)
+        self.best_mask = torch.full((n,), -1, dtype=torch.int64, device=self.device)
+        self.views: list[BestView] = []  # each mask's eq. 5 record, numbered over all batches
+        self.num_masks = 0
+
+    def step(self, frames: list[Frame], masks: list[Masks2D]) -> None:
+        res = self.pipeline.lift(self.points, frames, masks)
+        self.lap("lift")
+        entry_score = res.scores[res.lifted.mask_idx]  # (E,)
+        n = self.points.shape[0]
+        score, arg = scatter_max(entry_score, res.lifted.point_idx, n, fill=-1.0)
+        better = score > self.best_score
+        self.best_score = torch.where(better, score, self.best_score)
+        winner = self.num_masks + res.lifted.mask_idx[arg.clamp_min(0)]
+        self.best_mask = torch.where(better, winner, self.best_mask)
+        self.views.append(res.best)
+        self.num_masks += res.lifted.num_masks
+        self.lap("keep best")
+
+    def finish(self) -> InstanceMap:
+        best = BestView.cat(self.views).to("cpu") if self.views else BestView.empty()
+        point_instance, kept = relabel_instances(
+            self.best_mask.cpu(), self.num_masks, self.pipeline.min_points
+        )
+        self.lap("keep best")
         return instance_map(
-            scene,
+            self.scene,
             point_instance,
             best.take(kept),  # each instance is one mask: its own best view
-            {
-                "pipeline": self.name,
-                "num_frames": len(scene.frames),
-                "num_masks_3d": int(offset),
-                "device": str(device),
-                "stage_seconds": {k_: round(v, 4) for k_, v in timer.seconds.items()},
-            },
+            self.provenance(num_masks_3d=int(self.num_masks)),
         )
 
 
-class StageTimer:
-    """Accumulates wall time per stage name (seconds) for the run's provenance and benchmarks."""
-
-    def __init__(self) -> None:
-        self.seconds: dict[str, float] = {}
-
-    def add(self, name: str, start: float) -> float:
-        now = time.perf_counter()
-        self.seconds[name] = self.seconds.get(name, 0.0) + now - start
-        return now
-
-
-class OVMapPipeline:
+class OVMapPipeline(StreamingPipeline):
     """OV-MAP (paper Sec. III): depth → lift → pairwise tree merge → superpoint voting → cleanup.
 
     Frames stream through in batches; the merge tree holds O(log T) partial nodes, so no stage
@@ -285,8 +392,9 @@ class OVMapPipeline:
             none).
         vote: dominant-group voting inside each superpoint (eq. 4).
         postprocess: DBSCAN split, small-instance removal, optional kNN smoothing.
-        score: each instance's confidence (``score=``: the best view's eq. 5 score by default;
-            ``uniform``, the paper's; or support across views, ``ovmap.stages.score``).
+        score: each instance's confidence (``score.method``: the best view's eq. 5 score by default;
+            ``uniform``, the paper's; or support across views, ``ovmap.stages.score``). Its
+            visibility test's depth tolerance follows the projection lift's unless set.
         batch_size: frames lifted together.
         log_every: progress line every this many frames (0 = none); on a terminal, a bar instead.
         device: where every stage runs: ``cpu``, ``cuda``, ``cuda:<i>`` or ``auto`` (CUDA when
@@ -329,75 +437,128 @@ class OVMapPipeline:
         self.vote = vote
         self.postprocess = postprocess
         self.score = score if score is not None else ScoreStage()
+        if self.score.follows_lift and isinstance(lift, LiftStage):
+            # one tolerance: a frame sees a point for the score as the projection lift attaches it
+            self.score.depth_tolerance = float(lift.depth_tolerance)
         self.trace: PipelineTrace | None = None
         self.batch_size = batch_size
         self.log_every = log_every
         self.device = device
 
-    def run(self, scene: Scene, segmenter: Segmenter) -> InstanceMap:
-        """Builds the instance map of ``scene`` with masks from ``segmenter``."""
-        timer = StageTimer()
-        t = time.perf_counter()
-        device = resolve_device(self.device)
-        on_device = scene.to(device)  # cloud, mesh, superpoints; frames move batch by batch
-        superpoints = self.superpoints.run(on_device)  # (N,) ids 0..S-1
-        t = timer.add("superpoints", t)
-        self.depth.prepare(on_device)
-        t = timer.add("depth", t)
-        merger = self.merge.start()
-        points = on_device.points
-        seen = self.score.start(points.shape[0])  # frames' visibility, for score=detection
-        batches = iter_frame_batches(scene, segmenter, self.batch_size, self.log_every, device)
-        while True:
-            batch = next(batches, None)
-            t = timer.add("load+segment", t)
-            if batch is None:
-                break
-            frames, masks = batch
-            depth = self.depth(points, frames)  # (B, H, W)
-            t = timer.add("depth", t)
-            lifted = self.lift(points, frames, masks, depths=list(depth))
-            t = timer.add("lift", t)
-            for groups in groups_per_frame(lifted, num_frames=len(frames)):
-                merger.push(groups)
-            t = timer.add("merge", t)
-            if seen is not None:
-                seen.observe(points, frames, depth)
-                t = timer.add("score", t)
-        merged = self.merge.refine(merger.finish(superpoints.superpoint), points)
-        t = timer.add("merge", t)
-        voted = self.vote(superpoints.superpoint, merged, superpoints.num_superpoints)
-        t = timer.add("vote", t)
-        post = self.postprocess.run(points, voted.point_group)
-        t = timer.add("postprocess", t)
+    def start(self, scene: Scene | None) -> OVMapBuilder:
+        """The builder of ``scene``'s map (None = a scene that grows with the frames: live
+        mapping without a prior, which passes the points to each ``step``)."""
+        return OVMapBuilder(self, scene)
+
+
+class OVMapBuilder(BuilderBase):
+    """``OVMapPipeline``'s map of one scene, batch by batch: the lift of each batch pushed into
+    the merge tree; ``current()`` / ``finish()`` run the tail (refine → vote → post-process →
+    score) on the tree's groups so far.
+
+    Args:
+        pipeline: the stages.
+        scene: the scene; its superpoints are computed and its depth prepared here. None = no
+            scene yet (live mapping without a prior): ``step`` then takes the points the masks
+            are lifted onto, and the map is made by ``assemble`` on the caller's scene.
+    """
+
+    def __init__(self, pipeline: OVMapPipeline, scene: Scene | None):
+        super().__init__(pipeline.name, scene, pipeline.device)
+        self.pipeline = pipeline
+        self.on_device: Scene | None = None
+        self.superpoints: Superpoints | None = None
+        self.seen: SeenFrames | None = None
+        if scene is not None:
+            self.on_device = scene.to(self.device)  # cloud, mesh, superpoints; not the frames
+            self.superpoints = pipeline.superpoints.run(self.on_device)  # (N,) ids 0..S-1
+            self.lap("superpoints")
+            pipeline.depth.prepare(self.on_device)
+            self.lap("depth")
+        self.merger = pipeline.merge.start()
+        if scene is not None:
+            # frames' visibility, for score.method=detection
+            self.seen = pipeline.score.start(self.on_device.points.shape[0])
+
+    def step(self, frames: list[Frame], masks: list[Masks2D], points: Tensor | None = None) -> None:
+        """Lifts the batch onto the scene's points (or ``points``, the cloud grown so far) and
+        pushes each frame's groups into the tree."""
+        p = self.pipeline
+        if points is None:
+            if self.on_device is None:
+                raise InputError("OVMapBuilder.step without a scene needs the points")
+            points = self.on_device.points
+        depth = p.depth(points, frames)  # (B, H, W)
+        self.lap("depth")
+        lifted = p.lift(points, frames, masks, depths=list(depth))
+        self.lap("lift")
+        for groups in groups_per_frame(lifted, num_frames=len(frames)):
+            self.merger.push(groups)
+        self.lap("merge")
+        if self.seen is not None:
+            self.seen.observe(points, frames, depth)
+            self.lap("score")
+
+    def assemble(
+        self, points: Tensor, superpoints: Superpoints, groups: Groups
+    ) -> tuple[PipelineTrace, BestView]:
+        """The tail on the tree's ``groups`` over ``points`` and their ``superpoints``: the
+        records and the instances' best views with their confidences."""
+        p = self.pipeline
+        merged = p.merge.refine(groups, points)
+        self.lap("merge")
+        voted = p.vote(superpoints.superpoint, merged, superpoints.num_superpoints)
+        self.lap("vote")
+        post = p.postprocess.run(points, voted.point_group)
+        self.lap("postprocess")
         # Each instance is a piece of one group: it inherits that group's best view and support.
         best = merged.best.take(post.source)
-        scores = self.score(
+        scores = p.score(
             post.point_instance,
             best,
             superpoints.superpoint,
             voted.support,
-            seen,
+            self.seen,
             merged.group_points(post.source),
         )
-        timer.add("score", t)
-        self.trace = PipelineTrace(superpoints, merged, voted, post)
+        self.lap("score")
+        trace = PipelineTrace(superpoints, merged, voted, post)
+        return trace, best._replace(score=scores.to(best.score.device))
+
+    def _scene_superpoints(self) -> Superpoints:
+        if self.on_device is None or self.superpoints is None:
+            raise InputError(
+                "OVMapBuilder without a scene has no map of its own; live mapping makes its "
+                "maps with assemble on the grown cloud or mesh"
+            )
+        return self.superpoints
+
+    def _map(self, groups: Groups) -> InstanceMap:
+        assert self.on_device is not None and self.superpoints is not None
+        trace, best = self.assemble(self.on_device.points, self.superpoints, groups)
+        self.pipeline.trace = trace
         return instance_map(
-            scene,
-            post.point_instance,
-            best._replace(score=scores.to(best.score.device)),
-            {
-                "pipeline": self.name,
-                "num_frames": len(scene.frames),
-                "num_groups": merged.num_groups,
-                "num_superpoints": superpoints.num_superpoints,
-                "device": str(device),
-                "stage_seconds": {k_: round(v, 4) for k_, v in timer.seconds.items()},
-            },
+            self.scene,
+            trace.post.point_instance,
+            best,
+            self.provenance(
+                num_groups=trace.merged.num_groups,
+                num_superpoints=self.superpoints.num_superpoints,
+            ),
         )
 
+    def current(self) -> InstanceMap:
+        """The map of the frames stepped so far (the stream stays open)."""
+        superpoints = self._scene_superpoints()
+        return self._map(self.merger.current(superpoints.superpoint))
 
-class SAM3DPipeline:
+    def finish(self) -> InstanceMap:
+        """The scene's map; the tree is reset."""
+        superpoints = self._scene_superpoints()
+        return self._map(self.merger.finish(superpoints.superpoint))
+
+
+class SAM3DPipeline(StreamingPipeline):
     """SAM3D as released (Pointcept/SegmentAnything3D): frame clouds → pairwise tree → scene.
 
     Each frame's depth (``depth=raw`` for SAM3D as released) and its masks on the depth grid
@@ -441,72 +602,71 @@ class SAM3DPipeline:
                 "makes every point its own; use superpoints=felzenszwalb or precomputed "
                 "(experiment=baseline_sam3d_ensemble)"
             )
-        if isinstance(batch_size, bool) or not isinstance(batch_size, int) or batch_size < 1:
-            raise InputError(f"pipeline.batch_size must be an int >= 1; got {batch_size!r}")
         self.depth = depth
         self.merge = merge
         self.superpoints = superpoints
-        self.batch_size = batch_size
+        self.batch_size = _check_batch_size(batch_size)
         self.log_every = log_every
         self.device = device
 
-    def run(self, scene: Scene, segmenter: Segmenter) -> InstanceMap:
-        """Builds the instance map of ``scene`` with masks from ``segmenter``."""
-        timer = StageTimer()
-        t = time.perf_counter()
-        device = resolve_device(self.device)
-        on_device = scene.to(device)
-        points = on_device.points
-        superpoints = self.superpoints.run(on_device) if self.merge.ensemble else None
-        t = timer.add("superpoints", t)
-        self.depth.prepare(on_device)
-        t = timer.add("depth", t)
-        merger = self.merge.start()
-        batches = iter_frame_batches(scene, segmenter, self.batch_size, self.log_every, device)
-        while True:
-            batch = next(batches, None)
-            t = timer.add("load+segment", t)
-            if batch is None:
-                break
-            frames, masks = batch
-            depth = self.depth(points, frames)  # (B, H, W)
-            t = timer.add("depth", t)
-            labels = torch.stack([labels_on_depth_grid(m, f) for m, f in zip(masks, frames)])
-            K = torch.stack([f.K for f in frames]).to(device)  # the op works in float64
-            c2w = torch.stack([f.cam_to_world for f in frames]).to(device)
-            clouds = self.merge.frame_clouds(depth, labels.to(device), K, c2w)
-            t = timer.add("frame_clouds", t)
-            for b in range(len(frames)):
-                cloud = clouds.cloud(b)
-                if cloud.num_points:  # the release leaves frames without points out of the tree
-                    merger.push(cloud)
-            t = timer.add("merge", t)
-        num_clouds = merger.num_clouds
+    def start(self, scene: Scene) -> SAM3DBuilder:
+        """The builder of ``scene``'s map."""
+        return SAM3DBuilder(self, scene)
+
+
+class SAM3DBuilder(BuilderBase):
+    """``SAM3DPipeline``'s map of one scene: each batch's frame clouds pushed into its tree."""
+
+    def __init__(self, pipeline: SAM3DPipeline, scene: Scene):
+        super().__init__(pipeline.name, scene, pipeline.device)
+        self.pipeline = pipeline
+        on_device = scene.to(self.device)
+        self.points = on_device.points
+        ensemble = pipeline.merge.ensemble
+        self.superpoints = pipeline.superpoints.run(on_device) if ensemble else None
+        self.lap("superpoints")
+        pipeline.depth.prepare(on_device)
+        self.lap("depth")
+        self.merger = pipeline.merge.start()
+
+    def step(self, frames: list[Frame], masks: list[Masks2D]) -> None:
+        p, device = self.pipeline, self.device
+        depth = p.depth(self.points, frames)  # (B, H, W)
+        self.lap("depth")
+        labels = torch.stack([labels_on_depth_grid(m, f) for m, f in zip(masks, frames)])
+        K = torch.stack([f.K for f in frames]).to(device)  # the op works in float64
+        c2w = torch.stack([f.cam_to_world for f in frames]).to(device)
+        clouds = p.merge.frame_clouds(depth, labels.to(device), K, c2w)
+        self.lap("frame_clouds")
+        for b in range(len(frames)):
+            cloud = clouds.cloud(b)
+            if cloud.num_points:  # the release leaves frames without points out of the tree
+                self.merger.push(cloud)
+        self.lap("merge")
+
+    def finish(self) -> InstanceMap:
+        num_clouds = self.merger.num_clouds
         if num_clouds == 0:
-            raise InputError(f"scene {scene.name}: no frame gave SAM3D a point")
-        merged = merger.finish()
-        t = timer.add("merge", t)
-        superpoint = superpoints.superpoint if superpoints is not None else None  # (N,)
-        point_instance = self.merge.finish(merged, points, superpoint).cpu()  # (N,)
-        timer.add("transfer", t)
+            raise InputError(f"scene {self.scene.name}: no frame gave SAM3D a point")
+        merged = self.merger.finish()
+        self.lap("merge")
+        sp = self.superpoints.superpoint if self.superpoints is not None else None  # (N,)
+        point_instance = self.pipeline.merge.finish(merged, self.points, sp).cpu()  # (N,)
+        self.lap("transfer")
         k = int(point_instance.max()) + 1 if point_instance.numel() else 0
         return instance_map(
-            scene,
+            self.scene,
             point_instance,
             no_best_view(k),  # SAM3D has no scores and no best view
-            {
-                "pipeline": self.name,
-                "num_frames": len(scene.frames),
-                "num_frame_clouds": num_clouds,
-                "num_merged_points": merged.num_points,
-                "ensemble": self.merge.ensemble,
-                "device": str(device),
-                "stage_seconds": {k_: round(v, 4) for k_, v in timer.seconds.items()},
-            },
+            self.provenance(
+                num_frame_clouds=num_clouds,
+                num_merged_points=merged.num_points,
+                ensemble=self.pipeline.merge.ensemble,
+            ),
         )
 
 
-class MaskClusteringPipeline:
+class MaskClusteringPipeline(StreamingPipeline):
     """MaskClustering as released (``PKU-EPIC/MaskClustering``, CVPR 2024): every frame's 2D
     masks back-projected with the depth and claimed on the scene points by its ball query,
     clustered by view consensus over all frames at once, split, point-filtered and cleaned
@@ -543,40 +703,44 @@ class MaskClusteringPipeline:
                 f"merge=maskclustering; got {type(merge).__name__} "
                 "(use experiment=baseline_maskclustering)"
             )
-        if isinstance(batch_size, bool) or not isinstance(batch_size, int) or batch_size < 1:
-            raise InputError(f"pipeline.batch_size must be an int >= 1; got {batch_size!r}")
         self.depth = depth
         self.merge = merge
-        self.batch_size = batch_size
+        self.batch_size = _check_batch_size(batch_size)
         self.log_every = log_every
         self.device = device
         self.trace: MaskClusteringResult | None = None
 
-    def run(self, scene: Scene, segmenter: Segmenter) -> InstanceMap:
-        """Builds the instance map of ``scene`` with masks from ``segmenter``."""
-        timer = StageTimer()
-        t = time.perf_counter()
-        device = resolve_device(self.device)
-        on_device = scene.to(device)
-        self.depth.prepare(on_device)
-        grid = self.merge.prepare(scene.points)
-        t = timer.add("depth", t)
-        batches = iter_frame_batches(scene, segmenter, self.batch_size, self.log_every, device)
-        while True:
-            batch = next(batches, None)
-            t = timer.add("load+segment", t)
-            if batch is None:
-                break
-            frames, masks = batch
-            depth = self.depth(on_device.points, frames)  # (B, H, W)
-            t = timer.add("depth", t)
-            for b, (frame, m) in enumerate(zip(frames, masks)):
-                labels = self.merge.depth_labels(m, frame)
-                self.merge.add(grid, labels, depth[b], frame.K, frame.cam_to_world, frame.index)
-            t = timer.add("backproject", t)
-        result = self.merge.finish(scene.points)
-        timer.add("cluster+postprocess", t)
-        self.trace = result
+    def start(self, scene: Scene) -> MaskClusteringBuilder:
+        """The builder of ``scene``'s map."""
+        return MaskClusteringBuilder(self, scene)
+
+
+class MaskClusteringBuilder(BuilderBase):
+    """``MaskClusteringPipeline``'s map of one scene: every frame's masks back-projected as it
+    comes, clustered over all of them at ``finish``."""
+
+    def __init__(self, pipeline: MaskClusteringPipeline, scene: Scene):
+        super().__init__(pipeline.name, scene, pipeline.device)
+        self.pipeline = pipeline
+        self.on_device = scene.to(self.device)
+        pipeline.depth.prepare(self.on_device)
+        self.grid = pipeline.merge.prepare(scene.points)
+        self.lap("depth")
+
+    def step(self, frames: list[Frame], masks: list[Masks2D]) -> None:
+        merge = self.pipeline.merge
+        depth = self.pipeline.depth(self.on_device.points, frames)  # (B, H, W)
+        self.lap("depth")
+        for b, (frame, m) in enumerate(zip(frames, masks)):
+            labels = merge.depth_labels(m, frame)
+            merge.add(self.grid, labels, depth[b], frame.K, frame.cam_to_world, frame.index)
+        self.lap("backproject")
+
+    def finish(self) -> InstanceMap:
+        scene = self.scene
+        result = self.pipeline.merge.finish(scene.points)
+        self.lap("cluster+postprocess")
+        self.pipeline.trace = result
         n = scene.num_points
         k = len(result.objects)
         point_instance = torch.full((n,), -1, dtype=torch.int64)
@@ -592,21 +756,17 @@ class MaskClusteringPipeline:
             scene,
             point_instance,
             no_best_view(k),
-            {
-                "pipeline": self.name,
-                "num_frames": len(scene.frames),
-                "num_masks": result.num_masks,
-                "num_undersegmented": result.num_undersegmented,
-                "num_clusters": len(result.nodes),
-                "num_objects": k,
-                "points_in_several_objects": in_several,
+            self.provenance(
+                num_masks=result.num_masks,
+                num_undersegmented=result.num_undersegmented,
+                num_clusters=len(result.nodes),
+                num_objects=k,
+                points_in_several_objects=in_several,
                 # each object's 5 masks of highest coverage (its features' views: the
                 # release's find_represent_mask), as [frame index, 2D mask id, coverage]
-                "representative_masks": [
+                representative_masks=[
                     [[int(f), int(m), round(float(c), 6)] for f, m, c in representative(masks)]
                     for masks in result.object_masks
                 ],
-                "device": str(device),
-                "stage_seconds": {k_: round(v, 4) for k_, v in timer.seconds.items()},
-            },
+            ),
         )

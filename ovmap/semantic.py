@@ -116,7 +116,7 @@ def classify_instances(
 def semantic_scores(instance: Tensor, similarity: Tensor, how: str = "instance") -> Tensor:
     """(K,) float32 the score each instance's semantic prediction is ranked by.
 
-    - ``instance``: the map's own score (``score=``), whatever the class: the ranking of the
+    - ``instance``: the map's own score (``score.method``), whatever the class: the ranking of the
       class-agnostic table, reused.
     - ``similarity``: the cosine similarity of its class's prompt (OpenMask3D's released
       ``compute_classes_per_mask``; its evaluation script itself scores every mask 1.0).

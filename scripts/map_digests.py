@@ -33,9 +33,12 @@ RUNS: list[tuple[str, list[str]]] = [
     *[("tiny", v) for v in PIPELINE_VARIANTS if "superpoints=precomputed" not in v],
     ("default", []),
     ("default", ["lift=unproject"]),
+    ("tiny", ["experiment=ovmap_plus_consensus"]),
+    ("tiny", ["experiment=baseline_maskclustering"]),
 ]
 """(preset, overrides on top of ``experiment=ovmap_paper``) of every map digested: every device
-variant but ``superpoints=precomputed`` (synthetic scenes carry no segs.json)."""
+variant but ``superpoints=precomputed`` (synthetic scenes carry no segs.json), MaskClustering's
+view-consensus merge inside OV-MAP and MaskClustering as released."""
 
 ARRAYS = ("point_instance", "scores", "best_view", "best_label")
 

@@ -47,5 +47,5 @@ $PIP install -q --upgrade pip
 $VENV/bin/python -c "import torch_scatter" 2>/dev/null \
   || { echo "setup: building torch-scatter (about 6.5 min the first time)"; \
        $PIP install -q torch-scatter --no-build-isolation; }
-$PIP install -q -e '.[dev]'
+$PIP install -q -e '.[live,view,sam,dev]'
 $VENV/bin/python -c "import ovmap, eval, open3d, kornia, open_clip, torch_scatter; print('setup: ok')"

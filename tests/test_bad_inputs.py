@@ -1,4 +1,4 @@
-"""The bad-input matrix (issue 11): what a new user can get wrong, one row each, against
+"""The bad-input matrix: what a new user can get wrong, one row each, against
 `ovmap` (ScanNet, own-folder and Replica layouts, config values, run folders), `ovmap-eval` and
 `ovmap-query`.
 
@@ -13,7 +13,7 @@ tool. A row expects one of:
   not a raw ``UserWarning``);
 - ``ok``: the input is fine (or a run folder is repaired on rerun): exit 0 plus the row's check.
 
-Rows state the target behaviour of issue 11; the tests print the matrix's counts at the end of
+Rows state the target behaviour; the tests print the matrix's counts at the end of
 the session (``tests/conftest.py``). ``ovmap`` runs in-process (``ovmap.run.main`` with
 ``sys.argv`` patched, output captured at the file descriptors, warnings shown as the interpreter
 shows them); ``test_console_script_agrees`` reruns a few rows through the real console scripts.

@@ -135,3 +135,28 @@ def test_help_lists_each_groups_real_options_only(scripts):
     assert "_schema" not in out
     groups = sorted(p.name for p in Path(CONF_DIR).iterdir() if p.is_dir())
     assert _help_groups(out) == {g: _options(g) for g in groups}
+
+
+def test_option_files_hold_only_what_differs_from_the_signature():
+    # A setting is declared once, in its constructor's signature (the schema): an option file
+    # that restates a default would keep it when the signature changes.
+    import re
+
+    import yaml
+    from hydra.core.config_store import ConfigStore
+
+    store = ConfigStore.instance()
+    repeated = []
+    for path in sorted(Path(CONF_DIR).glob("*/*.yaml")):
+        text = path.read_text()
+        schema = re.search(r"- /(\w+_schema)@_here_", text)
+        if schema is None:
+            continue
+        defaults = OmegaConf.to_container(store.load(f"{schema.group(1)}.yaml").node)
+        values = yaml.safe_load(text) or {}
+        repeated += [
+            f"{path.relative_to(CONF_DIR)}: {key}"
+            for key, value in values.items()
+            if key != "defaults" and key in defaults and defaults[key] == value
+        ]
+    assert not repeated, "option files restating the signature's default:\n" + "\n".join(repeated)

@@ -1,4 +1,4 @@
-"""LiveMapper (issue 14, prior-cloud mode): frames one at a time give the offline map exactly."""
+"""LiveMapper with a prior: frames one at a time give the offline map exactly."""
 
 import dataclasses
 
@@ -18,7 +18,7 @@ register_configs()
 
 def _cfg(*overrides):
     with initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):
-        # the framework's default pipeline (what experiment=ovmap_paper was before issue 27)
+        # the framework's default pipeline (projection lift, OR 0.3, DBSCAN post-processing)
         return compose("config", ["dataset.preset=tiny", *overrides])
 
 
@@ -33,7 +33,7 @@ def _same(a, b):
     [
         [],
         ["merge.rule=min_ratio", "merge.threshold=0.5"],
-        ["merge=consensus", "merge.evidence=superpoint", "score=support_retention"],
+        ["merge=consensus", "merge.evidence=superpoint", "score.method=support_retention"],
     ],
 )
 def test_live_map_equals_the_offline_map_of_the_same_frames(overrides):

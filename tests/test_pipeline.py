@@ -21,7 +21,7 @@ register_configs()
 
 def _cfg(*overrides):
     with initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):
-        # the framework's default pipeline (what experiment=ovmap_paper was before issue 27)
+        # the framework's default pipeline (projection lift, OR 0.3, DBSCAN post-processing)
         return compose("config", ["dataset.preset=tiny", *overrides])
 
 
@@ -237,3 +237,62 @@ def test_lazy_colour_moves_with_the_frame():
             0,
             rgb_K=torch.eye(3),
         ).rgb
+
+
+@pytest.mark.parametrize(
+    "overrides",
+    [[], ["experiment=baseline_sam3d"], ["experiment=frame_baseline"]],
+    ids=["ovmap", "sam3d", "frame_baseline"],
+)
+def test_run_is_the_builder_driven_over_the_batches(tiny_scene, overrides):
+    # consistency: run() and a caller's own loop over start / step / finish give one map
+    from ovmap.pipeline import drive, iter_frame_batches
+
+    cfg = _cfg(*overrides)
+    want = instantiate(cfg.pipeline).run(tiny_scene, instantiate(cfg.segmenter))
+    pipeline, segmenter = instantiate(cfg.pipeline), instantiate(cfg.segmenter)
+    builder = pipeline.start(tiny_scene)
+    for frames, masks in iter_frame_batches(tiny_scene, segmenter, 3, device=builder.device):
+        builder.step(frames, masks)
+    got = builder.finish()
+    assert torch.equal(got.point_instance, want.point_instance)
+    assert torch.equal(got.scores, want.scores) and torch.equal(got.best_view, want.best_view)
+    assert set(got.provenance) == set(want.provenance)
+    assert set(got.provenance["stage_seconds"]) <= set(want.provenance["stage_seconds"]) | {
+        "load+segment"
+    }
+    again = drive(pipeline.start(tiny_scene), iter_frame_batches(tiny_scene, segmenter, 8))
+    assert torch.equal(again.point_instance, want.point_instance)
+
+
+def test_builder_current_is_the_map_of_the_frames_so_far(tiny_scene):
+    # consistency: OVMapBuilder.current() after k frames is the finished map of those k frames
+    cfg = _cfg()
+    pipeline, segmenter = instantiate(cfg.pipeline), instantiate(cfg.segmenter)
+    first = dataclasses.replace(
+        tiny_scene, frames=ListFrameSource([tiny_scene.frames[i] for i in range(3)])
+    )
+    want = pipeline.run(first, segmenter)
+    builder = pipeline.start(tiny_scene)
+    segmenter.prepare(tiny_scene)
+    frames = [tiny_scene.frames[i] for i in range(3)]
+    builder.step(frames, [segmenter(f) for f in frames])
+    now = builder.current()
+    assert torch.equal(now.point_instance, want.point_instance)
+    assert torch.equal(now.scores, want.scores)
+    assert pipeline.trace is not None and pipeline.trace.post.point_instance is now.point_instance
+    frames = [tiny_scene.frames[i] for i in range(3, len(tiny_scene.frames))]
+    builder.step(frames, [segmenter(f) for f in frames])
+    full = instantiate(cfg.pipeline).run(tiny_scene, instantiate(cfg.segmenter))
+    assert torch.equal(builder.finish().point_instance, full.point_instance)
+
+
+def test_builder_without_a_scene_needs_the_points(tiny_scene):
+    pipeline = instantiate(_cfg().pipeline)
+    builder = pipeline.start(None)
+    with pytest.raises(InputError, match="needs the points"):
+        builder.step([], [])
+    with pytest.raises(InputError, match="assemble"):
+        builder.current()
+    with pytest.raises(InputError, match="assemble"):
+        builder.finish()

@@ -1,4 +1,4 @@
-"""Configs read back from maps and run folders are data, never code (issue 25, item 1).
+"""Configs read back from maps and run folders are data, never code.
 
 A crafted map whose config chains ``_target_``s (``pathlib.Path.write_text`` ran a shell command
 through the viewer's Hydra ``instantiate`` before) is refused, naming the file, by every reader:

@@ -4,9 +4,6 @@ defaults:
   - /dataset_scannet_schema@_here_
   - _self_
 root: ${oc.env:SCANNET_ROOT,data/scannet}
-scenes: null  # or [scene0011_00, ...]; given, it wins over split
+# scenes: or [scene0011_00, ...]; given, it wins over split
 split: val
-frame_stride: 10  # OV-MAP: every 10th frame
-max_frames: null
-load_gt: true
-depth_scale: 1000.0
+# frame_stride: OV-MAP: every 10th frame

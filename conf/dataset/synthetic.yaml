@@ -4,15 +4,13 @@
 defaults:
   - /dataset_synthetic_schema@_here_
   - _self_
-preset: default
-seeds: [0]
 preset_overrides: {}
-# reconstructed (the default since issue 26): the mesh a scan has, TSDF-fused from the frames'
+# reconstructed (the default): the mesh a scan has, TSDF-fused from the frames'
 # raw depth (2 cm voxels, only observed surfaces, touching objects one surface; fused with the preset's fuse_drift, 2 cm in
 # `scannet`), GT aggregated over its Segmentator segments (kThresh 0.01, segMinVerts 20), which
 # also come as the scene's superpoints (superpoints=precomputed). Frames are the same either way.
-# exact: every object's complete gridded primitives (surfaces no frame sees included), the
-# default before issue 26 (make_synthetic_scene's own default stays exact).
+# exact: every object's complete gridded primitives (surfaces no frame sees included;
+# make_synthetic_scene's own default).
 mesh: reconstructed
 artefacts:
   reflective_holes: true

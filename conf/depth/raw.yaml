@@ -4,4 +4,3 @@ defaults:
   - /depth_schema@_here_
   - _self_
 mode: raw
-cache_dir: null

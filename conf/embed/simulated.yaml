@@ -25,19 +25,18 @@ encoder:
   seed: 0
   gt_radius: 0.05  # frames without instance images: a depth pixel takes the nearest GT point's id within it
   device: ${device}
-views: best  # best (the paper) | topk (the released code / OpenMask3D) | masks (MaskClustering's)
+# views: best (the paper) | topk (the released code / OpenMask3D) | masks (MaskClustering's)
 # views=best only: mask_box = box of the best 2D mask (the paper's "crops corresponding to the g mask
 # area") | mask_box_masked = that box, pixels outside the mask black | points = box of the visible
 # projected points (ovmap's rule before best_label). best_label -1 → the points' box.
-crop: mask_box
-top_k: 5  # views=topk: views per instance (OpenMask3D: 5)
-levels: null  # crops per view, each expanded by int(side·expand)·level; null = best 1 (paper), topk and masks 3
-expand: 0.1  # OpenMask3D's multi_level_expansion_ratio (MaskClustering's too)
-batch_size: 64  # crops per CLIP forward pass
-min_points: 5  # views=best, points' box: visible points it needs (ovmap's)
-depth_tol: 0.25  # views=best, points' box: one-sided occlusion tolerance, metres (ovmap's)
+# top_k: views=topk: views per instance (OpenMask3D: 5)
+# levels: crops per view, each expanded by int(side·expand)·level; null = best 1 (paper), topk and masks 3
+# expand: OpenMask3D's multi_level_expansion_ratio (MaskClustering's too)
+# batch_size: crops per CLIP forward pass
+# min_points: views=best, points' box: visible points it needs (ovmap's)
+# depth_tol: views=best, points' box: one-sided occlusion tolerance, metres (ovmap's)
 # views=topk: |sensor depth − point depth| <= vis_threshold (two-sided, invalid depth = not visible).
-vis_threshold: 0.3  # the OV-MAP release's config; OpenMask3D's own config: 0.2
+# vis_threshold: the OV-MAP release's config; OpenMask3D's own config: 0.2
 # views=topk: SAM masks from the visible pixels (OpenMask3D's run_sam); checkpoint null = no SAM:
 # the box of the visible pixels is cropped (ovmap's fallback, not the release's behaviour).
 sam:
@@ -49,5 +48,5 @@ sam:
   seed: 0  # seeds each view's draws (the release: numpy's unseeded global generator)
   device: ${device}
   random_weights: false  # tests only
-frame_batch: 8  # views=topk: frames projected together (and how long a view waits to be cut)
-preprocess_workers: 0  # threads preprocessing crops while the model encodes (4-8 with a GPU)
+# frame_batch: views=topk: frames projected together (and how long a view waits to be cut)
+# preprocess_workers: threads preprocessing crops while the model encodes (4-8 with a GPU)

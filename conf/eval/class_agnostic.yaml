@@ -3,6 +3,3 @@
 defaults:
   - /eval_schema@_here_
   - _self_
-benchmark: class_agnostic
-base: scannet200
-uniform_scores: true

@@ -4,10 +4,6 @@ defaults:
   - /eval_schema@_here_
   - _self_
 benchmark: scannet200
-base: scannet200
-uniform_scores: true
-template: "a {} in a scene"
 # What a prediction ranks by when uniform_scores=false: instance (the map's score=), similarity
 # (its class's CLIP similarity, OpenMask3D's compute_classes_per_mask) or product (the two
 # multiplied; experiment=ovmap_plus).
-semantic_score: instance

@@ -1,5 +1,5 @@
 # @package _global_
-# ovmap-live without a prior, the map on the grown cloud itself (issue 14's live_no_prior): no
+# ovmap-live without a prior, the map on the grown cloud itself: no
 # mesh beside the cloud, superpoints from the cloud's kNN graph with normals turned towards the
 # sensor, the Segmentator's convexity rule and the colour difference added to each edge's weight
 # (superpoints=felzenszwalb_cloud with the grown cloud's view directions; k_thresh, knn and

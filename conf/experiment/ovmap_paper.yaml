@@ -1,6 +1,6 @@
 # @package _global_
 # OV-MAP as the paper writes it (Kim et al., IROS 2024), and where the paper is silent, as the
-# authors' released code does it (teamROBI/OV-MAP; issue 27) — never this framework's own
+# authors' released code does it (teamROBI/OV-MAP) — never this framework's own
 # choices, which are in experiment=ovmap_plus. Each line says which of the two it follows;
 # docs/fidelity.md has the whole table.
 #   paper    supplemented depth by eq. (1) as written (synthetic where raw is 0 OR synthetic is 0),

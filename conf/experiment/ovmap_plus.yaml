@@ -1,5 +1,5 @@
 # @package _global_
-# OV-MAP plus this framework's own choices beyond the paper and the release (issues 16, 26, 27),
+# OV-MAP plus this framework's own choices beyond the paper and the release,
 # each one a row of docs/fidelity.md marked "ovmap_plus", on top of experiment=ovmap_paper:
 #   - the projection lift: P projected into each frame, a point joins the mask under its pixel
 #     when its depth agrees within 3 cm (lift=projection), in place of the paper's unprojection
@@ -7,20 +7,19 @@
 #     by DBSCAN (postprocess.dbscan_eps=0.1), no kNN-80 smoothing; the tree over every frame
 #     (merge.skip_empty_frames=false), no quarter-voxel refinement, ids by descending score,
 #     equal-weight superpoint edges in stable order;
-#     (these are what experiment=ovmap_paper was before issue 27; their measured effect against
-#     the paper's choices: experiments/README.md, "Issue 27");
+#     (the choices of the framework's default config; their measured effect against the paper's:
+#     experiments/README.md, "Issue 27");
 #   - instances ranked by their support across views, discounted for what is left of a merged
-#     group after voting (score=support_retention: sqrt(views) x vote agreement x
+#     group after voting (score.method=support_retention: sqrt(views) x vote agreement x
 #     sqrt(retention)) instead of 1.0 each;
 #   - semantic predictions ranked by that score times their class's CLIP similarity
 #     (eval.semantic_score=product);
-#   - frames' groups merged at OR > 0.1 (issue 26: with view-consistent mask errors most lost
+#   - frames' groups merged at OR > 0.1 (with view-consistent mask errors most lost
 #     instances are split at the merge; 0.1 gains on held-out scenes with both error models).
 # experiments/scores.py has the table against the paper (and what else was tried).
 defaults:
   - ovmap_paper
   - override /lift: projection
-  - override /score: support_retention
   - _self_
 segmenter:
   id_order: descending
@@ -37,3 +36,5 @@ postprocess:
 eval:
   uniform_scores: false
   semantic_score: product
+score:
+  method: support_retention

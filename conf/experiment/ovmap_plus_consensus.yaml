@@ -4,7 +4,7 @@
 # observations read on its superpoint evidence (merge.evidence=superpoint, beyond the release);
 # lift, superpoint voting, post-processing and the scores as ovmap_plus (not its tree's
 # threshold: there is no tree). experiments/scores.py has the table against ovmap_plus. Not an
-# improvement (issue 26): it gains over ovmap_plus with per-frame mask errors but loses with
+# improvement: it gains over ovmap_plus with per-frame mask errors but loses with
 # view-consistent ones on held-out scenes (it splits and merges more objects at the merge:
 # experiments/README.md); an option for comparison, not a recommendation.
 # Composed from the groups directly (not from ovmap_plus, whose tree keys merge=consensus has not).
@@ -15,7 +15,6 @@ defaults:
   - override /merge: consensus
   - override /superpoints: felzenszwalb
   - override /postprocess: default
-  - override /score: support_retention
   - _self_
 depth:
   rule: paper
@@ -26,3 +25,5 @@ postprocess:
 eval:
   uniform_scores: false
   semantic_score: product
+score:
+  method: support_retention

@@ -7,30 +7,21 @@
 defaults:
   - /lift_unproject_schema@_here_
   - _self_
-radius: 0.03
-alpha: 1.0
-beta: 1.0
-min_points: 1
-voxel_size: null  # off; the released code: 0.03 (one point per voxel, the first pixel)
-smooth_k: 0  # off; the released code: 20 (the point itself left out, unlabelled neighbours ignored)
-drop_unlabelled: false  # the released cleanup keeps labelled points only
-dbscan: false  # the released per-mask filter (settings below; they only matter when true)
-dbscan_eps: 0.1
-dbscan_min_samples: 5
-dbscan_min_points: 50  # a mask needs more points than this (the released Replica branch: 8)
-dbscan_max_median_z: 2.5  # metres; null = no cut
-dbscan_median_of: world_z  # world_z (the released code: height on ScanNet) | depth (camera z)
-dbscan_min_fraction: 0.6  # pieces under this fraction of the mask's largest piece are dropped
-dbscan_fraction_scope: mask  # mask | frame (the released bug: the frame's first mask sets the cut)
-dbscan_noise_as_label: true  # the released code: noise can set the cut and is kept when largest
-dbscan_small_eps: null  # the released code: 0.5 for masks of <= 30 points (Replica branch only)
+# voxel_size: off; the released code: 0.03 (one point per voxel, the first pixel)
+# smooth_k: off; the released code: 20 (the point itself left out, unlabelled neighbours ignored)
+# drop_unlabelled: the released cleanup keeps labelled points only
+# dbscan: the released per-mask filter (settings below; they only matter when true)
+# dbscan_min_points: a mask needs more points than this (the released Replica branch: 8)
+# dbscan_max_median_z: metres; null = no cut
+# dbscan_median_of: world_z (the released code: height on ScanNet) | depth (camera z)
+# dbscan_min_fraction: pieces under this fraction of the mask's largest piece are dropped
+# dbscan_fraction_scope: mask | frame (the released bug: the frame's first mask sets the cut)
+# dbscan_noise_as_label: the released code: noise can set the cut and is kept when largest
+# dbscan_small_eps: the released code: 0.5 for masks of <= 30 points (Replica branch only)
 # precision: float32 = ours (tensor ops on the frames' float32 values); float64 = the released
 # code's arithmetic (numpy float64 unprojection (u - cx) * d / fx, np.dot with the pose; the
 # attach then takes the points as float32, as its GPU kNN). depth_scale (with float64): the
 # depth images' units per metre (ScanNet 1000) so the depth is re-read as the release divides
 # its uint16 PNG (d / 1000.0); null = as given (lift=unproject_released: float64).
-precision: float32
-depth_scale: null
 # voxel_order: the order of a frame's voxelized points: pixel (ours) or hash (the released
 # Voxelize's: ascending FNV hash of the voxel, which decides DBSCAN's border points in the filter).
-voxel_order: pixel

@@ -14,11 +14,4 @@
 defaults:
   - /merge_consensus_schema@_here_
   - _self_
-visible_threshold: 0.3
-contained_threshold: 0.8
-undersegment_threshold: 0.3
-consensus_threshold: 0.9
-disappear_points: 500  # hard-coded in the release
-refine_voxel: null
-skip_empty_frames: false
-evidence: all
+# disappear_points: hard-coded in the release

@@ -5,20 +5,18 @@
 defaults:
   - /merge_maskclustering_schema@_here_
   - _self_
-visible_threshold: 0.3  # share of a mask's points a frame labels to see it
-contained_threshold: 0.8  # share one mask of a frame holds to contain it (>)
-undersegment_threshold: 0.3  # share of its views a mask may be split in (>)
-consensus_threshold: 0.9  # view consensus rate that joins two clusters (ScanNet++: 1)
-disappear_points: 500  # labelled points that see a mask regardless (hard-coded)
-point_filter: 0.5  # detection ratio a point must exceed (OVIR-3D's)
-coverage: 0.3  # share of a mask's points that must claim a scene point
-radius: 0.03  # metres: ball query and the mask's voxel down-sample
-few_points: 25  # fewest points a mask keeps, before and after down-sampling
-depth_trunc: 20.0  # metres
-overlap: 0.8  # share inside another that drops an object
+# visible_threshold: share of a mask's points a frame labels to see it
+# contained_threshold: share one mask of a frame holds to contain it (>)
+# undersegment_threshold: share of its views a mask may be split in (>)
+# consensus_threshold: view consensus rate that joins two clusters (ScanNet++: 1)
+# disappear_points: labelled points that see a mask regardless (hard-coded)
+# point_filter: detection ratio a point must exceed (OVIR-3D's)
+# coverage: share of a mask's points that must claim a scene point
+# radius: metres: ball query and the mask's voxel down-sample
+# few_points: fewest points a mask keeps, before and after down-sampling
+# depth_trunc: metres
+# overlap: share inside another that drops an object
 # depth_scale: the float32 depth re-read as the release divides its uint16 PNGs (d / 1000.0, float64);
 # null = as given.
-depth_scale: 1000.0
 # mask_grid: released (OpenCV nearest resize of the colour-grid mask to the depth size, the
 # release's) or intrinsics (through both intrinsics, pixel centres: ovmap's lift).
-mask_grid: released

@@ -3,5 +3,3 @@ defaults:
   - /merge_schema@_here_
   - _self_
 rule: none
-threshold: null
-refine_voxel: null

@@ -6,8 +6,5 @@
 defaults:
   - /merge_schema@_here_
   - _self_
-rule: ovmap
 threshold: 0.3  # the released evaluation setting; its build script used 0.2 (with compare: ge)
-compare: gt
-refine_voxel: null
-skip_empty_frames: false  # true = frames without groups leave the pairing (the released code)
+# skip_empty_frames: true = frames without groups leave the pairing (the released code)

@@ -10,14 +10,10 @@
 defaults:
   - /merge_sam3d_schema@_here_
   - _self_
-voxel_size: 0.05  # metres, frame and merged clouds
-match_radius: 1.5  # in voxels (7.5 cm)
-ratio: 0.5  # overlap / min(|a|,|b|)
-min_group_points: 50  # the release's th
-transfer_radius: 0.6  # metres, merged cloud → scene points
-ensemble: false
-ensemble_min_points: 20
-ensemble_ratio: 0.5
+# voxel_size: metres, frame and merged clouds
+# match_radius: in voxels (7.5 cm)
+# ratio: overlap / min(|a|,|b|)
+# min_group_points: the release's th
+# transfer_radius: metres, merged cloud → scene points
 # depth_scale: the depth images' units per metre (ScanNet 1000) so the float32 depth is re-read as the
 # release divides its uint16 PNG (d / 1000.0, float64); null = as given. experiment=baseline_sam3d: 1000.
-depth_scale: null

@@ -8,6 +8,4 @@ defaults:
   - _self_
 depth: ${depth}
 merge: ${merge}
-batch_size: 8
-log_every: 50
 device: ${device}  # cpu | cuda | cuda:<i> | auto (the depth stage; the rest runs on the CPU)

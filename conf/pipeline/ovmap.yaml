@@ -9,6 +9,4 @@ superpoints: ${superpoints}
 vote: ${vote}
 postprocess: ${postprocess}
 score: ${score}
-batch_size: 8
-log_every: 50
 device: ${device}  # cpu | cuda | cuda:<i> | auto

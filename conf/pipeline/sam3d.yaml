@@ -7,6 +7,4 @@ defaults:
 depth: ${depth}
 merge: ${merge}
 superpoints: ${superpoints}  # used only with merge.ensemble=true
-batch_size: 8
-log_every: 50
 device: ${device}  # cpu | cuda | cuda:<i> | auto

@@ -4,13 +4,7 @@
 defaults:
   - /segmenter_precomputed_schema@_here_
   - _self_
-root: null
-folder: masks2d
-min_score: 0.0
 # The released OV-MAP code drops masks with > 70 % of their pixels in a 2 % image border
 # (border_frac: 0.02) and keeps CropFormer masks scoring >= 0.7 (min_score: 0.7); off here.
-border_frac: 0.0
-max_border_ratio: 0.7
 # id_order: descending = id 1 the highest score (ours); ascending = id 1 the lowest, as the
 # released OV-MAP code numbers CropFormer masks (experiment=ovmap_reference sets it).
-id_order: descending

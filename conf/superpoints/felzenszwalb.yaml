@@ -3,9 +3,5 @@
 defaults:
   - /superpoints_schema@_here_
   - _self_
-method: felzenszwalb
-k_thresh: 0.05
-seg_min_verts: 20
 # Order of edges of exactly equal weight: stable (face order) or std_sort (libstdc++'s
 # std::sort, the order of the Segmentator binary built with g++).
-tie_order: stable

@@ -5,7 +5,4 @@ defaults:
   - /superpoints_schema@_here_
   - _self_
 method: felzenszwalb_cloud
-k_thresh: 0.05
-seg_min_verts: 20
-knn: 16
-colour_weight: 0.0  # > 0 adds the colour difference to each edge's weight (live_no_prior: 0.5)
+# colour_weight: > 0 adds the colour difference to each edge's weight (live_no_prior: 0.5)

@@ -1,5 +1,5 @@
 # @package _global_
-# The merge's OR threshold against the instance confidence (issue 16), ranked by the evaluator:
+# The merge's OR threshold against the instance confidence (score=), ranked by the evaluator:
 #   `ovmap experiment=ovmap_paper sweep=merge_threshold_score`.
 eval:
   uniform_scores: false
@@ -8,4 +8,4 @@ hydra:
   sweeper:
     params:
       merge.threshold: 0.2,0.3,0.4,0.5
-      score: uniform,eq5,views,support,support_retention
+      score.method: uniform,eq5,views,support,support_retention

@@ -1,5 +1,5 @@
 # @package _global_
-# Every instance confidence (issue 16), ranked by the evaluator:
+# Every instance confidence (score=), ranked by the evaluator:
 #   `ovmap experiment=ovmap_paper sweep=score` (experiments/scores.py scores them all from one run
 #   per scene instead).
 eval:
@@ -8,4 +8,4 @@ hydra:
   mode: MULTIRUN
   sweeper:
     params:
-      score: uniform,eq5,detection,confidence,agreement,views,support,retention,support_retention
+      score.method: uniform,eq5,detection,confidence,agreement,views,support,retention,support_retention

@@ -6,16 +6,15 @@
 defaults:
   - /viz_rerun_schema@_here_
   - _self_
-path: live.rrd  # the .rrd written (its folder must exist; relative = to the working folder); null = none
-connect: null  # URL of a running viewer (rerun+http://host:9876/relay)
-spawn: false  # start a viewer on port 9876 and stream to it
-app_id: ovmap-live
-image_stride: 1  # log the images of every n-th frame (poses and trajectory every frame)
-downscale: 1  # keep every n-th pixel of the images (intrinsics scaled to match)
-max_points: 200000  # points of the instance cloud per snapshot (a fixed seeded subset); null = all
-show_unassigned: true  # points without an instance, grey, at world/map/unassigned
-point_radius: 0.01  # metres; negative = UI points
-image_plane_distance: 0.2  # metres from the camera at which the viewer draws the image
-up: "+z"  # the world's up axis: +z (ScanNet, Replica, synthetic) | -y | ...
-max_trajectory: 2000  # camera centres kept in world/trajectory (older ones thinned)
-flush_timeout: 10.0  # seconds close() waits for a viewer; the file is written regardless
+# path: the .rrd written (its folder must exist; relative = to the working folder); null = none
+# connect: URL of a running viewer (rerun+http://host:9876/relay)
+# spawn: start a viewer on port 9876 and stream to it
+# image_stride: log the images of every n-th frame (poses and trajectory every frame)
+# downscale: keep every n-th pixel of the images (intrinsics scaled to match)
+# max_points: points of the instance cloud per snapshot (a fixed seeded subset); null = all
+# show_unassigned: points without an instance, grey, at world/map/unassigned
+# point_radius: metres; negative = UI points
+# image_plane_distance: metres from the camera at which the viewer draws the image
+# up: the world's up axis: +z (ScanNet, Replica, synthetic) | -y | ...
+# max_trajectory: camera centres kept in world/trajectory (older ones thinned)
+# flush_timeout: seconds close() waits for a viewer; the file is written regardless

@@ -64,6 +64,7 @@ from ovmap.data.ros_tf import BODY_TO_OPTICAL, PoseTrack, TfTree
 from ovmap.data.tsdf_cache import cached_tsdf_mesh
 from ovmap.data.types import Frame, FrameSource, LazyImage, Scene, SceneStream
 from ovmap.errors import InputError
+from ovmap.utils.extras import require
 
 log = logging.getLogger(__name__)
 
@@ -169,8 +170,9 @@ class _Bag:
     """One open bag; reads are serialised by a lock (the readers keep a file position)."""
 
     def __init__(self, path: Path):
-        from rosbags.highlevel import AnyReader
-        from rosbags.typesys import Stores, get_typestore
+        AnyReader = require("rosbags.highlevel", "dataset=rosbag").AnyReader
+        typesys = require("rosbags.typesys", "dataset=rosbag")
+        Stores, get_typestore = typesys.Stores, typesys.get_typestore
 
         self.path = path
         if not path.exists():

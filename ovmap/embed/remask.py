@@ -30,6 +30,7 @@ import torch
 from torch import Tensor
 
 from ovmap.errors import InputError
+from ovmap.utils.extras import require
 
 
 class PointPromptMasker:
@@ -125,7 +126,6 @@ def load_point_masker(
     PointPromptMasker(None, rounds, points, seed)  # bad counts fail before the model loads
     if checkpoint is None and not random_weights:
         return None
-    from segment_anything import SamPredictor
-
+    SamPredictor = require("segment_anything", "SAM re-masking (embed.remask)").SamPredictor
     sam = load_sam_model(model_type, checkpoint, device)
     return PointPromptMasker(SamPredictor(sam), rounds=rounds, points=points, seed=seed)

@@ -29,7 +29,7 @@ from ovmap.ops.scatter import scatter_sum
 
 class BestView(NamedTuple):
     """Each group's best view (paper eq. 5), one record per group, carried through merging, with
-    the group's support across views (what ``score=`` options other than the paper's read).
+    the group's support across views (what ``score.method`` options other than the paper's read).
 
     Attributes:
         score: (G,) float32 α · pixel count + β · point count of the group's best 2D mask.

@@ -20,6 +20,7 @@ from ovmap.segment2d.base import Segmenter, format_cache_key
 from ovmap.segment2d.filters import filter_masks
 from ovmap.segment2d.precomputed import check_id_order, sort_by_score
 from ovmap.utils.device import resolve_device
+from ovmap.utils.extras import require
 
 MODEL_TYPES = ("vit_h", "vit_l", "vit_b")
 
@@ -40,8 +41,7 @@ def check_sam_args(model_type: str, checkpoint: str | None, random_weights: bool
 def load_sam_model(model_type: str, checkpoint: str | None, device: str = "cpu"):
     """The segment-anything ``Sam`` model from a local checkpoint (None = random weights, for
     tests), on ``device`` in eval mode. Nothing is downloaded."""
-    from segment_anything import sam_model_registry
-
+    sam_model_registry = require("segment_anything", "segmenter=sam").sam_model_registry
     sam = sam_model_registry[model_type](checkpoint=checkpoint)
     return sam.to(resolve_device(device)).eval()
 
@@ -143,10 +143,9 @@ class SamSegmenter(Segmenter):
 
     def _load(self):
         if self._generator is None:
-            from segment_anything import SamAutomaticMaskGenerator
-
+            generator = require("segment_anything", "segmenter=sam").SamAutomaticMaskGenerator
             sam = load_sam_model(self.model_type, self.checkpoint, self.device)
-            self._generator = SamAutomaticMaskGenerator(sam, **self.generator_args)
+            self._generator = generator(sam, **self.generator_args)
         return self._generator
 
     def __call__(self, frame: Frame) -> Masks2D:

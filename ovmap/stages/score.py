@@ -58,7 +58,7 @@ SCORE_METHODS = (
     "retention",
     "support_retention",
 )
-"""The ``score=`` options (``ScoreStage.method``)."""
+"""The ``score.method`` options (``ScoreStage.method``)."""
 
 _NEEDS_FRAMES = ("detection",)
 
@@ -126,15 +126,20 @@ class InstanceSupport:
         return torch.where(ok, frac.clamp(0, 1), torch.full_like(frac, math.nan))
 
 
+DEFAULT_DEPTH_TOLERANCE = 0.03
+"""Metres: the visibility test's depth tolerance when neither the score stage nor a lift sets one."""
+
+
 class ScoreStage:
-    """Instance confidences (``score=`` config group; see the module doc for each method).
+    """Instance confidences (``score.method``; see the module doc for each method).
 
     Args:
         method: one of ``SCORE_METHODS``; ``eq5`` keeps the maps as before this stage existed.
         seen_fraction: ``detection``: a frame sees an instance when this share of the points
             visible in its best-seen frame are visible in it.
         min_seen_points: ... and at least this many.
-        depth_tolerance: metres, the visibility test's (the lift's default, 3 cm).
+        depth_tolerance: metres, the visibility test's; None = the lift's (``OVMapPipeline`` sets
+            it to ``lift.depth_tolerance``; 3 cm, the projection lift's default, elsewhere).
 
     Raises:
         InputError: an unknown method (the message lists the valid ones) or bad parameters.
@@ -145,7 +150,7 @@ class ScoreStage:
         method: str = "eq5",
         seen_fraction: float = 0.2,
         min_seen_points: int = 20,
-        depth_tolerance: float = 0.03,
+        depth_tolerance: float | None = None,
     ):
         if method not in SCORE_METHODS:
             raise InputError(
@@ -155,6 +160,9 @@ class ScoreStage:
             raise InputError(f"score.seen_fraction must be in (0, 1]; got {seen_fraction}")
         if isinstance(min_seen_points, bool) or not isinstance(min_seen_points, int):
             raise InputError(f"score.min_seen_points must be an int; got {min_seen_points!r}")
+        self.follows_lift = depth_tolerance is None
+        if depth_tolerance is None:
+            depth_tolerance = DEFAULT_DEPTH_TOLERANCE
         if not depth_tolerance > 0:
             raise InputError(f"score.depth_tolerance must be > 0 metres; got {depth_tolerance}")
         self.method = method
@@ -287,8 +295,8 @@ def scores_of(support: InstanceSupport, method: str) -> Tensor:
     }[method]
     if k and bool(torch.isnan(out).all()):
         raise InputError(
-            f"score={method} has no evidence to work with here (the masks' support, the votes, "
+            f"score.method={method} has no evidence to work with here (the masks' support, the votes, "
             "the merged groups' sizes or the frames' visibility are missing: this pipeline or "
-            "mode does not provide them); use score=eq5 or uniform"
+            "mode does not provide them); use score.method=eq5 or uniform"
         )
     return torch.nan_to_num(out, nan=0.0).to(torch.float32)

@@ -33,7 +33,7 @@ PIPELINE_VARIANTS: list[list[str]] = [
     ["experiment=ovmap_paper"],
 ]
 """Hydra overrides (on top of the framework's default config: the projection lift, OR 0.3, the
-DBSCAN post-processing — what ``experiment=ovmap_paper`` was before issue 27) covering every
+DBSCAN post-processing) covering every
 stage option that runs different code on a device: each depth mode and supplement rule, both
 lifts (and the unprojection lift's released cleanup), each merge ratio, each superpoint source,
 kNN smoothing, the frame baseline, SAM3D as released (with and without its ensemble) and

@@ -24,6 +24,7 @@ import torch
 from ovmap.compare import ap_line, scene_ap
 from ovmap.errors import InputError, OvmapError
 from ovmap.query import query_map
+from ovmap.utils.extras import require
 from ovmap.view.page import (
     COLOR_MODES,
     NO_INSTANCES,
@@ -356,8 +357,7 @@ def _start_server(host: str, port: int, policy: AccessPolicy):
         InputError: the port was taken as the server started.
         OvmapError: ``policy`` could not be put in front of the server.
     """
-    import viser
-
+    viser = require("viser", "ovmap-view")
     guard = _GuardedServe(policy, port)
     with guard.install():
         server = viser.ViserServer(host=host, port=port, verbose=False)

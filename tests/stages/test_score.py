@@ -1,4 +1,4 @@
-"""The score stage: support carried through the merge, each score= method, clean errors."""
+"""The score stage: support carried through the merge, each score.method, clean errors."""
 
 import pytest
 import torch
@@ -89,7 +89,7 @@ def tiny():
     scene = make_synthetic_scene("tiny", seed=0)
     with initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):
         cfgs = {
-            m: compose("config", ["experiment=ovmap_paper", "dataset.preset=tiny", f"score={m}"])
+            m: compose("config", ["experiment=ovmap_paper", "dataset.preset=tiny", f"score.method={m}"])
             for m in SCORE_METHODS
         }
     return scene, instantiate(cfgs["eq5"].segmenter), cfgs
@@ -136,7 +136,7 @@ def test_live_refuses_frame_counting_scores(tiny):
     from ovmap.live import LiveMapper
 
     scene, _, cfgs = tiny
-    with pytest.raises(InputError, match="score=detection"):
+    with pytest.raises(InputError, match=r"score\.method=detection"):
         LiveMapper(instantiate(cfgs["detection"].pipeline), scene)
     LiveMapper(instantiate(cfgs["support"].pipeline), scene)  # no frames needed
 
@@ -146,9 +146,9 @@ def test_job_warns_when_the_evaluation_would_ignore_the_score(caplog):
 
     register_configs()
     with initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):
-        cfg = compose("config", ["dataset.preset=tiny", "score=support"])
+        cfg = compose("config", ["dataset.preset=tiny", "score.method=support"])
         quiet = compose(
-            "config", ["dataset.preset=tiny", "score=support", "eval.uniform_scores=false"]
+            "config", ["dataset.preset=tiny", "score.method=support", "eval.uniform_scores=false"]
         )
     with caplog.at_level("WARNING", logger="ovmap"):
         build_job(cfg)
@@ -157,3 +157,22 @@ def test_job_warns_when_the_evaluation_would_ignore_the_score(caplog):
     with caplog.at_level("WARNING", logger="ovmap"):
         build_job(quiet)
     assert "uniform_scores" not in caplog.text
+
+
+@pytest.mark.parametrize(
+    "overrides,want",
+    [
+        ([], 0.03),
+        (["lift.depth_tolerance=0.05"], 0.05),
+        (["lift.depth_tolerance=0.05", "score.depth_tolerance=0.02"], 0.02),
+        (["lift=unproject"], 0.03),
+    ],
+)
+def test_score_depth_tolerance_follows_the_lift_unless_set(overrides, want):
+    with initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):
+        cfg = compose("config", ["dataset.preset=tiny", "score.method=detection", *overrides])
+    pipeline = instantiate(cfg.pipeline)
+    assert pipeline.score.depth_tolerance == want
+    seen = pipeline.score.start(10)
+    assert seen is not None and seen.depth_tolerance == want
+    assert ScoreStage().depth_tolerance == 0.03
