@@ -2,7 +2,7 @@
 
 Masks are given (2D segmentation is not timed), frames are read before they are timed. The
 config and the mapper are ``ovmap-live``'s own (``conf/live.yaml``, the framework's pipeline,
-``ovmap.live_cli.live_mapper``; ``--experiment`` adds one, e.g. ``ovmap_paper``). Modes
+``ovmap.live.cli.live_mapper``; ``--experiment`` adds one, e.g. ``ovmap_paper``). Modes
 (``MODES``): ``prior`` (the scene's own mesh), ``no prior`` (the cloud grown from the frames and
 a mesh fused beside it, ``experiment=live_no_prior``) and ``no prior cloud`` (the map on the
 grown cloud, ``experiment=live_no_prior_cloud``). Scenes: the ``scannet`` preset from
@@ -56,7 +56,7 @@ def _scenes(args) -> list[tuple[str, object, object]]:
     )
     from hydra.utils import instantiate
 
-    from ovmap.segment2d.frame_cache import CachedFrameSource, CachedSegmenter
+    from ovmap.segment2d.frame_cache import CachedFrameSource, FrameCacheSegmenter
     from ovmap.synthetic import make_synthetic_scene
 
     out = []
@@ -64,7 +64,7 @@ def _scenes(args) -> list[tuple[str, object, object]]:
         build_cache(args.cache, 0)
         preset = make_synthetic_scene("scannet", seed=0)
         preset = dataclasses.replace(preset, frames=CachedFrameSource(args.cache))
-        out.append(("scannet preset (147k vertices)", preset, CachedSegmenter(args.cache)))
+        out.append(("scannet preset (147k vertices)", preset, FrameCacheSegmenter(args.cache)))
     if "format" in args.scenes:
         root = scene_folder(args.scene_root, (480, 640), args.scene_stride)
         info = write_scannet_format_scene(root, (480, 640), args.scene_stride)
@@ -128,7 +128,7 @@ fused beside it (``conf/experiment/live_no_prior.yaml``), or the map on the grow
 def _stream(
     cfg, scene, segmenter, every: int, prior: bool, device: str, max_frames: int | None = None
 ) -> dict:
-    from ovmap.live_cli import live_mapper
+    from ovmap.live.cli import live_mapper
 
     def mapper():  # as ovmap-live builds it: no prior, the cloud and the mesh grown beside it
         return live_mapper(cfg, scene if prior else None)

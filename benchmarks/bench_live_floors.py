@@ -2,7 +2,7 @@
 
 The ScanNet-format scene of ``bench_pipeline.py`` (written by it first: 150 frames of 640×480)
 streams through the ``LiveMapper`` that ``ovmap-live experiment=live_no_prior`` builds
-(``ovmap.live_cli.live_mapper``; masks given, colour decoded before each frame is timed),
+(``ovmap.live.cli.live_mapper``; masks given, colour decoded before each frame is timed),
 single-threaded. Each frame's own calls are timed where the mapper makes them, on the cloud as
 it has grown, each the best of ``--repeat`` runs on the same input (``integrate`` on copies of
 the cloud), beside the *floor* of each: the one step any implementation has to do, done by the
@@ -23,7 +23,7 @@ fastest routine at hand with nothing around it:
   ready arrays: what the stage adds around it), and one pixel per point (``splat_frame`` with
   radius 0 and no closing: every point projected and z-buffered once, what any point render
   reads and writes).
-- **scoring** (``ovmap.live.observed_points``, which ``ovmap-live`` and
+- **scoring** (``ovmap.live.mapper.observed_points``, which ``ovmap-live`` and
   ``experiments/live_quality.py`` run once after the stream, outside the frame loop): per frame
   of the scene, the frame read from disk, ``depth_visible`` on the scene's points, and its floor:
   every point projected (float64) and the depth under it tested, in one numba pass.
@@ -264,7 +264,7 @@ def live_no_prior_config(overrides: list[str] = (), experiment: str = "live_no_p
 
 
 def _stream(cfg, scene, segmenter, frames: int, repeat: int):
-    from ovmap.live_cli import live_mapper
+    from ovmap.live.cli import live_mapper
 
     def mapper():
         return live_mapper(cfg)
@@ -293,7 +293,7 @@ def _stream(cfg, scene, segmenter, frames: int, repeat: int):
 
 def _scoring(scene, frames: int, repeat: int, tolerance: float = 0.05) -> dict:
     """``observed_points`` whole, and per frame its read, its ``depth_visible`` and the floor."""
-    from ovmap.live import observed_points
+    from ovmap.live.mapper import observed_points
     from ovmap.ops.lift import depth_visible
 
     n = min(frames, len(scene.frames))

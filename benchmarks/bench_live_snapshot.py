@@ -2,7 +2,7 @@
 
 A long stream of the ScanNet-format scene of ``bench_pipeline.py`` (by default every frame of
 its 300-frame scan, ``--scene-stride 1``, written first) goes through the ``LiveMapper`` that
-``ovmap-live experiment=live_no_prior`` builds (``ovmap.live_cli.live_mapper``; masks given,
+``ovmap-live experiment=live_no_prior`` builds (``ovmap.live.cli.live_mapper``; masks given,
 CPU, one thread), and ``snapshot()`` is timed every ``--every`` frames (best of
 ``--repeat``: a snapshot leaves the stream as it was). Each snapshot records the grown cloud's
 points, the points of the map it made (the cloud's, or the grown mesh's vertices when the
@@ -94,7 +94,7 @@ def _time_snapshots(live, clock: _Clock) -> None:
 
 
 def _stream(cfg, scene, segmenter, every: int, repeat: int, max_frames: int | None) -> dict:
-    from ovmap.live_cli import live_mapper
+    from ovmap.live.cli import live_mapper
 
     def mapper():
         return live_mapper(cfg)

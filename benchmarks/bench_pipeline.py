@@ -335,7 +335,7 @@ def frames_worker(
     import torch
     from hydra.utils import instantiate
 
-    from ovmap.segment2d.frame_cache import CachedFrameSource, CachedSegmenter
+    from ovmap.segment2d.frame_cache import CachedFrameSource, FrameCacheSegmenter
     from ovmap.synthetic import make_synthetic_scene
 
     cfg = _compose(experiment, ["pictures=false", f"device={device}"])
@@ -345,14 +345,14 @@ def frames_worker(
     scene = dataclasses.replace(scene, frames=view)
     warm = dataclasses.replace(scene, frames=source.subset(range(8)))
     t0 = time.perf_counter()
-    instantiate(cfg.pipeline).run(warm, CachedSegmenter(cache))  # numba kernels load once
+    instantiate(cfg.pipeline).run(warm, FrameCacheSegmenter(cache))  # numba kernels load once
     warm_s = time.perf_counter() - t0
     rss_before = _peak_rss_gb()
     best = None
     for _ in range(repeat):
         pipeline = instantiate(cfg.pipeline)
         t0 = time.perf_counter()
-        imap = pipeline.run(scene, CachedSegmenter(cache))
+        imap = pipeline.run(scene, FrameCacheSegmenter(cache))
         t1 = time.perf_counter()
         with tempfile.TemporaryDirectory() as d:
             imap.save(Path(d) / "map.npz")

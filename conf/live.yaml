@@ -1,5 +1,5 @@
 # ovmap-live: a stream of posed RGB-D frames in one at a time, an OV-MAP instance map at every
-# moment (ovmap.live.LiveMapper). Same config groups as `ovmap`; e.g.
+# moment (ovmap.live.mapper.LiveMapper). Same config groups as `ovmap`; e.g.
 #   ovmap-live                                     # the synthetic scene over its mesh (prior)
 #   ovmap-live experiment=live_no_prior            # the cloud grown from the frames
 #   ovmap-live dataset=rosbag dataset.path=run.bag experiment=live_no_prior viz=rerun

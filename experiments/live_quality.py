@@ -4,7 +4,7 @@ exactly) and the live map without a prior (the cloud grown from the frames) with
 superpoint choice that works on a grown cloud.
 
 A live map without a prior lives on its own cloud; it is carried to the ground-truth mesh by
-nearest neighbour (``ovmap.live.carry_to``) and scored twice: over **all** the mesh's points (the
+nearest neighbour (``ovmap.live.mapper.carry_to``) and scored twice: over **all** the mesh's points (the
 issue's protocol) and over the points some frame's raw depth **saw** (``observed_points``): a
 generated scene's mesh also has surfaces no frame saw (under and behind objects, in the sensor's
 holes), which the offline map reaches through the mesh's superpoints and a grown cloud cannot
@@ -47,8 +47,8 @@ from eval import evaluate  # noqa: E402
 from ovmap.config import CONF_DIR, register_configs  # noqa: E402
 from ovmap.data.types import Scene  # noqa: E402
 from ovmap.job import eval_scene_of  # noqa: E402
-from ovmap.live import LiveMapper, carry_to, gt_on, observed_points  # noqa: E402
-from ovmap.live_cli import live_mapper  # noqa: E402
+from ovmap.live.cli import live_mapper  # noqa: E402
+from ovmap.live.mapper import LiveMapper, carry_to, gt_on, observed_points  # noqa: E402
 from ovmap.map import InstanceMap  # noqa: E402
 from ovmap.ops.superpoints import segment_mesh  # noqa: E402
 from ovmap.stages.superpoints import Superpoints  # noqa: E402

@@ -39,9 +39,9 @@ from hydra.utils import instantiate  # noqa: E402
 from eval import EvalScene, evaluate, get_benchmark  # noqa: E402
 from ovmap.config import CONF_DIR, register_configs  # noqa: E402
 from ovmap.data.scannet import ScanNetDataset  # noqa: E402
-from ovmap.run import eval_scene_of  # noqa: E402
+from ovmap.job import eval_scene_of  # noqa: E402
 from ovmap.segment2d import PrecomputedSegmenter, with_id_order  # noqa: E402
-from ovmap.segment2d.frame_cache import CachedFrameSource, CachedSegmenter, write_frame_cache  # noqa: E402
+from ovmap.segment2d.frame_cache import CachedFrameSource, FrameCacheSegmenter, write_frame_cache  # noqa: E402
 from ovmap.synthetic import make_synthetic_scene  # noqa: E402
 from ovmap.testing import upscale_colour, write_scannet_scene  # noqa: E402
 from ovmap.testing.writers import write_scene_masks  # noqa: E402
@@ -155,7 +155,10 @@ def _synthetic_scenes(preset: str, seeds: list[int], cache_root: Path, mesh: str
                 f"cached {scene.name}: {len(scene.frames)} frames in {time.perf_counter() - t0:.1f} s"
             )
         out.append(
-            (dataclasses.replace(scene, frames=CachedFrameSource(folder)), CachedSegmenter(folder))
+            (
+                dataclasses.replace(scene, frames=CachedFrameSource(folder)),
+                FrameCacheSegmenter(folder),
+            )
         )
     return out
 

@@ -11,7 +11,7 @@ Every pipeline streams a scene the same way: ``builder = pipeline.start(scene)``
 ``builder.step(frames, masks)`` for each batch of ``iter_frame_batches``, then
 ``builder.finish()`` for the map (``run`` does exactly this, through ``drive``). The builder
 owns the stage timer and the provenance; ``OVMapBuilder.current()`` gives the map of the frames
-so far, and live mapping (``ovmap.live.LiveMapper``) composes the same builder, adding only the
+so far, and live mapping (``ovmap.live.mapper.LiveMapper``) composes the same builder, adding only the
 grown cloud and its snapshots.
 """
 

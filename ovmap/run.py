@@ -3,34 +3,23 @@ the run folder; the job's steps live in ``ovmap.job``."""
 
 from __future__ import annotations
 
-import contextlib
 import difflib
 import itertools
 import logging
-import os
-import sys
-import warnings
 from pathlib import Path
 
 import hydra
 import torch
 import yaml
 from hydra.core.hydra_config import HydraConfig
-from hydra.errors import CompactHydraException
 from omegaconf import DictConfig
-from omegaconf.errors import OmegaConfBaseException
-from tqdm.contrib.logging import logging_redirect_tqdm
 
 from eval import evaluate, get_benchmark
-from eval.errors import EvalInputError
 from ovmap.config import CONF_DIR, register_configs
-from ovmap.errors import InputError, OvmapError
-from ovmap.job import build, build_job, eval_scene_of, run_scenes, shard_scenes
+from ovmap.errors import InputError
+from ovmap.job import build_job, run_scenes
 from ovmap.run_folder import RunFolder
-from ovmap.utils.cli import fail
-from ovmap.utils.progress import bar_enabled
-
-__all__ = ["build", "eval_scene_of", "main", "run", "shard_scenes"]
+from ovmap.utils.cli import guarded_main, report_hydra_errors
 
 log = logging.getLogger("ovmap")
 
@@ -116,88 +105,9 @@ def check_top_level_keys(cfg: DictConfig) -> None:
 register_configs()
 
 
-def _log_warning(message, category, filename, lineno, file=None, line=None) -> None:
-    """Shows a Python warning as one log line (no source path)."""
-    name = "" if category is UserWarning else f"{category.__name__}: "
-    log.warning("%s%s", name, message)
-
-
 @hydra.main(version_base="1.3", config_path=str(CONF_DIR), config_name="config")
 def _hydra_main(cfg: DictConfig) -> float:
-    # On a terminal, log lines are written above the progress bars instead of through them.
-    redirect = logging_redirect_tqdm() if bar_enabled() else contextlib.nullcontext()
-    with warnings.catch_warnings(), redirect:
-        warnings.showwarning = _log_warning
-        try:
-            return run(cfg)
-        except (OvmapError, EvalInputError) as exc:  # a user's input is wrong: no traceback
-            sys.exit(fail("ovmap", str(exc)))
-        except OSError as exc:  # a disk or permission problem, with its path
-            sys.exit(fail("ovmap", _os_message(exc)))
-
-
-_OS_HINTS = {
-    FileExistsError: " (a file stands where ovmap must make a folder)",
-    NotADirectoryError: " (a file stands where ovmap expects a folder)",
-}
-
-
-def _os_message(exc: OSError) -> str:
-    """``<path>: <what the OS said>`` (+ a hint for a file in the way of a folder)."""
-    if not exc.filename:
-        return str(exc)
-    return f"{exc.filename}: {exc.strerror}{_OS_HINTS.get(type(exc), '')}"
-
-
-def _log_file_message(exc: OSError) -> str:
-    """``<run folder>: <what the OS said> (...)`` when Hydra cannot open the run's log file,
-    the first file it writes there (a read-only run folder)."""
-    if not exc.filename:
-        return str(exc)
-    log_file = Path(exc.filename)
-    return (
-        f"{log_file.parent}: {exc.strerror} (cannot write the log file {log_file.name} there; "
-        "give a folder you can write to: hydra.run.dir=...)"
-    )
-
-
-def _report_hydra_errors() -> None:
-    """Hydra's own errors (composing the config: an unknown option, a typo'd key, a wrong type;
-    making the run folder, opening its log file) come out as ``ovmap: error: ...`` with exit status 2, like ours.
-
-    Hydra reports them through ``hydra._internal.utils.run_and_report`` (a private function,
-    hence the guard: without it Hydra's own report stays); ``HYDRA_FULL_ERROR=1`` still shows
-    the traceback, and any other exception keeps Hydra's report (a bug, not bad input).
-    """
-    from hydra._internal import utils as hydra_utils
-
-    original = getattr(hydra_utils, "run_and_report", None)
-    if original is None or getattr(original, "ovmap_wrapped", False):
-        return
-
-    def run_and_report(func):
-        def guarded():
-            try:
-                return func()
-            except (CompactHydraException, OmegaConfBaseException) as exc:
-                if os.environ.get("HYDRA_FULL_ERROR") == "1":
-                    raise
-                text = str(exc).strip()
-                if isinstance(exc.__cause__, OmegaConfBaseException):
-                    text += "\n" + str(exc.__cause__).strip()
-                sys.exit(fail("ovmap", text))
-            except OSError as exc:
-                sys.exit(fail("ovmap", _os_message(exc)))
-            except ValueError as exc:  # logging could not open the run's log file
-                cause = exc.__cause__
-                if not isinstance(cause, OSError) or os.environ.get("HYDRA_FULL_ERROR") == "1":
-                    raise
-                sys.exit(fail("ovmap", _log_file_message(cause)))
-
-        return original(guarded)
-
-    run_and_report.ovmap_wrapped = True
-    hydra_utils.run_and_report = run_and_report
+    return guarded_main("ovmap", lambda: run(cfg))
 
 
 def main() -> None:
@@ -207,7 +117,7 @@ def main() -> None:
             f"ovmap's Hydra configs are missing (looked in {CONF_DIR}); "
             "install the project with `pip install -e .` from its clone"
         )
-    _report_hydra_errors()
+    report_hydra_errors()
     _hydra_main()
 
 

@@ -37,7 +37,7 @@ from eval import evaluate, get_benchmark  # noqa: E402
 from ovmap.config import CONF_DIR, register_configs  # noqa: E402
 from ovmap.data.scannet import ScanNetDataset  # noqa: E402
 from ovmap.data.types import ListFrameSource, Scene  # noqa: E402
-from ovmap.run import eval_scene_of  # noqa: E402
+from ovmap.job import eval_scene_of  # noqa: E402
 from ovmap.testing import PIPELINE_VARIANTS, fake_cuda  # noqa: E402
 
 AP_TOLERANCE = 0.02  # GPU float reductions may round differently: same quality, not same bits

@@ -19,9 +19,10 @@ from ovmap.data.types import Frame, ListFrameSource, Masks2D, Scene
 from ovmap.embed.clip import ClipEncoder
 from ovmap.embed.stage import EmbedStage
 from ovmap.errors import InputError
+from ovmap.job import eval_scene_of
 from ovmap.map import InstanceMap
 from ovmap.ops.superpoints import segment_mesh
-from ovmap.run import eval_scene_of, run
+from ovmap.run import run
 from ovmap.synthetic import make_synthetic_scene
 from ovmap.testing import PIPELINE_VARIANTS, DeviceMismatch, FakeCudaTensor, fake_cuda, torch_ops
 from ovmap.utils.device import resolve_device

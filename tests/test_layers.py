@@ -31,7 +31,7 @@ LAYERS: tuple[tuple[str, ...], ...] = (
     ("ovmap.caches",),
     ("ovmap.map", "ovmap.embed", "ovmap.query"),
     ("ovmap.pipeline", "ovmap.live"),
-    ("ovmap.compare", "ovmap.export", "ovmap.viz", "ovmap.live_viz", "ovmap.semantic"),
+    ("ovmap.compare", "ovmap.export", "ovmap.viz", "ovmap.live.rerun_log", "ovmap.semantic"),
     ("ovmap.config",),
     (
         "ovmap.run_folder",
@@ -39,7 +39,7 @@ LAYERS: tuple[tuple[str, ...], ...] = (
         "ovmap.run",
         "ovmap.query_cli",
         "ovmap.superpoints_cli",
-        "ovmap.live_cli",
+        "ovmap.live.cli",
         "ovmap.view",
         "ovmap.view_cli",
     ),
@@ -51,7 +51,7 @@ LAYERS: tuple[tuple[str, ...], ...] = (
 instances CLIP features and the text queries share a layer: the embed stage fills a map, and
 ``InstanceMap.query`` loads the map's CLIP model (``ovmap.embed.clip``) through ``ovmap.query``.
 The viewers (``ovmap.viz``'s pictures with ``ovmap.compare``'s error colours,
-``ovmap.live_viz``'s rerun logger) sit above the map and the live mapper they draw; the web viewer
+``ovmap.live.rerun_log``'s rerun logger) sit above the map and the live mapper they draw; the web viewer
 (``ovmap.view``) loads a run's scenes through the job, so it sits with the commands. ``ovmap.testing`` (fake devices, scene writers for tests) may import
 anything and nothing imports it. ``eval`` (the evaluator) imports no ovmap module; ovmap may
 import it.

@@ -10,7 +10,7 @@ from omegaconf import OmegaConf
 
 from ovmap.config import CONF_DIR, register_configs
 from ovmap.errors import InputError
-from ovmap.live import LiveMapper
+from ovmap.live.mapper import LiveMapper
 from ovmap.synthetic import make_synthetic_scene
 
 register_configs()
@@ -146,7 +146,7 @@ def test_live_query_and_embed_misuse():
 def _carried_ap(imap, scene):
     from eval import evaluate
     from ovmap.job import eval_scene_of
-    from ovmap.live import carry_to
+    from ovmap.live.mapper import carry_to
 
     carried = carry_to(imap, scene, max_distance=1e9)
     return evaluate([eval_scene_of(carried, scene.gt.instance_ids, True)], "class_agnostic")
@@ -202,7 +202,7 @@ def test_no_prior_grown_mesh_gives_maps_on_the_fused_mesh():
     """experiment=live_no_prior: a TSDF grows beside the cloud; each snapshot is a map on the
     mesh extracted then (its vertices and faces, segmented with the offline Segmentator), and
     the final one, carried to the scan's mesh, finds the room's objects."""
-    from ovmap.live_cli import live_mapper
+    from ovmap.live.cli import live_mapper
     from ovmap.ops.tsdf import TSDFMesh
 
     with initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):

@@ -1,4 +1,4 @@
-"""ovmap-live (ovmap.live_cli): streams a scene, writes snapshots and the final map, scores it."""
+"""ovmap-live (ovmap.live.cli): streams a scene, writes snapshots and the final map, scores it."""
 
 import json
 import subprocess
@@ -10,7 +10,7 @@ from hydra import compose, initialize_config_dir
 
 from ovmap.config import CONF_DIR, register_configs
 from ovmap.errors import InputError
-from ovmap.live_cli import latency_summary, run_live
+from ovmap.live.cli import latency_summary, run_live
 from ovmap.map import InstanceMap
 
 register_configs()
@@ -90,7 +90,7 @@ def test_cli_reports_bad_input_without_a_traceback(tmp_path):
         [
             sys.executable,
             "-m",
-            "ovmap.live_cli",
+            "ovmap.live.cli",
             "dataset.preset=tiny",
             "live.scene=nope",
             f"hydra.run.dir={tmp_path}",

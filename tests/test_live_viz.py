@@ -1,4 +1,4 @@
-"""The live viewers (ovmap.live_viz): a rerun recording of 3 frames and 2 maps, read back."""
+"""The live viewers (ovmap.live.rerun_log): a rerun recording of 3 frames and 2 maps, read back."""
 
 import math
 from collections import defaultdict
@@ -13,7 +13,7 @@ from hydra.errors import ConfigCompositionException
 from ovmap.config import CONF_DIR, register_configs
 from ovmap.data.types import Frame, Masks2D
 from ovmap.errors import InputError
-from ovmap.live_viz import (
+from ovmap.live.rerun_log import (
     CAMERA,
     COLOUR,
     COLOUR_IMAGE,
@@ -280,7 +280,7 @@ def test_viz_group_composes_and_instantiates(tmp_path):
     """``viz`` is no group of ``conf/config.yaml``'s defaults; a primary config adds it."""
     path = tmp_path / "run.rrd"
     cfg = _compose("+viz=rerun", f"viz.path={path}", "viz.max_points=10")
-    assert cfg.viz._target_ == "ovmap.live_viz.RerunLogger" and cfg.viz.max_points == 10
+    assert cfg.viz._target_ == "ovmap.live.rerun_log.RerunLogger" and cfg.viz.max_points == 10
     logger = build_logger(cfg.viz)
     assert isinstance(logger, RerunLogger) and logger.max_points == 10
     frame, masks = _frames_and_masks()[0]

@@ -12,7 +12,7 @@ from eval import evaluate, get_benchmark
 from ovmap.config import CONF_DIR, register_configs
 from ovmap.data.types import Frame, ListFrameSource, Masks2D
 from ovmap.errors import InputError
-from ovmap.run import eval_scene_of
+from ovmap.job import eval_scene_of
 from ovmap.segment2d.base import Segmenter
 from ovmap.synthetic import make_synthetic_scene
 

@@ -121,7 +121,7 @@ def test_resume_skips_complete_scenes_and_refuses_another_config(tmp_path, caplo
 
 def test_shards_partition_the_split():
     from ovmap.errors import InputError
-    from ovmap.run import shard_scenes
+    from ovmap.job import shard_scenes
 
     names = [f"s{i}" for i in range(7)]
     parts = [shard_scenes(names, i, 3) for i in range(3)]

@@ -119,7 +119,7 @@ def test_threads_do_not_change_the_config_key():
 
 
 def test_jobs_refuse_bad_threads_before_writing(tmp_path):
-    from ovmap.live_cli import run_live
+    from ovmap.live.cli import run_live
     from ovmap.run import run
 
     with pytest.raises(InputError, match="threads must be auto or a positive integer; got 0"):

@@ -34,7 +34,7 @@ encoder:
 # expand: OpenMask3D's multi_level_expansion_ratio (MaskClustering's too)
 # batch_size: crops per CLIP forward pass
 # min_points: views=best, points' box: visible points it needs (ovmap's)
-# depth_tol: views=best, points' box: one-sided occlusion tolerance, metres (ovmap's)
+# depth_tolerance: views=best, points' box: one-sided occlusion tolerance, metres (ovmap's)
 # views=topk: |sensor depth − point depth| <= vis_threshold (two-sided, invalid depth = not visible).
 # vis_threshold: the OV-MAP release's config; OpenMask3D's own config: 0.2
 # views=topk: SAM masks from the visible pixels (OpenMask3D's run_sam); checkpoint null = no SAM:

@@ -1,5 +1,5 @@
 # Live viewer (ovmap-live viz=rerun): frames, masks, poses and the growing instance cloud logged
-# with rerun-sdk (ovmap.live_viz.RerunLogger; entity paths in its module docstring).
+# with rerun-sdk (ovmap.live.rerun_log.RerunLogger; entity paths in its module docstring).
 #   a file (default): open it afterwards, or while it grows, with `rerun live.rrd`
 #   a running viewer: start `rerun`, then viz.connect=rerun+http://127.0.0.1:9876/relay
 #   a new viewer:     viz.spawn=true (needs a display); viz.path=null for no file as well

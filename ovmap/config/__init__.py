@@ -185,7 +185,7 @@ def register_configs() -> None:
     from ovmap.data.rosbag import RosbagDataset
     from ovmap.data.scannet import ScanNetDataset
     from ovmap.embed.stage import EmbedStage
-    from ovmap.live_viz import NullLogger, RerunLogger
+    from ovmap.live.rerun_log import NullLogger, RerunLogger
     from ovmap.pipeline import (
         FrameBaselinePipeline,
         MaskClusteringPipeline,

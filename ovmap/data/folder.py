@@ -27,25 +27,22 @@ from torch import Tensor
 from ovmap.data.base import Dataset
 from ovmap.data.checks import (
     check_depth_scale,
-    check_frame_size,
     check_image_size,
     check_intrinsics,
 )
+from ovmap.data.image_folder import ImageFolderFrameSource
 from ovmap.data.imageio import (
     MeshData,
-    ZeroDepthWatch,
     image_size,
     intrinsics_matrix,
-    lazy_color,
     natural_key,
-    read_depth,
     read_mesh,
     read_pose_txt,
     scale_intrinsics,
 )
 from ovmap.data.tsdf_cache import TSDF_MESH as TSDF_MESH  # the cache's name, for callers
 from ovmap.data.tsdf_cache import cached_tsdf_mesh
-from ovmap.data.types import Frame, FrameSource, Scene, SceneStream
+from ovmap.data.types import Scene, SceneStream
 from ovmap.errors import InputError
 
 log = logging.getLogger(__name__)
@@ -115,64 +112,6 @@ def _declared_size(path: Path) -> tuple[int, int] | None:
             '"width" and "height" go together, as integers (the depth image size)', path=path
         ) from None
     return h, w
-
-
-class FolderFrameSource(FrameSource):
-    """Lazy frames of one folder scene.
-
-    Args:
-        stems: frame stems (after stride), used as ``Frame.name``.
-        colors, depths: image paths per stem.
-        poses: (T, 4, 4) float32 camera-to-world.
-        K: (3, 3) float32 depth intrinsics; ``rgb_K`` the colour ones or None (same size).
-        depth_size, color_size: (H, W) every depth / colour image must have.
-        depth_scale: depth PNG value per metre.
-    """
-
-    threadsafe_load = True  # file reads and decoding only
-
-    def __init__(
-        self,
-        stems: list[str],
-        colors: list[Path],
-        depths: list[Path],
-        poses: Tensor,
-        K: Tensor,
-        rgb_K: Tensor | None,
-        depth_size: tuple[int, int],
-        color_size: tuple[int, int],
-        depth_scale: float,
-    ):
-        self.stems, self.colors, self.depths = stems, colors, depths
-        self._poses, self.K, self.rgb_K = poses, K, rgb_K
-        self.depth_size, self.color_size, self.depth_scale = depth_size, color_size, depth_scale
-        self._zero_depth = ZeroDepthWatch(depths[0].parent if depths else ".", len(stems))
-
-    def __len__(self) -> int:
-        return len(self.stems)
-
-    def load(self, i: int) -> Frame:
-        rgb = lazy_color(self.colors[i])  # decoded only if something uses the colour
-        depth = read_depth(self.depths[i], self.depth_scale)
-        first = self.stems[0]
-        check_frame_size(rgb.size, self.color_size, self.colors[i], "colour", first)
-        check_frame_size(depth.shape, self.depth_size, self.depths[i], "depth", first)
-        self._zero_depth.saw(i, depth)
-        return Frame(
-            rgb=rgb,
-            depth=depth,
-            K=self.K.clone(),
-            cam_to_world=self._poses[i].clone(),
-            index=i,
-            name=self.stems[i],
-            rgb_K=None if self.rgb_K is None else self.rgb_K.clone(),
-        )
-
-    def poses(self) -> Tensor:
-        return self._poses.clone()
-
-    def intrinsics(self) -> Tensor:
-        return self.K.expand(len(self), 3, 3).clone()
 
 
 def _stems(folder: Path, suffixes: tuple[str, ...], what: str) -> dict[str, Path]:
@@ -261,7 +200,7 @@ class FolderDataset(Dataset):
     def scene_names(self) -> list[str]:
         return list(self._folders)
 
-    def frame_source(self, name: str) -> FolderFrameSource:
+    def frame_source(self, name: str) -> ImageFolderFrameSource:
         """The scene's frames (stride and ``max_frames`` applied); reads poses and headers only."""
         folder = self._folder(name)
         colors = _stems(folder / "color", _COLOR_SUFFIXES, "colour")
@@ -302,7 +241,7 @@ class FolderDataset(Dataset):
         if rgb_K is not None:
             check_intrinsics(rgb_K, color_size, k_path, "colour intrinsics")
         pose_t = torch.stack([read_pose_txt(poses[s]) for s in stems])
-        return FolderFrameSource(
+        return ImageFolderFrameSource(
             stems,
             [colors[s] for s in stems],
             [depths[s] for s in stems],
@@ -322,7 +261,9 @@ class FolderDataset(Dataset):
             )
         return self._folders[name]
 
-    def _tsdf_mesh(self, folder: Path, frames: FolderFrameSource) -> tuple[MeshData, Path, str]:
+    def _tsdf_mesh(
+        self, folder: Path, frames: ImageFolderFrameSource
+    ) -> tuple[MeshData, Path, str]:
         inputs = [*frames.colors, *frames.depths]
         inputs += [folder / "poses" / f"{s}.txt" for s in frames.stems]
         inputs += [

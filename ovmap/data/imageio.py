@@ -50,7 +50,7 @@ def _open(path: Path, what: str) -> Image.Image:
         raise InputError(f"{what} does not exist", path=path)
     try:
         return Image.open(path)
-    except (UnidentifiedImageError, OSError) as error:
+    except (UnidentifiedImageError, OSError, SyntaxError, ValueError) as error:
         raise InputError(f"cannot read {what}: {error}", path=path) from None
 
 
@@ -132,7 +132,7 @@ def read_depth(path: str | Path, depth_scale: float) -> Tensor:
             )
         try:
             raw = np.asarray(img)
-        except OSError as error:
+        except (OSError, SyntaxError, ValueError) as error:
             raise InputError(f"cannot decode depth image: {error}", path=path) from None
     depth = np.divide(raw, np.float32(depth_scale), dtype=np.float32)  # one pass, no temporary
     return torch.from_numpy(depth)

@@ -17,88 +17,23 @@ import logging
 import re
 from pathlib import Path
 
-from torch import Tensor
-
 from ovmap.data.base import Dataset
 from ovmap.data.checks import check_depth_scale, check_intrinsics
+from ovmap.data.image_folder import ImageFolderFrameSource, check_configured_size
 from ovmap.data.imageio import (
-    ZeroDepthWatch,
     image_size,
     intrinsics_matrix,
-    lazy_color,
-    read_depth,
     read_gt_txt,
     read_mesh,
     read_traj_txt,
 )
-from ovmap.data.types import Frame, FrameSource, GroundTruth, Scene
+from ovmap.data.types import GroundTruth, Scene
 from ovmap.errors import InputError
 
 log = logging.getLogger(__name__)
 
 _COLOR = re.compile(r"frame(\d+)\.(jpg|jpeg|png)", re.IGNORECASE)
 _DEPTH = re.compile(r"depth(\d+)\.png", re.IGNORECASE)
-
-
-def _check_size(path: Path, hw: tuple[int, int], expected: tuple[int, int], what: str) -> None:
-    if hw != expected:
-        raise InputError(
-            f"{what} is {hw[1]}×{hw[0]} (W×H) but the dataset is configured for "
-            f"{expected[1]}×{expected[0]} (width × height)",
-            path=path,
-        )
-
-
-class ReplicaFrameSource(FrameSource):
-    """Lazy Replica frames: colour and depth share one size and the intrinsics ``K``.
-
-    Args:
-        colors: colour image paths, one per frame (after stride).
-        depths: depth image paths, same order.
-        poses: (T, 4, 4) float32 camera-to-world.
-        K: (3, 3) float32 intrinsics of both images.
-        size: (H, W) every image must have.
-        depth_scale: depth PNG value per metre.
-    """
-
-    threadsafe_load = True  # file reads and decoding only
-
-    def __init__(
-        self,
-        colors: list[Path],
-        depths: list[Path],
-        poses: Tensor,
-        K: Tensor,
-        size: tuple[int, int],
-        depth_scale: float,
-    ):
-        self.colors, self.depths = colors, depths
-        self._poses, self.K, self.size, self.depth_scale = poses, K, size, depth_scale
-        self._zero_depth = ZeroDepthWatch(depths[0].parent if depths else ".", len(colors))
-
-    def __len__(self) -> int:
-        return len(self.colors)
-
-    def load(self, i: int) -> Frame:
-        rgb = lazy_color(self.colors[i])  # decoded only if something uses the colour
-        _check_size(self.colors[i], rgb.size, self.size, "colour image")
-        depth = read_depth(self.depths[i], self.depth_scale)
-        _check_size(self.depths[i], tuple(depth.shape), self.size, "depth image")
-        self._zero_depth.saw(i, depth)
-        return Frame(
-            rgb=rgb,
-            depth=depth,
-            K=self.K.clone(),
-            cam_to_world=self._poses[i].clone(),
-            index=i,
-            name=self.colors[i].stem,
-        )
-
-    def poses(self) -> Tensor:
-        return self._poses.clone()
-
-    def intrinsics(self) -> Tensor:
-        return self.K.expand(len(self), 3, 3).clone()
 
 
 class ReplicaDataset(Dataset):
@@ -187,7 +122,7 @@ class ReplicaDataset(Dataset):
         path = self.root / "ground_truth" / f"{name}.txt"
         return path if path.is_file() else None
 
-    def frame_source(self, name: str) -> ReplicaFrameSource:
+    def frame_source(self, name: str) -> ImageFolderFrameSource:
         """The scene's frames (stride and ``max_frames`` applied), checked without decoding."""
         folder = self.root / name
         results = folder / "results"
@@ -226,12 +161,21 @@ class ReplicaDataset(Dataset):
         color_paths = [colors[numbers[k]] for k in keep]
         depth_paths = [depths[numbers[k]] for k in keep]
         # check the first pair from the headers, so a misconfigured size fails before any work
-        _check_size(color_paths[0], image_size(color_paths[0]), self.size, "colour image")
-        _check_size(depth_paths[0], image_size(depth_paths[0]), self.size, "depth image")
+        check_configured_size(image_size(color_paths[0]), self.size, color_paths[0], "colour")
+        check_configured_size(image_size(depth_paths[0]), self.size, depth_paths[0], "depth")
         what = "intrinsics dataset.fx/fy/cx/cy (against dataset.width/height)"
         check_intrinsics(self.K, self.size, None, what)
-        return ReplicaFrameSource(
-            color_paths, depth_paths, poses[keep], self.K, self.size, self.depth_scale
+        return ImageFolderFrameSource(
+            [p.stem for p in color_paths],
+            color_paths,
+            depth_paths,
+            poses[keep],
+            self.K,
+            None,  # colour and depth share the size and the intrinsics
+            self.size,
+            self.size,
+            self.depth_scale,
+            sizes_from="config",
         )
 
     def load_scene(self, name: str) -> Scene:

@@ -20,28 +20,26 @@ from __future__ import annotations
 import json
 import logging
 import math
-from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
 import torch
-from PIL import Image, UnidentifiedImageError
 from torch import Tensor
 
 from eval.classes import scannet200_classes
 from ovmap.data.base import Dataset
 from ovmap.data.checks import (
     check_depth_scale,
-    check_frame_size,
     check_image_size,
     check_intrinsics,
     check_pose,
 )
-from ovmap.data.imageio import ZeroDepthWatch, image_size, lazy_color
+from ovmap.data.image_folder import ImageFolderFrameSource, same_camera
+from ovmap.data.imageio import image_size
 from ovmap.data.labels import LABEL_MAP_NAME, read_label_map
 from ovmap.data.plyio import read_ply
 from ovmap.data.segs import read_segs_json
-from ovmap.data.types import Frame, FrameSource, GroundTruth, Scene
+from ovmap.data.types import GroundTruth, Scene
 from ovmap.errors import InputError
 from ovmap.utils.io import read_text
 
@@ -49,7 +47,6 @@ logger = logging.getLogger(__name__)
 
 SPLITS = ("train", "val", "test")
 _SCAN_DIRS = ("scans", "scans_test")
-_IMAGE_ERRORS = (OSError, UnidentifiedImageError, SyntaxError, ValueError)
 
 
 def mesh_path(scene_dir: Path) -> Path:
@@ -184,89 +181,6 @@ def _frame_ids(scene_dir: Path) -> list[str]:
     return sorted(color, key=_frame_key)
 
 
-class ScanNetFrameSource(FrameSource):
-    """Lazy SensReader frames of one scene: ``load(i)`` decodes ``depth/<id>.png`` and reads
-    ``color/<id>.jpg``'s header (the colour is decoded when first used, ``LazyImage``); poses
-    are read once (pose txts only) when the source is made. ``load`` may run in worker threads.
-
-    Args:
-        scene_dir: the scene folder.
-        frame_ids: file stems of the frames, in order.
-        poses: (T, 4, 4) float32 camera-to-world of those frames.
-        depth_K: (3, 3) float32 intrinsics of the depth images.
-        color_K: (3, 3) float32 intrinsics of the colour images.
-        depth_scale: depth png units per metre (ScanNet: 1000, millimetres).
-        depth_size, color_size: (H, W) every depth / colour image must have (the first frame's,
-            checked against the intrinsics); None = not checked.
-    """
-
-    threadsafe_load = True  # file reads and decoding only
-
-    def __init__(
-        self,
-        scene_dir: Path,
-        frame_ids: Sequence[str],
-        poses: Tensor,
-        depth_K: Tensor,
-        color_K: Tensor,
-        depth_scale: float = 1000.0,
-        depth_size: tuple[int, int] | None = None,
-        color_size: tuple[int, int] | None = None,
-    ):
-        self.scene_dir = Path(scene_dir)
-        self.depth_size, self.color_size = depth_size, color_size
-        self.frame_ids = list(frame_ids)
-        self._poses = poses
-        self.depth_K = depth_K
-        self.color_K = color_K
-        self.depth_scale = float(depth_scale)
-        self._zero_depth = ZeroDepthWatch(self.scene_dir / "depth", len(self.frame_ids))
-
-    def __len__(self) -> int:
-        return len(self.frame_ids)
-
-    def _read_depth(self, path: Path) -> np.ndarray:
-        try:
-            with Image.open(path) as im:
-                if im.mode not in ("I;16", "I;16B", "I;16L", "I"):
-                    raise InputError(
-                        f"depth must be a 16-bit single-channel PNG; got mode {im.mode}", path=path
-                    )
-                raw = np.array(im)  # (H, W)
-        except FileNotFoundError:
-            raise InputError("depth image not found", path=path) from None
-        except _IMAGE_ERRORS as exc:
-            raise InputError(f"cannot read the depth image ({exc})", path=path) from None
-        return np.divide(raw, np.float32(self.depth_scale), dtype=np.float32)  # 0 stays 0
-
-    def load(self, i: int) -> Frame:
-        stem = self.frame_ids[i]
-        color_path = self.scene_dir / "color" / f"{stem}.jpg"
-        depth_path = self.scene_dir / "depth" / f"{stem}.png"
-        rgb = lazy_color(color_path)  # decoded only if something uses the colour
-        depth = self._read_depth(depth_path)
-        first = self.frame_ids[0]
-        check_frame_size(rgb.size, self.color_size, color_path, "colour", first)
-        check_frame_size(depth.shape, self.depth_size, depth_path, "depth", first)
-        self._zero_depth.saw(i, depth)
-        same = rgb.size == depth.shape and torch.equal(self.color_K, self.depth_K)
-        return Frame(
-            rgb=rgb,
-            depth=torch.from_numpy(depth),
-            K=self.depth_K.clone(),
-            cam_to_world=self._poses[i].clone(),
-            index=i,
-            name=stem,
-            rgb_K=None if same else self.color_K.clone(),
-        )
-
-    def poses(self) -> Tensor:
-        return self._poses.clone()
-
-    def intrinsics(self) -> Tensor:
-        return self.depth_K.expand(len(self), 3, 3).clone()
-
-
 def _check_positive_int(name: str, value: object, allow_none: bool = False) -> int | None:
     if value is None and allow_none:
         return None
@@ -365,7 +279,7 @@ class ScanNetDataset(Dataset):
             self._label_map = read_label_map(self.root / LABEL_MAP_NAME)
         return self._label_map
 
-    def _frames(self, scene_dir: Path, info: dict[str, str]) -> tuple[ScanNetFrameSource, int]:
+    def _frames(self, scene_dir: Path, info: dict[str, str]) -> tuple[ImageFolderFrameSource, int]:
         ids = _frame_ids(scene_dir)[:: self.frame_stride]
         poses = np.stack([read_matrix(scene_dir / "pose" / f"{s}.txt", "pose") for s in ids])
         finite = np.isfinite(poses).all(axis=(1, 2))  # (T,)
@@ -385,15 +299,17 @@ class ScanNetDataset(Dataset):
         first = ids[keep[0]]
         depth_K, depth_size = _image_geometry(scene_dir, first, info, "depth", "depth", ".png")
         color_K, color_size = _image_geometry(scene_dir, first, info, "color", "color", ".jpg")
-        source = ScanNetFrameSource(
-            scene_dir,
-            [ids[i] for i in keep],
+        stems = [ids[i] for i in keep]
+        source = ImageFolderFrameSource(
+            stems,
+            [scene_dir / "color" / f"{s}.jpg" for s in stems],
+            [scene_dir / "depth" / f"{s}.png" for s in stems],
             torch.from_numpy(poses[keep].astype(np.float32)),
             depth_K,
-            color_K,
+            None if same_camera(depth_K, color_K, depth_size, color_size) else color_K,
+            depth_size,
+            color_size,
             self.depth_scale,
-            depth_size=depth_size,
-            color_size=color_size,
         )
         return source, skipped
 

@@ -21,7 +21,7 @@ from ovmap.embed.clip import ClipEncoder
 from ovmap.embed.remask import PointPromptMasker
 from ovmap.embed.views import (
     CROPS,
-    DEPTH_TOL,
+    DEPTH_TOLERANCE,
     REPRESENTATIVE_MASKS,
     VIS_THRESHOLD,
     ViewCrops,
@@ -68,7 +68,7 @@ class EmbedStage:
         expand: box expansion per level (OpenMask3D and MaskClustering: 0.1).
         batch_size: crops per forward pass.
         min_points: visible instance points a points' box needs (``"best"`` only).
-        depth_tol: one-sided occlusion tolerance (metres) of the points' boxes; None = off.
+        depth_tolerance: one-sided occlusion tolerance (metres) of the points' boxes; None = off.
         vis_threshold: ``"topk"``'s two-sided ``|depth − z|`` visibility test, metres (the
             released config's 0.3; OpenMask3D's own 0.2).
         sam: ``"topk"``'s SAM re-masking (``ovmap.embed.remask.load_point_masker``); None = the
@@ -93,7 +93,7 @@ class EmbedStage:
         expand: float = 0.1,
         batch_size: int = 64,
         min_points: int = 5,
-        depth_tol: float | None = DEPTH_TOL,
+        depth_tolerance: float | None = DEPTH_TOLERANCE,
         vis_threshold: float = VIS_THRESHOLD,
         sam: PointPromptMasker | None = None,
         frame_batch: int = 8,
@@ -124,7 +124,7 @@ class EmbedStage:
         self.expand = expand
         self.batch_size = batch_size
         self.min_points = min_points
-        self.depth_tol = depth_tol
+        self.depth_tolerance = depth_tolerance
         self.vis_threshold = vis_threshold
         self.sam = sam
         self.frame_batch = frame_batch
@@ -182,7 +182,7 @@ class EmbedStage:
             imap,
             scene.frames,
             min_points=self.min_points,
-            depth_tol=self.depth_tol,
+            depth_tolerance=self.depth_tolerance,
             crop=self.crop,
             segmenter=segmenter,
             **kw,

@@ -65,7 +65,7 @@ from ovmap.ops.scatter import scatter_max, scatter_min
 
 log = logging.getLogger(__name__)
 
-DEPTH_TOL = 0.25  # one-sided occlusion tolerance of the point boxes (metres)
+DEPTH_TOLERANCE = 0.25  # one-sided occlusion tolerance of the point boxes (metres)
 VIS_THRESHOLD = 0.3  # the released extractor's two-sided test (OV-MAP's config; OpenMask3D: 0.2)
 CROPS = ("mask_box", "mask_box_masked", "points")
 
@@ -438,11 +438,11 @@ def _in_image(px: Tensor, z: Tensor, height: int, width: int) -> Tensor:
     return (z > 0) & (u >= 0) & (u < width) & (v >= 0) & (v < height)
 
 
-def _visibility(points: Tensor, frames: Sequence[Frame], depth_tol: float | None):
+def _visibility(points: Tensor, frames: Sequence[Frame], depth_tolerance: float | None):
     """(B, M) visibility and (B, M, 2) rounded colour pixels of ``points`` in B frames.
 
     A point is visible when it projects inside the colour image in front of the camera and, with
-    a depth test, is not behind the frame's depth by more than ``depth_tol`` metres (pixels with
+    a depth test, is not behind the frame's depth by more than ``depth_tolerance`` metres (pixels with
     depth 0 = invalid never occlude). The depth test projects with the depth intrinsics ``K``.
     Frames must share colour and depth sizes (they are projected in one batch).
     """
@@ -452,7 +452,7 @@ def _visibility(points: Tensor, frames: Sequence[Frame], depth_tol: float | None
     color = project_to_cameras(pts, torch.stack([f.color_K for f in frames]), poses)
     px = torch.round(color.uv).to(torch.int64)  # (B, M, 2)
     vis = _in_image(px, color.z, hc, wc)
-    if depth_tol is not None:
+    if depth_tolerance is not None:
         h, w = frames[0].depth.shape
         dproj = project_to_cameras(pts, torch.stack([f.K for f in frames]), poses)
         dpx = torch.round(dproj.uv).to(torch.int64)
@@ -460,7 +460,7 @@ def _visibility(points: Tensor, frames: Sequence[Frame], depth_tol: float | None
         flat = dpx[..., 1].clamp(0, h - 1) * w + dpx[..., 0].clamp(0, w - 1)
         depth = torch.stack([f.depth for f in frames]).reshape(len(frames), -1)
         d = torch.gather(depth, 1, flat).to(torch.float64)
-        vis &= ~(inside & (d > 0) & (dproj.z > d + depth_tol))
+        vis &= ~(inside & (d > 0) & (dproj.z > d + depth_tolerance))
     return vis, px
 
 
@@ -488,7 +488,11 @@ def _segments(imap: InstanceMap) -> _Segments:
 
 
 def _point_boxes(
-    imap: InstanceMap, segs: _Segments, frame: Frame, insts: list[int], depth_tol: float | None
+    imap: InstanceMap,
+    segs: _Segments,
+    frame: Frame,
+    insts: list[int],
+    depth_tolerance: float | None,
 ) -> tuple[Tensor, list[tuple[int, int, int, int]]]:
     """Visible point counts (n,) of instances ``insts`` in ``frame`` and their colour boxes."""
     parts = [segs.order[segs.offsets[i] : segs.offsets[i + 1]] for i in insts]
@@ -496,7 +500,7 @@ def _point_boxes(
     local = torch.repeat_interleave(
         torch.arange(len(insts)), torch.tensor([len(s) for s in parts], dtype=torch.int64)
     )
-    vis, px = _visibility(imap.points[sel], [frame], depth_tol)
+    vis, px = _visibility(imap.points[sel], [frame], depth_tolerance)
     vis, px = vis[0], px[0]
     lv, u, v = local[vis], px[vis, 0], px[vis, 1]
     n = len(insts)
@@ -517,12 +521,12 @@ def view_crops(
     levels: int = 1,
     expand: float = 0.1,
     min_points: int = 5,
-    depth_tol: float | None = DEPTH_TOL,
+    depth_tolerance: float | None = DEPTH_TOLERANCE,
     shrink: Callable[[Tensor], Tensor] | None = None,
 ) -> ViewCrops:
     """Multi-level crops around instances' visible projected points in given views (the colour
     box of the points that project inside the colour image, in front, not occluded by more than
-    ``depth_tol``); each needed frame is read once.
+    ``depth_tolerance``); each needed frame is read once.
 
     Args:
         imap: the instance map (points and point_instance are used).
@@ -532,7 +536,7 @@ def view_crops(
         levels: crop levels per view (OpenMask3D: 3).
         expand: expansion ratio per level (OpenMask3D: 0.1).
         min_points: views where fewer instance points are visible give no crop.
-        depth_tol: occlusion tolerance in metres; None = no depth test.
+        depth_tolerance: occlusion tolerance in metres; None = no depth test.
         shrink: applied to each crop as it is cut (``ClipEncoder.shrink``); None = keep it.
 
     Returns:
@@ -548,7 +552,7 @@ def view_crops(
     for f in torch.unique(pair_frame).tolist():
         insts = torch.unique(pair_inst[pair_frame == f]).tolist()
         frame = frames[f]
-        cnt, boxes = _point_boxes(imap, segs, frame, insts, depth_tol)
+        cnt, boxes = _point_boxes(imap, segs, frame, insts, depth_tolerance)
         for j, i in enumerate(insts):
             if int(cnt[j]) >= min_points:
                 out.add(i, f, _level_crops(frame.rgb, boxes[j], levels, expand, shrink))
@@ -627,7 +631,7 @@ def best_view_crops(
     levels: int = 1,
     expand: float = 0.1,
     min_points: int = 5,
-    depth_tol: float | None = DEPTH_TOL,
+    depth_tolerance: float | None = DEPTH_TOLERANCE,
     shrink: Callable[[Tensor], Tensor] | None = None,
     crop: str = "points",
     segmenter: Callable[[Frame], Masks2D] | None = None,
@@ -658,7 +662,7 @@ def best_view_crops(
     views = imap.best_view[instance_ids].unsqueeze(1)
     if crop == "points":
         return view_crops(
-            imap, frames, views, instance_ids, levels, expand, min_points, depth_tol, shrink
+            imap, frames, views, instance_ids, levels, expand, min_points, depth_tolerance, shrink
         )
     instance_ids, views = _rows(imap, frames, views, instance_ids)
     seen = views[:, 0] >= 0
@@ -696,7 +700,7 @@ def best_view_crops(
                 mask_crops[i] = _level_crops(frame.rgb, tuple(b), levels, expand, shrink, keep)
         if points_box:
             points_box.sort()
-            cnt, pboxes = _point_boxes(imap, segs, frame, points_box, depth_tol)
+            cnt, pboxes = _point_boxes(imap, segs, frame, points_box, depth_tolerance)
             for j, i in enumerate(points_box):
                 if int(cnt[j]) >= min_points:
                     mask_crops[i] = _level_crops(frame.rgb, pboxes[j], levels, expand, shrink)

@@ -138,8 +138,12 @@ class CachedFrameSource(FrameSource):
         return torch.from_numpy(self._K.copy())
 
 
-class CachedSegmenter(Segmenter):
-    """Masks of a cache folder written with a segmenter, looked up by frame index."""
+class FrameCacheSegmenter(Segmenter):
+    """Masks of a frame cache (``write_frame_cache`` with a segmenter), looked up by frame index.
+
+    Not ``ovmap.caches.CachingSegmenter``, which wraps a segmenter and caches its masks per
+    scene as it runs (``cache_dir=``); this one only reads what a frame cache holds.
+    """
 
     name = "cached"
     threadsafe = True  # reads of memory-mapped arrays

@@ -173,7 +173,7 @@ def check_id_order(id_order: str) -> str:
 class IdOrdered(Segmenter):
     """Another segmenter's masks with their ids renumbered by ascending (or descending) score:
     ``segmenter.id_order`` for sources that have no such setting of their own (a frame cache,
-    ``CachedSegmenter``), so a config's id order holds wherever its masks come from.
+    ``FrameCacheSegmenter``), so a config's id order holds wherever its masks come from.
 
     Args:
         inner: the segmenter whose masks are renumbered (ids by descending score).

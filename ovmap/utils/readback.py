@@ -73,7 +73,7 @@ TARGETS: dict[str, tuple[str, ...]] = {
     "embed": ("ovmap.embed.stage.EmbedStage",),
     "embed.encoder": ("ovmap.embed.clip.load_open_clip", "ovmap.embed.simulated.SimulatedEncoder"),
     "embed.sam": ("ovmap.embed.remask.load_point_masker",),
-    "viz": ("ovmap.live_viz.NullLogger", "ovmap.live_viz.RerunLogger"),
+    "viz": ("ovmap.live.rerun_log.NullLogger", "ovmap.live.rerun_log.RerunLogger"),
     "live.cloud": ("ovmap.ops.voxelmap.VoxelCloud",),
     "live.mesh": ("ovmap.ops.tsdf.TSDFMesh",),
 }

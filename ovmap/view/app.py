@@ -23,6 +23,7 @@ import torch
 
 from ovmap.compare import ap_line, scene_ap
 from ovmap.errors import InputError, OvmapError
+from ovmap.live.folder import LATEST
 from ovmap.query import query_map
 from ovmap.utils.extras import require
 from ovmap.view.page import (
@@ -456,7 +457,7 @@ class Viewer:
     def _build_gui(self, point_size: float) -> None:
         gui = self.server.gui
         self.title = gui.add_markdown("**ovmap-view**")
-        names = [f.stem if f.name != "latest.npz" else "live" for f in self.source.files]
+        names = [f.stem if f.name != LATEST else "live" for f in self.source.files]
         self.scene_pick = gui.add_dropdown("scene", names, initial_value=names[0])
         self.mode = gui.add_dropdown("colour", list(COLOR_MODES), initial_value="instance")
         self.size = gui.add_slider("point size", 0.002, 0.1, 0.002, point_size)
@@ -498,7 +499,7 @@ class Viewer:
 
     def _file_named(self, name: str) -> Path:
         for f in self.source.files:
-            if f.stem == name or (name == "live" and f.name == "latest.npz"):
+            if f.stem == name or (name == "live" and f.name == LATEST):
                 return f
         return self.source.files[0]
 

@@ -13,16 +13,14 @@ from eval.benchmarks import AGNOSTIC_BASES
 from ovmap.compare import agnostic_base
 from ovmap.config.readback import rebuild
 from ovmap.errors import InputError, OvmapError
-from ovmap.live import gt_on
+from ovmap.live.folder import LATEST
+from ovmap.live.mapper import gt_on
 from ovmap.map import InstanceMap
 from ovmap.query import TextEncoder, text_encoder_for
 from ovmap.utils.readback import resolved
 from ovmap.view.page import ViewData
 
 log = logging.getLogger("ovmap.view")
-
-LIVE_MAP = "latest.npz"
-"""The snapshot an ``ovmap-live`` run rewrites (atomically) in ``<run>/live/``."""
 
 
 @dataclass(frozen=True)
@@ -63,19 +61,19 @@ class ViewSource:
         if path.is_file():
             if path.suffix != ".npz":
                 raise InputError("ovmap-view shows .npz instance maps or run folders", path=path)
-            self.root, self.follow = path.parent, path.name == LIVE_MAP
+            self.root, self.follow = path.parent, path.name == LATEST
             self._files = [path]
         else:
-            if path.name == "live" or (path / LIVE_MAP).exists():
+            if path.name == "live" or (path / LATEST).exists():
                 live_dir = path
             else:
                 live_dir = path / "live" if (path / "live").is_dir() else None
             maps = sorted((path / "maps").glob("*.npz")) if (path / "maps").is_dir() else []
             if not maps:
-                maps = sorted(p for p in path.glob("*.npz") if p.name != LIVE_MAP)
+                maps = sorted(p for p in path.glob("*.npz") if p.name != LATEST)
             if live_dir is not None:
                 self.root, self.follow = live_dir.parent, True
-                self._files = [live_dir / LIVE_MAP]
+                self._files = [live_dir / LATEST]
             elif maps:
                 self.root, self.follow, self._files = path, False, maps
             else:

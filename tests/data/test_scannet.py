@@ -245,10 +245,10 @@ def test_missing_and_unreadable_images(small_root):
     with pytest.raises(InputError, match=r"color/2.jpg: cannot read colour image"):
         frames[2]
     (folder / "depth" / "3.png").write_bytes(b"not a png")
-    with pytest.raises(InputError, match=r"depth/3.png: cannot read the depth image"):
+    with pytest.raises(InputError, match=r"depth/3.png: cannot read depth image"):
         frames[3]
     Image.fromarray(np.zeros((6, 8, 3), np.uint8)).save(folder / "depth" / "0.png")
-    with pytest.raises(InputError, match=r"depth/0.png: depth must be a 16-bit"):
+    with pytest.raises(InputError, match=r"depth/0.png: depth image must be a 16-bit"):
         frames[0]
 
 

@@ -125,7 +125,7 @@ def test_depth_test_hides_occluded_points():
     frame = frames[0]
     frame.depth[10:20, 10:20] = 1.0  # something in front of the red square
     assert best_view_crops(imap, frames).instance.tolist() == [1]
-    assert best_view_crops(imap, frames, depth_tol=None).instance.tolist() == [0, 1]
+    assert best_view_crops(imap, frames, depth_tolerance=None).instance.tolist() == [0, 1]
 
 
 def test_view_crops_subset_and_errors(tiny, tiny_imap):
@@ -150,8 +150,8 @@ def test_upscaled_colour_gives_scaled_boxes(tiny, tiny_imap):
     f0, b0 = scene.frames[0], big.frames[0]
     assert b0.rgb.shape[:2] == (3 * f0.rgb.shape[0], 3 * f0.rgb.shape[1])
     assert torch.equal(b0.rgb[1::3, 1::3], f0.rgb) and torch.equal(b0.depth, f0.depth)
-    small = best_view_crops(tiny_imap, scene.frames, depth_tol=None)
-    large = best_view_crops(tiny_imap, big.frames, depth_tol=None)
+    small = best_view_crops(tiny_imap, scene.frames, depth_tolerance=None)
+    large = best_view_crops(tiny_imap, big.frames, depth_tolerance=None)
     assert torch.equal(small.instance, large.instance)
     # each point lands in the 3×3 block of its small pixel (x1 / y1 are exclusive)
     assert torch.equal(large.boxes[:, :2] // 3, small.boxes[:, :2])

@@ -434,7 +434,7 @@ def test_cloud_superpoints_stage_and_pipeline_on_a_bare_cloud():
 
     from eval import evaluate, get_benchmark
     from ovmap.config import CONF_DIR, register_configs
-    from ovmap.run import eval_scene_of
+    from ovmap.job import eval_scene_of
     from ovmap.synthetic import make_synthetic_scene
 
     register_configs()

@@ -9,8 +9,8 @@ from hydra.utils import instantiate
 from eval import evaluate, get_benchmark
 from ovmap.config import CONF_DIR, register_configs
 from ovmap.errors import InputError
+from ovmap.job import eval_scene_of
 from ovmap.ops.lift import MaskFilter, lift_masks_by_unprojection
-from ovmap.run import eval_scene_of
 from ovmap.stages import DepthStage, LiftStage, UnprojectLiftStage
 from ovmap.stages.lift import groups_per_frame, labels_on_depth_grid
 from ovmap.synthetic import SimulatedSegmenter, make_synthetic_scene

@@ -89,7 +89,9 @@ def tiny():
     scene = make_synthetic_scene("tiny", seed=0)
     with initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):
         cfgs = {
-            m: compose("config", ["experiment=ovmap_paper", "dataset.preset=tiny", f"score.method={m}"])
+            m: compose(
+                "config", ["experiment=ovmap_paper", "dataset.preset=tiny", f"score.method={m}"]
+            )
             for m in SCORE_METHODS
         }
     return scene, instantiate(cfgs["eq5"].segmenter), cfgs
@@ -133,7 +135,7 @@ def test_retention_is_the_share_of_the_source_group_the_instance_keeps(tiny):
 
 
 def test_live_refuses_frame_counting_scores(tiny):
-    from ovmap.live import LiveMapper
+    from ovmap.live.mapper import LiveMapper
 
     scene, _, cfgs = tiny
     with pytest.raises(InputError, match=r"score\.method=detection"):

@@ -9,7 +9,8 @@ from kornia.geometry.conversions import quaternion_to_rotation_matrix
 
 from ovmap.compare import FALSE_POSITIVE_COLOR, MISSED_COLOR
 from ovmap.errors import InputError
-from ovmap.live import gt_on
+from ovmap.live.folder import LATEST
+from ovmap.live.mapper import gt_on
 from ovmap.map import InstanceMap
 from ovmap.synthetic import make_synthetic_scene
 from ovmap.view.page import (
@@ -25,7 +26,7 @@ from ovmap.view.page import (
     rows_markdown,
     visible_points,
 )
-from ovmap.view.source import LIVE_MAP, ViewSource
+from ovmap.view.source import ViewSource
 from ovmap.viz import instance_palette
 
 
@@ -212,10 +213,10 @@ def test_source_run_folder_map_file_and_live(tmp_path, scene):
     (live / ".hydra").mkdir()
     (live / ".hydra" / "config.yaml").write_text(json.dumps(_config()))  # JSON is YAML
     follow = ViewSource(live)
-    assert follow.follow and follow.files == [live / "live" / LIVE_MAP]
+    assert follow.follow and follow.files == [live / "live" / LATEST]
     assert follow.stamp(follow.files[0]) is None  # not written yet
     snap = InstanceMap(scene.name, imap.points, imap.colors, imap.point_instance, imap.scores)
-    snap.save(live / "live" / LIVE_MAP)  # a snapshot: no config of its own
+    snap.save(live / "live" / LATEST)  # a snapshot: no config of its own
     assert follow.stamp(follow.files[0]) is not None
     assert follow.load(follow.files[0]).comparison is not None  # the run's config found
     assert ViewSource(live / "live").files == follow.files

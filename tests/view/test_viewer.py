@@ -14,11 +14,12 @@ import torch
 from PIL import Image
 
 from ovmap.compare import pair_palette
+from ovmap.live.folder import LATEST
 from ovmap.map import InstanceMap
 from ovmap.synthetic import make_synthetic_scene
 from ovmap.testing.browser import find_browser, screenshot
 from ovmap.view.app import Viewer
-from ovmap.view.source import LIVE_MAP, ViewSource
+from ovmap.view.source import ViewSource
 from ovmap.view_cli import latest_run, main
 
 CONFIG = {
@@ -143,10 +144,10 @@ def test_follows_a_live_run(tmp_path, scene):
     viewer = Viewer(ViewSource(tmp_path, encoder=ENC), port=0, poll_s=0.1)
     try:
         assert viewer.view is None and "waiting for" in viewer.note.content
-        _map(scene).save(live / LIVE_MAP)
+        _map(scene).save(live / LATEST)
         _wait(lambda: viewer.view is not None)
         first = viewer.view.imap.point_instance.clone()
-        _map(scene, shift=1).save(live / LIVE_MAP)  # the next snapshot lands
+        _map(scene, shift=1).save(live / LATEST)  # the next snapshot lands
         _wait(lambda: not torch.equal(viewer.view.imap.point_instance, first))
         assert "following the live run" in viewer.title.content
     finally:

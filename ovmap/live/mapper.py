@@ -112,7 +112,7 @@ class LiveMapper:
     Example::
 
         live = LiveMapper(instantiate(cfg.pipeline), None, segmenter, embed,
-                          cloud=VoxelCloud(), mesh=TSDFMesh())  # ovmap.live_cli.live_mapper(cfg)
+                          cloud=VoxelCloud(), mesh=TSDFMesh())  # ovmap.live.cli.live_mapper(cfg)
         for frame in stream:
             live.add(frame)
             if frame.index % 50 == 0:
@@ -383,7 +383,7 @@ class LiveMapper:
                 levels=stage.levels,
                 expand=stage.expand,
                 min_points=stage.min_points,
-                depth_tol=stage.depth_tol,
+                depth_tolerance=stage.depth_tolerance,
                 shrink=stage.encoder.shrink,
                 crop=stage.crop,
                 segmenter=lambda frame: self._kept[frame.index].masks,
@@ -465,9 +465,9 @@ def gt_on(points: Tensor, scene: Scene) -> Tensor:
     return gt[torch.from_numpy(nearest).long()]
 
 
-def observed_points(scene: Scene, tolerance: float = 0.05) -> Tensor:
+def observed_points(scene: Scene, depth_tolerance: float = 0.05) -> Tensor:
     """(N,) bool: the scene's points some frame's raw depth saw (projected inside the image,
-    in front, within ``tolerance`` metres of the depth at their pixel: the lift's test,
+    in front, within ``depth_tolerance`` metres of the depth at their pixel: the lift's test,
     ``ovmap.ops.lift.depth_visible``, in float64).
 
     A live map without a prior can only hold what the depth saw; a synthetic scene's mesh also
@@ -481,6 +481,8 @@ def observed_points(scene: Scene, tolerance: float = 0.05) -> Tensor:
         pose = frame.cam_to_world.to(torch.float64)
         if not bool(torch.isfinite(pose).all()):
             continue
-        visible, _ = depth_visible(points, frame.K[None], pose[None], frame.depth[None], tolerance)
+        visible, _ = depth_visible(
+            points, frame.K[None], pose[None], frame.depth[None], depth_tolerance
+        )
         seen |= visible[0]
     return seen

@@ -1,4 +1,4 @@
-"""The `ovmap-live` entry point: streams one scene's frames through ``ovmap.live.LiveMapper``.
+"""The `ovmap-live` entry point: one scene's frames streamed through ``LiveMapper``.
 
 Per frame it reads the frame, segments it, adds it (the 3D part, timed alone) and logs it to the
 viewer (``viz=``); every ``live.snapshot_every`` frames it takes a snapshot, writes it atomically
@@ -11,18 +11,17 @@ is one thread) and the seconds the scoring took (``score_s``, after the stream: 
 the latency figures).
 
 Without a prior (``live.prior=false``) the final map lives on the grown cloud; it is scored
-carried to the ground-truth mesh by nearest neighbour (``ovmap.live.carry_to``), over all the
-mesh's points and over the points some frame's depth saw (``ovmap.live.observed_points``).
+carried to the ground-truth mesh by nearest neighbour (``ovmap.live.mapper.carry_to``), over
+all the mesh's points and over the points some frame's depth saw
+(``ovmap.live.mapper.observed_points``).
 """
 
 from __future__ import annotations
 
-import contextlib
 import logging
 import resource
-import sys
 import time
-import warnings
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import hydra
@@ -30,23 +29,20 @@ import numpy as np
 import torch
 from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig, OmegaConf
-from tqdm.contrib.logging import logging_redirect_tqdm
 
 from eval import evaluate, get_benchmark
-from eval.errors import EvalInputError
 from ovmap.config import CONF_DIR, register_configs
-from ovmap.data.types import Scene
+from ovmap.data.types import Scene, SceneStream
 from ovmap.embed.stage import EmbedStage
-from ovmap.errors import InputError, OvmapError
+from ovmap.errors import InputError
 from ovmap.job import build, eval_scene_of
-from ovmap.live import LiveMapper, carry_to, observed_points
-from ovmap.live_viz import build_logger
+from ovmap.live.folder import LiveFolder
+from ovmap.live.mapper import LiveMapper, carry_to, observed_points
+from ovmap.live.rerun_log import LiveLogger, build_logger
 from ovmap.map import InstanceMap
-from ovmap.run import _log_warning, _os_message, _report_hydra_errors
 from ovmap.segment2d.base import Segmenter
-from ovmap.utils.cli import fail
-from ovmap.utils.io import write_json_atomic
-from ovmap.utils.progress import bar_enabled, progress
+from ovmap.utils.cli import guarded_main, report_hydra_errors
+from ovmap.utils.progress import progress
 from ovmap.utils.threads import thread_policy
 
 log = logging.getLogger("ovmap.live")
@@ -115,7 +111,7 @@ def _score(cfg: DictConfig, mapper: LiveMapper, imap: InstanceMap, scene) -> dic
         return {"all": result.summary(), "table": result.table()}
     carried = carry_to(imap, scene, max_distance=float("inf"))
     result = evaluate([eval_scene_of(carried, scene.gt.instance_ids, uniform)], benchmark)
-    seen = observed_points(scene, tolerance=float(cfg.live.carry_distance))
+    seen = observed_points(scene, depth_tolerance=float(cfg.live.carry_distance))
     sub = InstanceMap(
         scene.name,
         carried.points[seen],
@@ -167,16 +163,40 @@ def live_mapper(
     )
 
 
-def run_live(cfg: DictConfig, out_dir: str | Path | None = None) -> dict:
-    """Streams ``cfg.live.scene`` (or the dataset's first scene) and returns the metrics.
+@dataclass
+class LiveRun:
+    """What ``open_live`` builds from the config before the stream starts."""
 
-    Args:
-        cfg: the composed ``conf/live.yaml`` and overrides.
-        out_dir: the run folder; None = Hydra's run folder of the current job.
+    name: str
+    source: Scene | SceneStream
+    scene: Scene | None  # the scene with a cloud (and maybe GT), for the prior and the scoring
+    segmenter: Segmenter
+    mapper: LiveMapper
+    folder: LiveFolder
+    logger: LiveLogger
+    num_frames: int
+    snapshot_every: int
+    queries: list[str]
+    top_k: int
+
+
+@dataclass
+class LiveTimes:
+    """Seconds measured during the stream."""
+
+    add: list[float] = field(default_factory=list)  # the 3D part of each frame (masks given)
+    frame: list[float] = field(default_factory=list)  # read + segment + add
+    snapshot: list[float] = field(default_factory=list)
+    final_snapshot: float = float("nan")
+
+
+def open_live(cfg: DictConfig, out: Path) -> LiveRun:
+    """Builds the stream's parts: the dataset's scene (or its frames alone without a prior),
+    the segmenter, the embed stage, the mapper, the run folder and the viewer's logger.
+
+    Raises:
+        InputError: bad ``live.*`` settings, an unknown scene, queries without CLIP features.
     """
-    threads = thread_policy(cfg.get("threads", "auto"), "live")
-    torch.manual_seed(int(cfg.seed))
-    out = Path(out_dir) if out_dir is not None else Path(HydraConfig.get().runtime.output_dir)
     lc = cfg.live
     every = int(lc.snapshot_every)
     if every < 0 or int(lc.top_k) < 1:
@@ -197,118 +217,114 @@ def run_live(cfg: DictConfig, out_dir: str | Path | None = None) -> dict:
     if lc.queries and embed is None:
         raise InputError("live.queries need CLIP features: add embed=clip")
     mapper = live_mapper(cfg, scene, None, embed, name=name)
-    (out / "live").mkdir(parents=True, exist_ok=True)
-    (out / "maps").mkdir(parents=True, exist_ok=True)
+    folder = LiveFolder(out, name)
     logger = build_logger(_viz_node(cfg, out))
     n = len(source.frames)
     if lc.max_frames is not None:
         n = min(n, int(lc.max_frames))
-    add_s: list[float] = []  # the 3D part of each frame (LiveMapper.add, masks given)
-    frame_s: list[float] = []  # read + segment + add
-    snap_s: list[float] = []
-    answers: dict = {}
-    status_path = out / "live" / "status.json"
-    try:
-        bar = progress(range(n), total=n, desc=f"{name} live", unit="frame")
-        for i in bar:
-            start = time.perf_counter()
-            frame = source.frames[i]
-            masks = segmenter(frame)
-            t0 = time.perf_counter()
-            mapper.add(frame, masks)
-            now = time.perf_counter()
-            add_s.append(now - t0)
-            frame_s.append(now - start)
-            logger.log_frame(frame, masks, i)
-            if hasattr(bar, "set_postfix_str"):
-                pts = mapper.points.shape[0]
-                bar.set_postfix_str(f"add {add_s[-1] * 1e3:.0f} ms, {pts} pts")
-            if (
-                every
-                and (i + 1) % every == 0
-                and i + 1 < n
-                and mapper.num_frames > len(mapper.skipped)
-            ):
-                t0 = time.perf_counter()
-                snap = mapper.snapshot()
-                snap_s.append(time.perf_counter() - t0)
-                snap.save(out / "live" / "latest.npz")
-                answers = _answers(mapper, list(lc.queries), int(lc.top_k))
-                logger.log_map(snap, None, i)
-                write_json_atomic(
-                    status_path,
-                    {
-                        "scene": name,
-                        "frames": i + 1,
-                        "of": n,
-                        "instances": snap.num_instances,
-                        "points": int(snap.points.shape[0]),
-                        "map": "latest.npz",
-                        "answers": answers,
-                    },
-                )
-                log.info(
-                    "%s: frame %d/%d, %d instances, snapshot %.2f s",
-                    name,
-                    i + 1,
-                    n,
-                    snap.num_instances,
-                    snap_s[-1],
-                )
+    return LiveRun(
+        name,
+        source,
+        scene,
+        segmenter,
+        mapper,
+        folder,
+        logger,
+        n,
+        every,
+        list(lc.queries),
+        int(lc.top_k),
+    )
+
+
+def stream_frames(run: LiveRun) -> tuple[LiveTimes, dict]:
+    """Adds every frame, timing each; a snapshot every ``snapshot_every`` frames (written to the
+    run folder, logged, its queries answered). Returns the times and the last answers."""
+    times, answers = LiveTimes(), {}
+    mapper, n = run.mapper, run.num_frames
+    bar = progress(range(n), total=n, desc=f"{run.name} live", unit="frame")
+    for i in bar:
+        start = time.perf_counter()
+        frame = run.source.frames[i]
+        masks = run.segmenter(frame)
         t0 = time.perf_counter()
-        final = mapper.snapshot()
-        final_s = time.perf_counter() - t0
-        final.config = OmegaConf.to_container(cfg, resolve=True)
-        final.save(out / "maps" / f"{name}.npz")
-        final.save(out / "live" / "latest.npz")
-        answers = _answers(mapper, list(lc.queries), int(lc.top_k))
-        logger.log_map(final, None, max(n - 1, 0))
-    finally:
-        logger.close()
-    t0 = time.perf_counter()  # after the stream: scoring is no part of its latency
-    scores = _score(cfg, mapper, final, scene)
-    score_s = time.perf_counter() - t0
-    metrics = {
-        "scene": name,
-        "prior": bool(lc.prior),
-        "frames": n,
-        "skipped": len(mapper.skipped),
+        mapper.add(frame, masks)
+        now = time.perf_counter()
+        times.add.append(now - t0)
+        times.frame.append(now - start)
+        run.logger.log_frame(frame, masks, i)
+        if hasattr(bar, "set_postfix_str"):
+            pts = mapper.points.shape[0]
+            bar.set_postfix_str(f"add {times.add[-1] * 1e3:.0f} ms, {pts} pts")
+        every = run.snapshot_every
+        if every and (i + 1) % every == 0 and i + 1 < n and mapper.num_frames > len(mapper.skipped):
+            t0 = time.perf_counter()
+            snap = mapper.snapshot()
+            times.snapshot.append(time.perf_counter() - t0)
+            run.folder.write_snapshot(snap)
+            answers = _answers(mapper, run.queries, run.top_k)
+            run.logger.log_map(snap, None, i)
+            run.folder.write_status(i + 1, n, snap, answers)
+            log.info(
+                "%s: frame %d/%d, %d instances, snapshot %.2f s",
+                run.name,
+                i + 1,
+                n,
+                snap.num_instances,
+                times.snapshot[-1],
+            )
+    return times, answers
+
+
+def finish_stream(cfg: DictConfig, run: LiveRun, times: LiveTimes) -> tuple[InstanceMap, dict]:
+    """The final snapshot (timed, with the config it was made with), written as the scene's map
+    and the latest snapshot, its queries answered and logged."""
+    t0 = time.perf_counter()
+    final = run.mapper.snapshot()
+    times.final_snapshot = time.perf_counter() - t0
+    final.config = OmegaConf.to_container(cfg, resolve=True)
+    run.folder.write_final(final)
+    answers = _answers(run.mapper, run.queries, run.top_k)
+    run.logger.log_map(final, None, max(run.num_frames - 1, 0))
+    return final, answers
+
+
+def live_metrics(
+    run: LiveRun, final: InstanceMap, times: LiveTimes, threads: dict, scores: dict, extra: dict
+) -> dict:
+    """``metrics.json``: the map's counts, the latencies, the memory, the threads and the AP."""
+    return {
+        "scene": run.name,
+        "prior": run.mapper.cloud is None,
+        "frames": run.num_frames,
+        "skipped": len(run.mapper.skipped),
         "instances": final.num_instances,
         "points": int(final.points.shape[0]),
-        "add": latency_summary(add_s),
-        "frame": latency_summary(frame_s),
-        "snapshot_s": [round(s, 3) for s in snap_s],
-        "final_snapshot_s": round(final_s, 3),
-        "embedded": mapper.embedded,
+        "add": latency_summary(times.add),
+        "frame": latency_summary(times.frame),
+        "snapshot_s": [round(s, 3) for s in times.snapshot],
+        "final_snapshot_s": round(times.final_snapshot, 3),
+        "embedded": run.mapper.embedded,
         "peak_rss_mb": round(_peak_rss_mb(), 1),
         "threads": threads,
-        "score_s": round(score_s, 3),
-        "answers": answers,
+        **extra,
         **{k: v for k, v in scores.items() if k != "table"},
     }
-    write_json_atomic(
-        status_path,
-        {
-            "scene": name,
-            "frames": n,
-            "of": n,
-            "instances": final.num_instances,
-            "points": int(final.points.shape[0]),
-            "map": "latest.npz",
-            "answers": answers,
-            "done": True,
-        },
-    )
-    write_json_atomic(out / "metrics.json", metrics)
+
+
+def print_summary(metrics: dict, scores: dict, out: Path) -> None:
+    """The run's lines: counts and latencies, the AP table (all GT points, then those the depth
+    saw), each query's best answer, the run folder."""
     a, f = metrics["add"], metrics["frame"]
     print(
-        f"{name}: {n} frames, {final.num_instances} instances, {metrics['points']} points; "
-        f"add p50 {a['p50_ms']} ms, p95 {a['p95_ms']} ms (with reading and masks: p95 "
-        f"{f['p95_ms']} ms); final snapshot {final_s:.2f} s; peak RSS {metrics['peak_rss_mb']} MB; "
-        f"{threads['compute']} compute thread(s)"
+        f"{metrics['scene']}: {metrics['frames']} frames, {metrics['instances']} instances, "
+        f"{metrics['points']} points; add p50 {a['p50_ms']} ms, p95 {a['p95_ms']} ms (with "
+        f"reading and masks: p95 {f['p95_ms']} ms); final snapshot "
+        f"{metrics['final_snapshot_s']:.2f} s; peak RSS {metrics['peak_rss_mb']} MB; "
+        f"{metrics['threads']['compute']} compute thread(s)"
     )
     if "table" in scores:
-        print(f"scored in {score_s:.2f} s, after the stream")
+        print(f"scored in {metrics['score_s']:.2f} s, after the stream")
         print(scores["table"])
         if "observed" in scores:
             o = scores["observed"]
@@ -316,11 +332,40 @@ def run_live(cfg: DictConfig, out_dir: str | Path | None = None) -> dict:
                 f"on the {scores['observed_fraction']:.0%} of GT points the depth saw: "
                 f"AP {o['ap']:.3f}  AP50 {o['ap50']:.3f}  AP25 {o['ap25']:.3f}"
             )
-    for q, hits in answers.items():
+    for q, hits in metrics["answers"].items():
         best = hits[0] if hits else None
         where = "nothing" if best is None else f"instance {best['instance']} at {best['centre']}"
         print(f"{q!r}: {where}")
     print(f"run folder: {out}")
+
+
+def run_live(cfg: DictConfig, out_dir: str | Path | None = None) -> dict:
+    """Streams ``cfg.live.scene`` (or the dataset's first scene) and returns the metrics:
+    ``open_live`` → ``stream_frames`` → ``finish_stream`` → the scoring (after the stream, never
+    part of its latency) → ``metrics.json`` and the final ``status.json``.
+
+    Args:
+        cfg: the composed ``conf/live.yaml`` and overrides.
+        out_dir: the run folder; None = Hydra's run folder of the current job.
+    """
+    threads = thread_policy(cfg.get("threads", "auto"), "live")
+    torch.manual_seed(int(cfg.seed))
+    out = Path(out_dir) if out_dir is not None else Path(HydraConfig.get().runtime.output_dir)
+    run = open_live(cfg, out)
+    try:
+        times, _ = stream_frames(run)
+        final, answers = finish_stream(cfg, run, times)
+    finally:
+        run.logger.close()
+    t0 = time.perf_counter()  # after the stream: scoring is no part of its latency
+    scores = _score(cfg, run.mapper, final, run.scene)
+    score_s = time.perf_counter() - t0
+    metrics = live_metrics(
+        run, final, times, threads, scores, {"score_s": round(score_s, 3), "answers": answers}
+    )
+    run.folder.write_status(run.num_frames, run.num_frames, final, answers, done=True)
+    run.folder.write_metrics(metrics)
+    print_summary(metrics, scores, out)
     return metrics
 
 
@@ -329,20 +374,12 @@ register_configs()
 
 @hydra.main(version_base="1.3", config_path=str(CONF_DIR), config_name="live")
 def _hydra_main(cfg: DictConfig) -> None:
-    redirect = logging_redirect_tqdm() if bar_enabled() else contextlib.nullcontext()
-    with warnings.catch_warnings(), redirect:
-        warnings.showwarning = _log_warning
-        try:
-            run_live(cfg)
-        except (OvmapError, EvalInputError) as exc:
-            sys.exit(fail("ovmap-live", str(exc)))
-        except OSError as exc:
-            sys.exit(fail("ovmap-live", _os_message(exc)))
+    guarded_main("ovmap-live", lambda: run_live(cfg))
 
 
 def main() -> None:
     """Console entry point `ovmap-live` (Hydra parses the command line)."""
-    _report_hydra_errors()
+    report_hydra_errors()
     _hydra_main()
 
 
