@@ -11,7 +11,7 @@
 #   release  ... then its per-frame cleanup: 3 cm voxels, kNN-20 label smoothing, the size /
 #            height / DBSCAN mask filter, unlabelled points dropped, scene points 1-NN within
 #            3 cm (lift=unproject_released), in its float64 arithmetic (lift.precision); the
-#            DBSCAN piece cut per mask (lift.dbscan_fraction_scope=mask): the release takes the
+#            DBSCAN piece cut per mask (lift.mask_filter.fraction_scope=mask): the release takes the
 #            frame's first mask's cut for all, a bug (its variable is never reset), kept only in
 #            experiment=ovmap_reference;
 #   release  2D mask ids by ascending score (segmenter.id_order), as its get_cropformer;

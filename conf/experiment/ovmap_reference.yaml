@@ -30,7 +30,8 @@ depth:
   round_mm: true
   cloud_depth_scale: 1000
 lift:
-  dbscan_fraction_scope: frame
+  mask_filter:
+    fraction_scope: frame
   depth_scale: 1000
 merge:
   threshold: 0.2

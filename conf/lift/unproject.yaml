@@ -10,14 +10,16 @@ defaults:
 # voxel_size: off; the released code: 0.03 (one point per voxel, the first pixel)
 # smooth_k: off; the released code: 20 (the point itself left out, unlabelled neighbours ignored)
 # drop_unlabelled: the released cleanup keeps labelled points only
-# dbscan: the released per-mask filter (settings below; they only matter when true)
-# dbscan_min_points: a mask needs more points than this (the released Replica branch: 8)
-# dbscan_max_median_z: metres; null = no cut
-# dbscan_median_of: world_z (the released code: height on ScanNet) | depth (camera z)
-# dbscan_min_fraction: pieces under this fraction of the mask's largest piece are dropped
-# dbscan_fraction_scope: mask | frame (the released bug: the frame's first mask sets the cut)
-# dbscan_noise_as_label: the released code: noise can set the cut and is kept when largest
-# dbscan_small_eps: the released code: 0.5 for masks of <= 30 points (Replica branch only)
+# dbscan: the released per-mask filter, its settings in lift.mask_filter (they only matter when true;
+#   ovmap.ops.lift.MaskFilter documents each):
+# mask_filter.eps, min_samples: DBSCAN's radius (metres) and core size
+# mask_filter.min_points: a mask needs more points than this (the released Replica branch: 8)
+# mask_filter.max_median: metres; null = no cut
+# mask_filter.median_of: world_z (the released code: height on ScanNet) | depth (camera z)
+# mask_filter.min_fraction: pieces under this fraction of the mask's largest piece are dropped
+# mask_filter.fraction_scope: mask | frame (the released bug: the frame's first mask sets the cut)
+# mask_filter.noise_as_label: the released code: noise can set the cut and is kept when largest
+# mask_filter.small_eps: the released code: 0.5 for masks of <= 30 points (Replica branch only)
 # precision: float32 = ours (tensor ops on the frames' float32 values); float64 = the released
 # code's arithmetic (numpy float64 unprojection (u - cx) * d / fx, np.dot with the pose; the
 # attach then takes the points as float32, as its GPU kNN). depth_scale (with float64): the

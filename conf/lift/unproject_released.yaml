@@ -5,8 +5,9 @@
 # points take their nearest remaining point's mask within 3 cm, in the release's float64
 # arithmetic (precision) and its voxel order (hash).
 # One departure stays: the size cut is computed per mask (the release computes it once, from
-# the frame's first mask, a bug: dbscan_fraction_scope=frame, set by experiment=ovmap_reference).
-# For the release's Replica branch: lift.smooth_k=0 lift.dbscan_min_points=8 lift.dbscan_small_eps=0.5
+# the frame's first mask, a bug: mask_filter.fraction_scope=frame, set by experiment=ovmap_reference).
+# For the release's Replica branch: lift.smooth_k=0 lift.mask_filter.min_points=8
+# lift.mask_filter.small_eps=0.5
 defaults:
   - unproject
   - _self_

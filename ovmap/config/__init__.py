@@ -186,6 +186,7 @@ def register_configs() -> None:
     from ovmap.data.scannet import ScanNetDataset
     from ovmap.embed.stage import EmbedStage
     from ovmap.live.rerun_log import NullLogger, RerunLogger
+    from ovmap.ops.lift import MaskFilter
     from ovmap.pipeline import (
         FrameBaselinePipeline,
         MaskClusteringPipeline,
@@ -227,7 +228,10 @@ def register_configs() -> None:
     cs.store(name="pipeline_maskclustering_schema", node=schema_of(MaskClusteringPipeline))
     cs.store(name="depth_schema", node=schema_of(DepthStage))
     cs.store(name="lift_projection_schema", node=schema_of(LiftStage))
-    cs.store(name="lift_unproject_schema", node=schema_of(UnprojectLiftStage))
+    cs.store(
+        name="lift_unproject_schema",
+        node=schema_of(UnprojectLiftStage, field_schemas={"mask_filter": MaskFilter}),
+    )
     cs.store(name="merge_schema", node=schema_of(MergeStage))
     cs.store(name="merge_sam3d_schema", node=schema_of(SAM3DMergeStage))
     cs.store(name="merge_maskclustering_schema", node=schema_of(MaskClusteringStage))

@@ -10,6 +10,7 @@ run on the CPU (scipy's cKDTree, float64); results come back on the inputs' devi
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from typing import NamedTuple
 
@@ -294,8 +295,10 @@ class FrameCloud(NamedTuple):
         return FrameCloud(*(t[keep] for t in self))
 
 
-class MaskFilter(NamedTuple):
-    """Settings of ``filter_frame_masks``; the defaults are the released code's (ScanNet).
+@dataclasses.dataclass(frozen=True)
+class MaskFilter:
+    """Settings of ``filter_frame_masks``; the defaults are the released code's (ScanNet). The
+    config's ``lift.mask_filter`` node is this record (``lift.dbscan=true`` switches it on).
 
     Attributes:
         eps: DBSCAN radius, metres.
@@ -319,6 +322,49 @@ class MaskFilter(NamedTuple):
     fraction_scope: str = "mask"
     noise_as_label: bool = True
     small_eps: float | None = None
+
+    def __post_init__(self):
+        if not (_is_number(self.eps) and self.eps > 0) or not (
+            self.small_eps is None or (_is_number(self.small_eps) and self.small_eps > 0)
+        ):
+            raise InputError(
+                "lift.mask_filter.eps and small_eps must be > 0 metres (small_eps may be null); "
+                f"got {self.eps} and {self.small_eps}"
+            )
+        for name, low in (("min_samples", 1), ("min_points", 0)):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or value < low:
+                raise InputError(f"lift.mask_filter.{name} must be an int >= {low}; got {value!r}")
+        if self.max_median is not None and not _is_number(self.max_median):
+            raise InputError(
+                f"lift.mask_filter.max_median must be metres or null; got {self.max_median!r}"
+            )
+        if self.median_of not in MEDIAN_OF:
+            raise InputError(
+                f"lift.mask_filter.median_of must be one of {', '.join(MEDIAN_OF)}; "
+                f"got {self.median_of!r}"
+            )
+        if not (_is_number(self.min_fraction) and 0 <= self.min_fraction <= 1):
+            raise InputError(
+                f"lift.mask_filter.min_fraction must be in [0, 1]; got {self.min_fraction}"
+            )
+        if self.fraction_scope not in FRACTION_SCOPES:
+            raise InputError(
+                f"lift.mask_filter.fraction_scope must be one of {', '.join(FRACTION_SCOPES)}; "
+                f"got {self.fraction_scope!r}"
+            )
+        if not isinstance(self.noise_as_label, bool):
+            raise InputError(
+                f"lift.mask_filter.noise_as_label must be true or false; got {self.noise_as_label!r}"
+            )
+
+    def asdict(self) -> dict:
+        """The settings as ``filter_frame_masks``'s keyword arguments."""
+        return dataclasses.asdict(self)
+
+
+def _is_number(value: object) -> bool:
+    return isinstance(value, (int, float)) and not isinstance(value, bool)
 
 
 class NearestFramePoint(NamedTuple):
@@ -793,7 +839,7 @@ def lift_masks_by_unprojection(
     if smooth_k:
         cloud = cloud._replace(label=smooth_frame_labels(cloud, smooth_k))
     if mask_filter is not None:
-        cloud = cloud._replace(label=filter_frame_masks(cloud, **mask_filter._asdict()))
+        cloud = cloud._replace(label=filter_frame_masks(cloud, **mask_filter.asdict()))
     if drop_unlabelled:
         cloud = cloud.select(cloud.label > 0)
     if precision == "float64":  # the release's GPU kNN takes float32 coordinates

@@ -54,7 +54,7 @@ class PrecomputedSegmenter(Segmenter):
         id_order: ``descending`` (id 1 = the highest score; the framework's order) or
             ``ascending`` (id 1 = the lowest, as the released code's ``get_cropformer``). Only
             the numbering changes, never a pixel's mask; it decides which mask the released
-            lift's "first mask" bug (``lift.dbscan_fraction_scope=frame``) and label ties of
+            lift's "first mask" bug (``lift.mask_filter.fraction_scope=frame``) and label ties of
             its kNN smoothing pick.
 
     Attributes:

@@ -9,7 +9,9 @@ into the merge tree's leaves, each group carrying its mask's ``BestView``.
 
 from __future__ import annotations
 
+import dataclasses
 import math
+from collections.abc import Mapping
 from dataclasses import dataclass
 
 import torch
@@ -20,8 +22,6 @@ from ovmap.errors import InputError
 from ovmap.ops.groups import BestView, Groups, make_groups
 from ovmap.ops.image import resample_labels
 from ovmap.ops.lift import (
-    FRACTION_SCOPES,
-    MEDIAN_OF,
     PRECISIONS,
     VOXEL_ORDERS,
     LiftedMasks,
@@ -193,6 +193,31 @@ class LiftStage(_BatchLift):
         )
 
 
+def as_mask_filter(node: MaskFilter | Mapping | None) -> MaskFilter:
+    """The ``MaskFilter`` of a config node (``lift.mask_filter``), its metres as floats; None =
+    the released ScanNet settings.
+
+    Example:
+        >>> as_mask_filter({"eps": 1, "min_points": 8}).eps
+        1.0
+    """
+    if node is None:
+        return MaskFilter()
+    if isinstance(node, MaskFilter):
+        return node
+    if not isinstance(node, Mapping):
+        raise InputError(f"lift.mask_filter must be a mapping of settings; got {node!r}")
+    values = dict(node)
+    unknown = sorted(set(values) - {f.name for f in dataclasses.fields(MaskFilter)})
+    if unknown:
+        raise InputError(f"lift.mask_filter has no setting {', '.join(unknown)}")
+    for name in ("eps", "max_median", "min_fraction", "small_eps"):
+        value = values.get(name)
+        if isinstance(value, int) and not isinstance(value, bool):
+            values[name] = float(value)
+    return MaskFilter(**values)
+
+
 class UnprojectLiftStage(_BatchLift):
     """Lifts each frame's masks by unprojecting its pixels and attaching P's points to them.
 
@@ -215,22 +240,12 @@ class UnprojectLiftStage(_BatchLift):
         drop_unlabelled: remove pixel points without a mask before attaching (the released
             cleanup keeps only labelled points); False = they stay, and a scene point nearest
             to one joins no mask (the paper's plain lift).
-        dbscan: run the released per-mask filter: masks need more than ``dbscan_min_points``
-            points and a median ``dbscan_median_of`` below ``dbscan_max_median_z``, then DBSCAN
-            pieces under ``dbscan_min_fraction`` × the largest are dropped.
-        dbscan_eps: DBSCAN radius, metres (0.1).
-        dbscan_min_samples: DBSCAN core size, the point itself included (5).
-        dbscan_min_points: a mask needs more than this many points (ScanNet 50, Replica 8).
-        dbscan_max_median_z: median cut in metres (2.5); None = no cut.
-        dbscan_median_of: ``world_z`` (the released code: height on ScanNet) or ``depth``
-            (camera depth, as DESIGN.md words it).
-        dbscan_min_fraction: pieces smaller than this fraction of the largest are dropped (0.6).
-        dbscan_fraction_scope: ``mask`` (each mask's largest piece) or ``frame`` (the released
-            bug: the cut of the frame's first clustered mask serves all its masks).
-        dbscan_noise_as_label: the released code's noise handling: noise counts as a piece when
-            the largest is found, and is kept when it is the largest.
-        dbscan_small_eps: DBSCAN radius of masks of at most 30 points (released: 0.5; only
-            reachable with ``dbscan_min_points`` < 30); None = ``dbscan_eps`` for all.
+        dbscan: run the released per-mask filter (``mask_filter``): masks need more than
+            ``min_points`` points and a median ``median_of`` below ``max_median``, then DBSCAN
+            pieces under ``min_fraction`` × the largest are dropped.
+        mask_filter: the filter's settings (``ovmap.ops.lift.MaskFilter``, which documents and
+            checks each; the config's ``lift.mask_filter`` node); None = the released ScanNet
+            ones. Checked whether or not ``dbscan`` is on.
         precision: ``float32`` (ours: tensor ops on the frames' float32 values) or ``float64``
             (the released code's arithmetic: numpy float64 unprojection, so the voxel cells,
             kNN-20, median and DBSCAN see the release's points; the attach takes them as
@@ -253,15 +268,7 @@ class UnprojectLiftStage(_BatchLift):
         smooth_k: int = 0,
         drop_unlabelled: bool = False,
         dbscan: bool = False,
-        dbscan_eps: float = 0.1,
-        dbscan_min_samples: int = 5,
-        dbscan_min_points: int = 50,
-        dbscan_max_median_z: float | None = 2.5,
-        dbscan_median_of: str = "world_z",
-        dbscan_min_fraction: float = 0.6,
-        dbscan_fraction_scope: str = "mask",
-        dbscan_noise_as_label: bool = True,
-        dbscan_small_eps: float | None = None,
+        mask_filter: MaskFilter | Mapping | None = None,
         precision: str = "float32",
         depth_scale: float | None = None,
         voxel_order: str = "pixel",
@@ -285,30 +292,6 @@ class UnprojectLiftStage(_BatchLift):
             raise InputError(f"lift.voxel_size must be > 0 metres or null; got {voxel_size}")
         if isinstance(smooth_k, bool) or not isinstance(smooth_k, int) or smooth_k < 0:
             raise InputError(f"lift.smooth_k must be an int >= 0 (0 = off); got {smooth_k!r}")
-        if dbscan_median_of not in MEDIAN_OF:
-            raise InputError(
-                f"lift.dbscan_median_of must be one of {', '.join(MEDIAN_OF)}; "
-                f"got {dbscan_median_of!r}"
-            )
-        if dbscan_fraction_scope not in FRACTION_SCOPES:
-            raise InputError(
-                f"lift.dbscan_fraction_scope must be one of {', '.join(FRACTION_SCOPES)}; "
-                f"got {dbscan_fraction_scope!r}"
-            )
-        if not dbscan_eps > 0 or (dbscan_small_eps is not None and not dbscan_small_eps > 0):
-            raise InputError(
-                f"lift.dbscan_eps and dbscan_small_eps must be > 0 metres; "
-                f"got {dbscan_eps} and {dbscan_small_eps}"
-            )
-        if int(dbscan_min_samples) < 1 or int(dbscan_min_points) < 0:
-            raise InputError(
-                "lift.dbscan_min_samples must be >= 1 and dbscan_min_points >= 0; "
-                f"got {dbscan_min_samples} and {dbscan_min_points}"
-            )
-        if not 0 <= dbscan_min_fraction <= 1:
-            raise InputError(
-                f"lift.dbscan_min_fraction must be in [0, 1]; got {dbscan_min_fraction}"
-            )
         self.radius = float(radius)
         self.alpha = alpha
         self.beta = beta
@@ -316,21 +299,8 @@ class UnprojectLiftStage(_BatchLift):
         self.voxel_size = None if voxel_size is None else float(voxel_size)
         self.smooth_k = smooth_k
         self.drop_unlabelled = bool(drop_unlabelled)
-        self.mask_filter = (
-            MaskFilter(
-                eps=float(dbscan_eps),
-                min_samples=int(dbscan_min_samples),
-                min_points=int(dbscan_min_points),
-                max_median=None if dbscan_max_median_z is None else float(dbscan_max_median_z),
-                median_of=dbscan_median_of,
-                min_fraction=float(dbscan_min_fraction),
-                fraction_scope=dbscan_fraction_scope,
-                noise_as_label=bool(dbscan_noise_as_label),
-                small_eps=None if dbscan_small_eps is None else float(dbscan_small_eps),
-            )
-            if dbscan
-            else None
-        )
+        settings = as_mask_filter(mask_filter)
+        self.mask_filter = settings if dbscan else None
 
     def _lift(
         self, points: Tensor, labels: Tensor, depth: Tensor, K: Tensor, c2w: Tensor

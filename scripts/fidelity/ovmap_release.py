@@ -84,7 +84,7 @@ RELEASE_SWITCHES = {
     "raw": [
         "segmenter.border_frac=0.02",
         "segmenter.id_order=ascending",
-        "lift.dbscan_fraction_scope=frame",
+        "lift.mask_filter.fraction_scope=frame",
         "lift.precision=float64",
         "lift.depth_scale=1000",
         "lift.voxel_order=hash",
@@ -95,7 +95,7 @@ RELEASE_SWITCHES = {
         "depth=supplemented",
         "segmenter.border_frac=0.02",
         "segmenter.id_order=ascending",
-        "lift.dbscan_fraction_scope=frame",
+        "lift.mask_filter.fraction_scope=frame",
         "lift.precision=float64",
         "lift.depth_scale=1000",
         "lift.voxel_order=hash",
@@ -275,7 +275,7 @@ def run_ours(cfg, args) -> dict:
             cloud = cloud._replace(label=smooth_frame_labels(cloud, lift.smooth_k))
         rec["smoothed"] = _cloud(cloud)
         if lift.mask_filter is not None:
-            cloud = cloud._replace(label=filter_frame_masks(cloud, **lift.mask_filter._asdict()))
+            cloud = cloud._replace(label=filter_frame_masks(cloud, **lift.mask_filter.asdict()))
         if lift.drop_unlabelled:
             cloud = cloud.select(cloud.label > 0)
         rec["filtered"] = _cloud(cloud)

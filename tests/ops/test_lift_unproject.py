@@ -443,7 +443,7 @@ def _clustered_cloud(seed):
 @pytest.mark.parametrize("seed", [0, 1, 2])
 def test_filter_frame_masks_matches_naive_loop(settings, seed):
     cloud = _clustered_cloud(seed)
-    got = filter_frame_masks(cloud, **settings._asdict())
+    got = filter_frame_masks(cloud, **settings.asdict())
     assert got.tolist() == _naive_filter(cloud, settings).tolist()
     assert bool(((got == 0) | (got == cloud.label)).all())
 
@@ -472,7 +472,7 @@ def test_cleanup_steps_compose_in_the_lift():
     cloud = voxelize_frame_cloud(cloud, 0.05)
     cloud = cloud._replace(label=smooth_frame_labels(cloud, 4))
     f = MaskFilter(min_points=5, eps=0.2, min_samples=2, max_median=None)
-    cloud = cloud._replace(label=filter_frame_masks(cloud, **f._asdict()))
+    cloud = cloud._replace(label=filter_frame_masks(cloud, **f.asdict()))
     cloud = cloud.select(cloud.label > 0)
     near = attach_to_scene(points, cloud, K, poses, SIZE, 0.05)
     lab = cloud.label[near.source]

@@ -75,9 +75,14 @@ def test_configs_compose():
     assert isinstance(stage, UnprojectLiftStage) and stage.mask_filter is None
     assert isinstance(instantiate(_cfg().lift), LiftStage)  # projection stays the default
     one = instantiate(
-        _cfg("lift=unproject", "lift.dbscan=true", "lift.dbscan_fraction_scope=frame").lift
+        _cfg("lift=unproject", "lift.dbscan=true", "lift.mask_filter.fraction_scope=frame").lift
     )
     assert one.mask_filter.fraction_scope == "frame" and one.voxel_size is None
+    assert one.mask_filter.eps == 0.1 and isinstance(one.mask_filter.eps, float)
+    with pytest.raises(ConfigCompositionException):
+        _cfg("lift=unproject", "lift.mask_filter.epss=0.2")  # a typo in the nested node too
+    with pytest.raises(ConfigCompositionException):
+        _cfg("lift=unproject", "lift.mask_filter.min_points=many")
     depth = instantiate(_cfg("depth.rule=fill_holes").depth)
     assert (
         isinstance(depth, DepthStage)
@@ -96,11 +101,13 @@ def test_stage_errors(batch):
         ({"radius": 0}, "radius"),
         ({"voxel_size": -0.1}, "voxel_size"),
         ({"smooth_k": -1}, "smooth_k"),
-        ({"dbscan_median_of": "height"}, "dbscan_median_of"),
-        ({"dbscan_fraction_scope": "scene"}, "dbscan_fraction_scope"),
-        ({"dbscan_eps": 0.0}, "dbscan_eps"),
-        ({"dbscan_min_samples": 0}, "dbscan_min_samples"),
-        ({"dbscan_min_fraction": 2.0}, "dbscan_min_fraction"),
+        ({"mask_filter": {"median_of": "height"}}, r"mask_filter\.median_of"),
+        ({"mask_filter": {"fraction_scope": "scene"}}, r"mask_filter\.fraction_scope"),
+        ({"mask_filter": {"eps": 0.0}}, r"mask_filter\.eps"),
+        ({"mask_filter": {"min_samples": 0}}, r"mask_filter\.min_samples"),
+        ({"mask_filter": {"min_fraction": 2.0}}, r"mask_filter\.min_fraction"),
+        ({"mask_filter": {"radius": 0.1}}, "no setting radius"),
+        ({"mask_filter": 3}, "must be a mapping"),
     ]:
         with pytest.raises(InputError, match=match):
             UnprojectLiftStage(**kwargs)
