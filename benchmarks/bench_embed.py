@@ -34,7 +34,7 @@ from ovmap.embed.clip import load_open_clip
 from ovmap.embed.stage import EmbedStage
 from ovmap.map import InstanceMap
 from ovmap.synthetic.dataset import make_synthetic_scene
-from ovmap.testing.scenes import upscale_colour
+from ovmap.testing.scenes import upscale_color
 
 MB = 2**20
 
@@ -62,7 +62,7 @@ def _ovmap_map(
     for i, f in enumerate(frames):
         frames[i] = type(f)(f.rgb, f.depth, f.K, f.cam_to_world, f.index, f.name, f.rgb_K)
     if colour_scale > 1:
-        held = upscale_colour(held, colour_scale)
+        held = upscale_color(held, colour_scale)
     return imap, held, t_read, t_map
 
 

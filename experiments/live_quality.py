@@ -173,7 +173,7 @@ def _rows(name: str, scene, segmenter) -> list[dict]:
 
 
 NO_PRIOR = ["experiment=live_no_prior_cloud"]
-CLOUD_SP = ["superpoints=felzenszwalb_cloud", "superpoints.knn=8", "superpoints.colour_weight=0.5"]
+CLOUD_SP = ["superpoints=felzenszwalb_cloud", "superpoints.knn=8", "superpoints.color_weight=0.5"]
 
 
 class _OracleSuperpoints:

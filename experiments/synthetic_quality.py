@@ -43,7 +43,7 @@ from ovmap.job import eval_scene_of  # noqa: E402
 from ovmap.segment2d import PrecomputedSegmenter, with_id_order  # noqa: E402
 from ovmap.segment2d.frame_cache import CachedFrameSource, FrameCacheSegmenter, write_frame_cache  # noqa: E402
 from ovmap.synthetic import make_synthetic_scene  # noqa: E402
-from ovmap.testing import upscale_colour, write_scannet_scene  # noqa: E402
+from ovmap.testing import upscale_color, write_scannet_scene  # noqa: E402
 from ovmap.testing.writers import write_scene_masks  # noqa: E402
 
 # name → (Hydra overrides, what the row is)
@@ -177,7 +177,7 @@ def _scannet_scenes(preset: str, seeds: list[int], cache_root: Path, mesh: str, 
         if (folder / "masks2d" / "done").is_file():
             continue
         t0 = time.perf_counter()
-        big = upscale_colour(scene, 2)
+        big = upscale_color(scene, 2)
         write_scannet_scene(big, root)
         write_scene_masks(big, folder, segmenter)
         (folder / "masks2d" / "done").write_text("")

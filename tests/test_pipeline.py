@@ -197,7 +197,7 @@ def test_frames_are_read_ahead_in_order(tiny_scene, threadsafe):
     batches = list(iter_frame_batches(scene, seg, batch_size=5))
     names = [f.name for frames, _ in batches for f in frames]
     assert names == [f.name for f in held] and [len(b[0]) for b in batches] == [5, 5, 2]
-    assert all(f.colour_is_lazy for frames, _ in batches for f in frames)
+    assert all(f.color_is_lazy for frames, _ in batches for f in frames)
     assert {t for _, t in loads} <= {f"ovmap-read_{i}" for i in range(2)}
     on_reader = {t.startswith("ovmap-read") for t in seg.threads.values()}
     assert on_reader == {threadsafe}
@@ -226,7 +226,7 @@ def test_lazy_colour_moves_with_the_frame():
         LazyImage((4, 6), load), torch.ones(2, 3), torch.eye(3), torch.eye(4), 0, rgb_K=torch.eye(3)
     )
     g = f.to("meta")
-    assert g.colour_is_lazy and g.color_size == (4, 6) and not decoded
+    assert g.color_is_lazy and g.color_size == (4, 6) and not decoded
     assert g.rgb.device.type == "meta" and decoded == [1]
     with pytest.raises(InputError, match="header said"):
         _ = Frame(

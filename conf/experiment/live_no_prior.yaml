@@ -5,7 +5,7 @@
 # (superpoints=felzenszwalb, the paper's), carries the groups from the cloud to the mesh's
 # vertices and makes the map there (experiments/live_quality.py, table in
 # experiments/README.md). live.mesh=null makes the map on the grown cloud itself (its
-# superpoints then superpoints=felzenszwalb_cloud superpoints.knn=8 superpoints.colour_weight=0.5;
+# superpoints then superpoints=felzenszwalb_cloud superpoints.knn=8 superpoints.color_weight=0.5;
 # experiment=live_no_prior_cloud).
 live:
   prior: false

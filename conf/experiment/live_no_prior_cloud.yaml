@@ -3,7 +3,7 @@
 # mesh beside the cloud, superpoints from the cloud's kNN graph with normals turned towards the
 # sensor, the Segmentator's convexity rule and the colour difference added to each edge's weight
 # (superpoints=felzenszwalb_cloud with the grown cloud's view directions; k_thresh, knn and
-# colour_weight chosen on the `default` synthetic preset, seed 0). Kept to compare with the
+# color_weight chosen on the `default` synthetic preset, seed 0). Kept to compare with the
 # grown mesh (experiments/live_quality.py).
 defaults:
   - live_no_prior
@@ -11,6 +11,6 @@ defaults:
 superpoints:
   k_thresh: 0.05
   knn: 8
-  colour_weight: 0.5
+  color_weight: 0.5
 live:
   mesh: null

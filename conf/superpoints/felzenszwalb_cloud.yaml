@@ -5,4 +5,4 @@ defaults:
   - /superpoints_schema@_here_
   - _self_
 method: felzenszwalb_cloud
-# colour_weight: > 0 adds the colour difference to each edge's weight (live_no_prior: 0.5)
+# color_weight: > 0 adds the colour difference to each edge's weight (live_no_prior: 0.5)

@@ -149,7 +149,7 @@ class Frame:
 
     def __post_init__(self) -> None:
         where = f"frame {self.index}"
-        if not self.colour_is_lazy:
+        if not self.color_is_lazy:
             check_tensor("rgb", self.rgb, (None, None, 3), (torch.uint8,), where)
         check_tensor("depth", self.depth, (None, None), (torch.float32,), where)
         check_tensor("K", self.K, (3, 3), _FLOATS, where)
@@ -177,7 +177,7 @@ class Frame:
         return self.K if self.rgb_K is None else self.rgb_K
 
     @property
-    def colour_is_lazy(self) -> bool:
+    def color_is_lazy(self) -> bool:
         """Whether ``rgb`` is a ``LazyImage`` not decoded yet."""
         return isinstance(self.__dict__["_rgb"], LazyImage)
 

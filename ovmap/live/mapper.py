@@ -210,7 +210,7 @@ class LiveMapper:
         frames = 0
         for kept in self._kept.values():
             f = kept.frame
-            colour = 0 if f.colour_is_lazy else size(f.rgb)
+            colour = 0 if f.color_is_lazy else size(f.rgb)
             frames += colour + size(f.depth) + size(kept.masks.labels)
         return {
             "merge": self._merger.nbytes(),

@@ -513,11 +513,11 @@ def _listed(nbr, j, i):
 
 
 @numba.njit(cache=True, nogil=True, error_model="numpy")
-def _cloud_edges(xyz, nbr, normals, oriented, rgb, colour_weight):
+def _cloud_edges(xyz, nbr, normals, oriented, rgb, color_weight):
     """The kNN graph's undirected edges, each pair (a < b) once, sorted by (a, b), and their
     weights (float32): ``1 - |n_a · n_b|``, or with ``oriented`` normals the Segmentator's
     ``1 - n_a · n_b``, squared when ``n_b · normalize(p_b - p_a) > 0``; plus
-    ``colour_weight · |c_a - c_b| / √3`` with colours ``rgb`` (N, 3) in [0, 1] when > 0.
+    ``color_weight · |c_a - c_b| / √3`` with colours ``rgb`` (N, 3) in [0, 1] when > 0.
 
     A pair comes from a's list when b is in it, else from b's (a in b's list only)."""
     n, k = nbr.shape
@@ -573,9 +573,9 @@ def _cloud_edges(xyz, nbr, normals, oriented, rgb, colour_weight):
                 d2 = (normals[v, 0] * dx + normals[v, 1] * dy + normals[v, 2] * dz) / length
                 if d2 > 0:
                     w = w * w
-        if colour_weight > 0:
+        if color_weight > 0:
             cr, cg, cb = rgb[u, 0] - rgb[v, 0], rgb[u, 1] - rgb[v, 1], rgb[u, 2] - rgb[v, 2]
-            w += colour_weight * np.sqrt((cr * cr + cg * cg + cb * cb) / 3.0)
+            w += color_weight * np.sqrt((cr * cr + cg * cg + cb * cb) / 3.0)
         weight[e] = w
     return a, b, weight
 
@@ -588,7 +588,7 @@ def segment_cloud(
     relabel: bool = True,
     view_dirs: Tensor | None = None,
     colors: Tensor | None = None,
-    colour_weight: float = 0.0,
+    color_weight: float = 0.0,
 ) -> Tensor:
     """Felzenszwalb superpoints of a bare cloud (no mesh): the Segmentator's graph segmentation
     on a k-nearest-neighbour graph with PCA normals (``superpoints=felzenszwalb_cloud``).
@@ -610,8 +610,8 @@ def segment_cloud(
         relabel: contiguous ids 0..S-1 in order of first appearance (else root point indices).
         view_dirs: (N, 3) direction from each point towards where it was seen from (any
             length; a zero row leaves that normal as PCA gives it); None = unoriented normals.
-        colors: (N, 3) uint8 point colours, for ``colour_weight``.
-        colour_weight: adds ``colour_weight · |c_i - c_j| / √3`` (colours in [0, 1]) to each
+        colors: (N, 3) uint8 point colours, for ``color_weight``.
+        color_weight: adds ``color_weight · |c_i - c_j| / √3`` (colours in [0, 1]) to each
             edge's weight, so a segment stops where the colour changes as well as where the
             surface bends (an object against the wall it stands by); 0 = normals alone, as the
             Segmentator.
@@ -651,13 +651,13 @@ def segment_cloud(
             raise InputError(f"view_dirs must be (N, 3) = ({n}, 3); got {tuple(view_dirs.shape)}")
         view = view_dirs.detach().cpu().to(torch.float64).numpy()
         normals = np.where(((normals * view).sum(1) < 0)[:, None], -normals, normals)
-    if not (math.isfinite(colour_weight) and colour_weight >= 0):
-        raise InputError(f"colour_weight must be a finite number >= 0; got {colour_weight!r}")
+    if not (math.isfinite(color_weight) and color_weight >= 0):
+        raise InputError(f"color_weight must be a finite number >= 0; got {color_weight!r}")
     rgb = np.zeros((0, 3))
-    if colour_weight > 0:
+    if color_weight > 0:
         if colors is None or tuple(colors.shape) != (n, 3):
             got = None if colors is None else tuple(colors.shape)
-            raise InputError(f"colour_weight > 0 needs (N, 3) = ({n}, 3) colors; got {got}")
+            raise InputError(f"color_weight > 0 needs (N, 3) = ({n}, 3) colors; got {got}")
         rgb = colors.detach().cpu().to(torch.float64).numpy() / 255.0
     a, b, weight = _cloud_edges(
         xyz,
@@ -665,7 +665,7 @@ def segment_cloud(
         normals,
         view_dirs is not None,
         rgb,
-        float(colour_weight),
+        float(color_weight),
     )
     order = stable_argsort(weight)
     roots = _felzenszwalb_roots(

@@ -48,7 +48,7 @@ class SuperpointStage:
         k_thresh: Felzenszwalb's k (``felzenszwalb`` only); OV-MAP uses 0.05.
         seg_min_verts: minimum segment size in vertices (both Felzenszwalb methods).
         knn: neighbours per point of ``felzenszwalb_cloud``'s graph and normals.
-        colour_weight: ``felzenszwalb_cloud`` only: weight of the colour difference added to
+        color_weight: ``felzenszwalb_cloud`` only: weight of the colour difference added to
             each edge (``segment_cloud``); 0 = normals alone.
         tie_order: ``felzenszwalb`` only: the order of edges of exactly equal weight.
             ``stable`` keeps face order; ``std_sort`` is GCC libstdc++'s ``std::sort`` order, so
@@ -74,7 +74,7 @@ class SuperpointStage:
         k_thresh: float = 0.05,
         seg_min_verts: int = 20,
         knn: int = 16,
-        colour_weight: float = 0.0,
+        color_weight: float = 0.0,
         tie_order: str = "stable",
     ):
         if method not in SUPERPOINT_METHODS:
@@ -94,18 +94,18 @@ class SuperpointStage:
         if isinstance(knn, bool) or not isinstance(knn, int) or knn < 2:
             raise InputError(f"superpoints.knn must be an int >= 2; got {knn!r}")
         if not (
-            isinstance(colour_weight, int | float)
-            and math.isfinite(colour_weight)
-            and colour_weight >= 0
+            isinstance(color_weight, int | float)
+            and math.isfinite(color_weight)
+            and color_weight >= 0
         ):
             raise InputError(
-                f"superpoints.colour_weight must be a finite number >= 0; got {colour_weight!r}"
+                f"superpoints.color_weight must be a finite number >= 0; got {color_weight!r}"
             )
         if tie_order not in TIE_ORDERS:
             raise InputError(
                 f"superpoints.tie_order must be one of {', '.join(TIE_ORDERS)}; got {tie_order!r}"
             )
-        self.colour_weight = float(colour_weight)
+        self.color_weight = float(color_weight)
         self.tie_order = tie_order
         self.method = method
         self.k_thresh = float(k_thresh)
@@ -147,7 +147,7 @@ class SuperpointStage:
                 self.seg_min_verts,
                 view_dirs=view_dirs,
                 colors=scene.colors,
-                colour_weight=self.colour_weight,
+                color_weight=self.color_weight,
             )
         if self.method == "precomputed":
             if scene.superpoints is None:
@@ -161,5 +161,5 @@ class SuperpointStage:
         return (
             f"SuperpointStage(method={self.method!r}, k_thresh={self.k_thresh}, "
             f"seg_min_verts={self.seg_min_verts}, knn={self.knn}, "
-            f"colour_weight={self.colour_weight}, tie_order={self.tie_order!r})"
+            f"color_weight={self.color_weight}, tie_order={self.tie_order!r})"
         )

@@ -7,7 +7,7 @@ import logging
 from collections.abc import Iterator
 
 from ovmap.testing.fake_cuda import DeviceMismatch, FakeCuda, FakeCudaTensor, fake_cuda
-from ovmap.testing.scenes import upscale_colour
+from ovmap.testing.scenes import upscale_color
 from ovmap.testing.writers import (
     RosbagWriter,
     write_folder_scene,
@@ -82,7 +82,7 @@ __all__ = [
     "RosbagWriter",
     "fake_cuda",
     "torch_ops",
-    "upscale_colour",
+    "upscale_color",
     "write_folder_scene",
     "write_replica_scene",
     "write_rosbag",

@@ -7,7 +7,7 @@ import dataclasses
 from ovmap.data.types import Frame, ListFrameSource, Scene
 
 
-def upscale_colour(scene: Scene, factor: int) -> Scene:
+def upscale_color(scene: Scene, factor: int) -> Scene:
     """The scene with colour images ``factor`` times larger, by pixel repetition, and ``rgb_K``
     to match; depth, poses, points, GT, superpoints and meta are unchanged. Frames are read
     once and held.

@@ -19,7 +19,7 @@ from ovmap.data.rosbag import RosbagDataset, RosbagFrameSource, RosbagOptions
 from ovmap.data.types import ListFrameSource
 from ovmap.errors import InputError
 from ovmap.synthetic import SensorArtefacts, make_synthetic_scene
-from ovmap.testing import upscale_colour, write_rosbag
+from ovmap.testing import upscale_color, write_rosbag
 
 H, W = 48, 64
 NFRAMES = 5
@@ -44,7 +44,7 @@ def _assert_frames(got: RosbagFrameSource, want, depth_tol=MM, colour_exact=True
     for i in range(len(want)):
         g, w = got[i], want[i]
         assert g.name == f"{i:06d}" and g.index == i
-        assert g.colour_is_lazy  # colour is read from the bag only when used
+        assert g.color_is_lazy  # colour is read from the bag only when used
         assert torch.equal(g.K, w.K)
         assert (g.rgb_K is None) == (w.rgb_K is None)
         assert torch.allclose(g.cam_to_world, w.cam_to_world, atol=1e-5)
@@ -143,7 +143,7 @@ def test_body_frame_with_camera_axes_body(source, tmp_path):
 
 
 def test_colour_of_another_size(source, tmp_path):
-    big = upscale_colour(source, 2)
+    big = upscale_color(source, 2)
     path = write_rosbag(big, _bag(tmp_path, 2), 2)
     depth_info = "/camera/aligned_depth_to_color/camera_info"
     frames = RosbagFrameSource(path, RosbagOptions(depth_camera_info_topic=depth_info))
@@ -356,7 +356,7 @@ def test_bad_intrinsics(source, tmp_path):
 
 
 def test_camera_info_of_another_size(source, tmp_path):
-    path = write_rosbag(upscale_colour(source, 2), _bag(tmp_path, 2), 2)
+    path = write_rosbag(upscale_color(source, 2), _bag(tmp_path, 2), 2)
     message = _error(path, camera_info_topic="/camera/aligned_depth_to_color/camera_info")
     assert "CameraInfo is for 64×48 (W×H) images but the colour images are 128×96" in message
 

@@ -342,12 +342,12 @@ def test_colour_is_decoded_only_when_used(small_root):
     folder = _scene_dir(small_root)
     frames = ScanNetDataset(str(small_root), frame_stride=1).load_scene("scene0000_00").frames
     good = frames[0]
-    assert good.colour_is_lazy and good.color_size == tuple(good.rgb.shape[:2])
-    assert not good.colour_is_lazy and good.rgb.dtype == torch.uint8
+    assert good.color_is_lazy and good.color_size == tuple(good.rgb.shape[:2])
+    assert not good.color_is_lazy and good.rgb.dtype == torch.uint8
     path = folder / "color" / "1.jpg"
     data = path.read_bytes()
     path.write_bytes(data[: data.index(b"\xff\xda") + 20])  # cut 20 bytes into the scan
     cut = frames[1]  # loading needs only the header
-    assert cut.colour_is_lazy and cut.color_size == good.color_size
+    assert cut.color_is_lazy and cut.color_size == good.color_size
     with pytest.raises(InputError, match=r"color/1.jpg: cannot decode colour image"):
         _ = cut.rgb

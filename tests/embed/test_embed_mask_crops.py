@@ -17,7 +17,7 @@ from ovmap.embed.views import best_view_crops, label_boxes
 from ovmap.errors import InputError
 from ovmap.ops.image import resample_labels
 from ovmap.segment2d.base import Segmenter
-from ovmap.testing import upscale_colour
+from ovmap.testing import upscale_color
 
 
 class LabelSegmenter(Segmenter):
@@ -160,7 +160,7 @@ def _gt_labels(frame: Frame, ids: torch.Tensor) -> torch.Tensor:
 def test_mask_box_on_tiny_scene_reads_and_segments_each_best_frame_once(tiny, tiny_imap, factor):
     scene, _, ids = tiny
     if factor > 1:
-        scene = upscale_colour(scene, factor)
+        scene = upscale_color(scene, factor)
     imap = tiny_imap
     imap.best_label = torch.arange(1, imap.num_instances + 1)  # GT index + 1
     frames = CountingFrames(scene.frames)

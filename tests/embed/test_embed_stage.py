@@ -10,7 +10,7 @@ from ovmap.data.types import Scene
 from ovmap.embed.clip import ClipEncoder, load_open_clip
 from ovmap.embed.stage import EmbedStage
 from ovmap.errors import InputError
-from ovmap.testing.scenes import upscale_colour
+from ovmap.testing.scenes import upscale_color
 
 
 class MeanColour(ClipEncoder):
@@ -146,7 +146,7 @@ def test_open_clip_on_cuda_matches_cpu(b32, tiny, tiny_imap):
 
 def test_large_crops_are_shrunk_as_cut_without_changing_features(b32, tiny, tiny_imap, monkeypatch):
     scene, _, _ = tiny
-    big = upscale_colour(scene, 4)  # 960×1280 colour, like ScanNet's
+    big = upscale_color(scene, 4)  # 960×1280 colour, like ScanNet's
     stage = EmbedStage(b32, views="topk", top_k=2, levels=3, batch_size=32)
     vc = stage.crops(tiny_imap, big)
     s = b32.image_size

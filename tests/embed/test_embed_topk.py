@@ -26,7 +26,7 @@ from ovmap.embed.views import (
 )
 from ovmap.errors import InputError
 from ovmap.map import InstanceMap
-from ovmap.testing import upscale_colour
+from ovmap.testing import upscale_color
 
 F, C, Z = 50.0, 31.5, 2.0  # the hand-made camera: 64×64, focal 50, depth 2 m
 K64 = torch.tensor([[F, 0, C], [0, F, C], [0, 0, 1]])
@@ -241,7 +241,7 @@ def test_multi_level_boxes_match_naive_formula(box, ratio):
 
 def test_footprints_on_an_upscaled_colour_grid(tiny):
     scene, _, _ = tiny
-    f = upscale_colour(scene, 2).frames[0]
+    f = upscale_color(scene, 2).frames[0]
     fp = pixel_footprints(f)
     h, w = f.depth.shape
     u, v = torch.arange(h * w) % w, torch.arange(h * w) // w
@@ -258,7 +258,7 @@ def test_topk_crops_without_sam_are_the_pixels_box(holed, factor):
     if factor > 1:
         from ovmap.data.types import Scene
 
-        scene_frames = upscale_colour(
+        scene_frames = upscale_color(
             Scene("h", imap.points, imap.colors, None, frames), factor
         ).frames
     counting = CountingFrames(scene_frames)
@@ -349,7 +349,7 @@ def _two_instance_scene(factor: int):
     )
     frames = ListFrameSource([_frame(torch.full((64, 64), Z)), _frame(torch.full((64, 64), Z), 1)])
     scene = Scene("two", imap.points, imap.colors, None, frames)
-    return imap, upscale_colour(scene, factor).frames if factor > 1 else frames
+    return imap, upscale_color(scene, factor).frames if factor > 1 else frames
 
 
 @pytest.mark.parametrize("factor", [1, 2])

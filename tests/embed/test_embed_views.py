@@ -143,10 +143,10 @@ def test_view_crops_subset_and_errors(tiny, tiny_imap):
 
 
 def test_upscaled_colour_gives_scaled_boxes(tiny, tiny_imap):
-    from ovmap.testing import upscale_colour
+    from ovmap.testing import upscale_color
 
     scene, _, _ = tiny
-    big = upscale_colour(scene, 3)
+    big = upscale_color(scene, 3)
     f0, b0 = scene.frames[0], big.frames[0]
     assert b0.rgb.shape[:2] == (3 * f0.rgb.shape[0], 3 * f0.rgb.shape[1])
     assert torch.equal(b0.rgb[1::3, 1::3], f0.rgb) and torch.equal(b0.depth, f0.depth)

@@ -477,7 +477,7 @@ def test_segment_cloud_with_view_dirs_joins_convex_folds_before_concave_ones():
         segment_cloud(pts, 8, view_dirs=up[:5])
 
 
-def test_segment_cloud_colour_weight_cuts_a_flat_surface_where_its_colour_changes():
+def test_segment_cloud_color_weight_cuts_a_flat_surface_where_its_colour_changes():
     from ovmap.ops.superpoints import segment_cloud
     from ovmap.stages.superpoints import SuperpointStage
 
@@ -486,14 +486,14 @@ def test_segment_cloud_colour_weight_cuts_a_flat_surface_where_its_colour_change
     colors = torch.full((400, 3), 200, dtype=torch.uint8)
     colors[pts[:, 0] >= 0.2] = torch.tensor([30, 60, 200], dtype=torch.uint8)  # half blue
     plain = segment_cloud(pts, 8, 0.05, 20)
-    cut = segment_cloud(pts, 8, 0.05, 20, colors=colors, colour_weight=0.5)
+    cut = segment_cloud(pts, 8, 0.05, 20, colors=colors, color_weight=0.5)
     assert plain.unique().numel() == 1 and cut.unique().numel() == 2
     left = pts[:, 0] < 0.2
     assert cut[left].unique().numel() == 1 and cut[~left].unique().numel() == 1
     with pytest.raises(InputError, match="needs"):
-        segment_cloud(pts, 8, colour_weight=0.5)
-    with pytest.raises(InputError, match="colour_weight"):
-        SuperpointStage("felzenszwalb_cloud", colour_weight=-1.0)
+        segment_cloud(pts, 8, color_weight=0.5)
+    with pytest.raises(InputError, match="color_weight"):
+        SuperpointStage("felzenszwalb_cloud", color_weight=-1.0)
 
 
 # --------------------------------------------------------------------------- tie order

@@ -203,11 +203,11 @@ def _buffers(cloud):
     [({"voxel": 0.03, "stride": 3}, 1), ({"voxel": 0.05, "stride": 4, "surface_tol": None}, 2)],
 )
 def test_the_kernel_and_the_tensor_ops_equal_a_loop_over_the_pixels(settings, colour_scale):
-    from ovmap.testing import upscale_colour
+    from ovmap.testing import upscale_color
 
     scene = make_synthetic_scene("tiny", seed=0, frames=4)
     if colour_scale > 1:
-        scene = upscale_colour(scene, colour_scale)  # colour through its own intrinsics
+        scene = upscale_color(scene, colour_scale)  # colour through its own intrinsics
     fast = VoxelCloud(**settings, backend="numba")
     tensor = VoxelCloud(**settings, backend="torch")
     naive = {"ids": {}, "points": []}

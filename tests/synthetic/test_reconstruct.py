@@ -470,13 +470,13 @@ def test_ovmap_runs_on_the_written_reconstruction(tiny, written, tmp_path):
 
 
 def test_upscaled_colour_keeps_what_the_consistent_masks_and_the_writer_need(tiny):
-    """``ovmap.testing.upscale_colour`` (ScanNet's 2x colour for the quality suite) keeps the
+    """``ovmap.testing.upscale_color`` (ScanNet's 2x colour for the quality suite) keeps the
     scene's meta (the consistent error model reads the layout from it) and its superpoints
     (the reconstruction's segments, which the ScanNet writer writes as segs.json)."""
     from ovmap.synthetic import SimulatedSegmenter
-    from ovmap.testing import upscale_colour
+    from ovmap.testing import upscale_color
 
-    big = upscale_colour(tiny, 2)
+    big = upscale_color(tiny, 2)
     assert big.meta == tiny.meta and torch.equal(big.superpoints, tiny.superpoints)
     assert big.frames[0].rgb.shape[:2] == tuple(2 * s for s in tiny.frames[0].rgb.shape[:2])
     segmenter = SimulatedSegmenter(errors="consistent")
