@@ -30,7 +30,7 @@ from ovmap.data.checks import (
     check_image_size,
     check_intrinsics,
 )
-from ovmap.data.image_folder import ImageFolderFrameSource
+from ovmap.data.image_folder import ImageFolderFrameSource, same_camera
 from ovmap.data.imageio import (
     MeshData,
     image_size,
@@ -236,7 +236,7 @@ class FolderDataset(Dataset):
         check_intrinsics(K, depth_size, k_path, "depth intrinsics")
         if color_size != depth_size and rgb_K is None:
             rgb_K = scale_intrinsics(K, depth_size, color_size)
-        elif color_size == depth_size and rgb_K is not None and torch.equal(rgb_K, K):
+        elif rgb_K is not None and same_camera(K, rgb_K, depth_size, color_size):
             rgb_K = None
         if rgb_K is not None:
             check_intrinsics(rgb_K, color_size, k_path, "colour intrinsics")
