@@ -21,7 +21,7 @@ from eval import EvalScene
 from eval.io import write_ids_txt
 from ovmap.caches import cache_depth_of, cached_segmenter
 from ovmap.compare import agnostic_base
-from ovmap.config import build
+from ovmap.config import build, check_composed
 from ovmap.data.base import Dataset
 from ovmap.data.checks import check_cameras
 from ovmap.data.types import Scene
@@ -29,7 +29,7 @@ from ovmap.errors import InputError
 from ovmap.export import export_benchmark, export_ply
 from ovmap.map import InstanceMap
 from ovmap.ops.geometry import vertex_normals
-from ovmap.pipeline import OVMapPipeline, Pipeline
+from ovmap.pipeline import Pipeline
 from ovmap.query import text_encoder_for
 from ovmap.run_folder import RunFolder, SceneOutputs, config_key, listed_masks
 from ovmap.segment2d.base import Segmenter
@@ -225,6 +225,7 @@ def build_job(cfg: DictConfig) -> Job:
     The caches are wrappers around their stages and are switched on here, the one place:
     2D masks under ``cache_dir``, synthetic depth under ``depth.cache_dir`` (``ovmap.caches``).
     """
+    check_composed(cfg)  # every declared bound and choice, naming its key, before any build
     resolve_device(cfg.get("device"))  # device=cuda without a GPU fails here, not mid-scene
     threads = thread_policy(cfg.get("threads", "auto"), "ovmap")
     dataset: Dataset = build(cfg.dataset, "dataset")
@@ -234,15 +235,15 @@ def build_job(cfg: DictConfig) -> Job:
     pipeline = cache_depth_of(build(cfg.pipeline, "pipeline"))
     if not isinstance(pipeline, Pipeline):
         raise InputError(
-            f"pipeline: {type(pipeline).__name__} has no run(scene, segmenter); the pipeline "
+            f"pipeline: {type(pipeline).__name__} is no ovmap.pipeline.Pipeline (run(scene, segmenter), "
+            "device, score_method); the pipeline "
             "config must build one (ovmap.pipeline.OVMapPipeline, SAM3DPipeline, ...)"
         )
-    if getattr(pipeline, "device", None) is not None:
-        resolve_device(pipeline.device)
+    resolve_device(pipeline.device)
     embedder = build(cfg.embed, "embed") if cfg.embed and "_target_" in cfg.embed else None
     outputs = OutputFlags.of(cfg)
-    method = pipeline.score.method if isinstance(pipeline, OVMapPipeline) else "eq5"
-    if outputs.uniform_scores and method not in ("uniform", "eq5"):
+    method = pipeline.score_method
+    if outputs.uniform_scores and method not in (None, "uniform", "eq5"):
         log.warning(
             "score.method=%s gives every instance a confidence, but eval.uniform_scores=true scores every "
             "prediction 1.0 (the paper's evaluation): add eval.uniform_scores=false to rank by it",

@@ -50,6 +50,7 @@ from ovmap.stages.score import ScoreStage, SeenFrames
 from ovmap.stages.superpoints import Superpoints, SuperpointStage
 from ovmap.stages.vote import VotedGroups, VoteStage
 from ovmap.utils.device import resolve_device
+from ovmap.utils.params import AtLeastOne, Count, checked
 from ovmap.utils.progress import bar_enabled, progress
 from ovmap.utils.threads import READ_AHEAD_WORKERS, read_ahead_workers
 
@@ -216,7 +217,16 @@ class SceneBuilder(Protocol):
 
 @runtime_checkable
 class Pipeline(Protocol):
-    """What the main job needs of a pipeline (``ovmap.job.Job``)."""
+    """What the main job needs of a pipeline (``ovmap.job.Job``).
+
+    Attributes:
+        device: where it computes (``cpu``, ``cuda``, ``cuda:<i>`` or ``auto``).
+        score_method: the ``score.method`` its instances' confidences follow; None for a
+            pipeline without a score stage (the baselines keep their own).
+    """
+
+    device: str
+    score_method: str | None
 
     def run(self, scene: Scene, segmenter: Segmenter) -> InstanceMap:
         """Builds the instance map of ``scene`` with masks from ``segmenter``."""
@@ -279,6 +289,7 @@ class StreamingPipeline:
     batch_size = 8
     log_every = 50
     device = "cpu"
+    score_method: str | None = None
 
     def start(self, scene: Scene) -> SceneBuilder:
         """The builder of ``scene``'s map."""
@@ -291,12 +302,6 @@ class StreamingPipeline:
             scene, segmenter, self.batch_size, self.log_every, builder.device
         )
         return drive(builder, batches)
-
-
-def _check_batch_size(batch_size: object) -> int:
-    if isinstance(batch_size, bool) or not isinstance(batch_size, int) or batch_size < 1:
-        raise InputError(f"pipeline.batch_size must be an int >= 1; got {batch_size!r}")
-    return batch_size
 
 
 class FrameBaselinePipeline(StreamingPipeline):
@@ -316,12 +321,13 @@ class FrameBaselinePipeline(StreamingPipeline):
 
     name = "frame_baseline"
 
+    @checked("pipeline")
     def __init__(
         self,
         lift: LiftStage,
-        batch_size: int = 8,
-        min_points: int = 100,
-        log_every: int = 20,
+        batch_size: AtLeastOne = 8,
+        min_points: Count = 100,
+        log_every: Count = 20,
         device: str = "cpu",
     ):
         self.lift = lift
@@ -403,6 +409,7 @@ class OVMapPipeline(StreamingPipeline):
 
     name = "ovmap"
 
+    @checked("pipeline")
     def __init__(
         self,
         depth: DepthStage,
@@ -412,8 +419,8 @@ class OVMapPipeline(StreamingPipeline):
         vote: VoteStage,
         postprocess: PostprocessStage,
         score: ScoreStage | None = None,
-        batch_size: int = 8,
-        log_every: int = 50,
+        batch_size: AtLeastOne = 8,
+        log_every: Count = 50,
         device: str = "cpu",
     ):
         if isinstance(merge, SAM3DMergeStage):
@@ -444,6 +451,11 @@ class OVMapPipeline(StreamingPipeline):
         self.batch_size = batch_size
         self.log_every = log_every
         self.device = device
+
+    @property
+    def score_method(self) -> str:
+        """The score stage's ``score.method`` (``Pipeline.score_method``)."""
+        return self.score.method
 
     def start(self, scene: Scene | None) -> OVMapBuilder:
         """The builder of ``scene``'s map (None = a scene that grows with the frames: live
@@ -582,13 +594,14 @@ class SAM3DPipeline(StreamingPipeline):
 
     name = "sam3d"
 
+    @checked("pipeline")
     def __init__(
         self,
         depth: DepthStage,
         merge: SAM3DMergeStage,
         superpoints: SuperpointStage,
-        batch_size: int = 8,
-        log_every: int = 50,
+        batch_size: AtLeastOne = 8,
+        log_every: Count = 50,
         device: str = "cpu",
     ):
         if not isinstance(merge, SAM3DMergeStage):
@@ -605,7 +618,7 @@ class SAM3DPipeline(StreamingPipeline):
         self.depth = depth
         self.merge = merge
         self.superpoints = superpoints
-        self.batch_size = _check_batch_size(batch_size)
+        self.batch_size = batch_size
         self.log_every = log_every
         self.device = device
 
@@ -689,12 +702,13 @@ class MaskClusteringPipeline(StreamingPipeline):
 
     name = "maskclustering"
 
+    @checked("pipeline")
     def __init__(
         self,
         depth: DepthStage,
         merge: MaskClusteringStage,
-        batch_size: int = 8,
-        log_every: int = 50,
+        batch_size: AtLeastOne = 8,
+        log_every: Count = 50,
         device: str = "cpu",
     ):
         if not isinstance(merge, MaskClusteringStage):
@@ -705,7 +719,7 @@ class MaskClusteringPipeline(StreamingPipeline):
             )
         self.depth = depth
         self.merge = merge
-        self.batch_size = _check_batch_size(batch_size)
+        self.batch_size = batch_size
         self.log_every = log_every
         self.device = device
         self.trace: MaskClusteringResult | None = None

@@ -160,3 +160,113 @@ def test_option_files_hold_only_what_differs_from_the_signature():
             if key != "defaults" and key in defaults and defaults[key] == value
         ]
     assert not repeated, "option files restating the signature's default:\n" + "\n".join(repeated)
+
+
+def _bad_value(c):
+    """A value the constraint refuses: an unknown choice, or one past a bound (NaN if none)."""
+    if c.choices is not None:
+        return "not-a-choice"
+    b = c.bounds
+    for low in (b.ge, b.gt):
+        if low is not None:
+            return int(low) - 1 if c.number is int else float(low) - 1.0
+    for high in (b.le, b.lt):
+        if high is not None:
+            return int(high) + 1 if c.number is int else float(high) + 1.0
+    return None if c.number is int else float("nan")  # an int's kind is OmegaConf's to check
+
+
+def _constrained_nodes(cfg, prefix=""):
+    """(key, constraint) of every declared bound or choice in a composed config."""
+    from ovmap.config import _CONSTRAINTS
+
+    out = []
+    for key in cfg:
+        if OmegaConf.is_missing(cfg, key) or OmegaConf.is_interpolation(cfg, key):
+            continue  # e.g. pipeline.depth: ${depth}, the node checked at its own key
+        value = cfg[key]
+        if OmegaConf.is_dict(value):
+            out += _constrained_nodes(value, f"{prefix}{key}.")
+    own, nested = _CONSTRAINTS.get(cfg.get("_target_"), ({}, {}))
+    out += [(f"{prefix}{k}", c) for k, c in own.items() if k in cfg]
+    for name, fields in nested.items():
+        if name in cfg and OmegaConf.is_dict(cfg[name]):
+            out += [(f"{prefix}{name}.{k}", c) for k, c in fields.items() if k in cfg[name]]
+    return out
+
+
+# one option of each group whose node declares bounds, and the live config's nodes
+_CHECKED_OPTIONS = [
+    ("config", "lift=unproject"),
+    ("config", "lift=projection"),
+    ("config", "merge=consensus"),
+    ("config", "merge=sam3d"),
+    ("config", "merge=maskclustering"),
+    ("config", "embed=simulated"),
+    ("config", "dataset=scannet"),
+    ("config", "dataset=replica"),
+    ("config", "dataset=folder"),
+    ("config", "dataset=rosbag"),
+    ("config", "segmenter=precomputed"),
+    ("config", "segmenter=sam"),
+    ("live", "experiment=live_no_prior"),
+    ("live", "viz=rerun"),
+]
+
+
+@pytest.mark.parametrize("config_name, option", _CHECKED_OPTIONS)
+def test_a_bad_value_fails_at_compose_naming_its_key(config_name, option):
+    # Every bound and choice a constructor's signature declares is checked on the composed
+    # config (check_composed), before anything is built, the message naming the full key.
+    from ovmap.config import check_composed
+    from ovmap.errors import InputError
+
+    with initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):
+        base = compose(config_name=config_name, overrides=[option])
+        check_composed(base)  # the defaults satisfy their own bounds
+        keys = _constrained_nodes(base)
+        assert keys, f"{option}: no declared bound found"
+        for key, c in keys:
+            bad = _bad_value(c)
+            if bad is None:
+                continue
+            cfg = base.copy()
+            OmegaConf.set_struct(cfg, False)
+            OmegaConf.update(cfg, key, bad, force_add=True)
+            with pytest.raises(InputError, match=rf"^{key} must be "):
+                check_composed(cfg)
+
+
+def test_every_declared_default_satisfies_its_bounds():
+    # A signature whose default violates its own annotation would fail every run.
+    import inspect
+
+    from ovmap.config import _CONSTRAINTS
+    from ovmap.utils.params import check_value
+
+    assert len(_CONSTRAINTS) >= 25
+    for path, (own, _) in _CONSTRAINTS.items():
+        module, _, name = path.rpartition(".")
+        target = getattr(__import__(module, fromlist=[name]), name)
+        params = inspect.signature(target).parameters
+        for key, c in own.items():
+            default = params[key].default
+            if default is not inspect.Parameter.empty:
+                check_value(f"{path}.{key}", c, default)
+
+
+def test_the_live_node_is_checked_at_open():
+    from ovmap.config import check_fields_of
+    from ovmap.errors import InputError
+    from ovmap.live.settings import LiveSettings
+    from ovmap.utils.params import constraints_of
+
+    with initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):
+        for override, message in [
+            ("live.snapshot_every=-1", "live.snapshot_every must be an int >= 0; got -1"),
+            ("live.top_k=0", "live.top_k must be an int >= 1; got 0"),
+            ("live.carry_distance=0", "live.carry_distance must be > 0 metres; got 0.0"),
+        ]:
+            cfg = compose(config_name="live", overrides=[override])
+            with pytest.raises(InputError, match=f"^{message}$"):
+                check_fields_of(cfg.live, constraints_of(LiveSettings), "live")

@@ -17,6 +17,7 @@ import dataclasses
 import inspect
 import types
 import typing
+from collections.abc import Mapping
 from dataclasses import field
 from functools import cache
 from pathlib import Path
@@ -26,11 +27,16 @@ from hydra.core.config_store import ConfigStore
 from omegaconf import DictConfig
 
 from ovmap.errors import InputError, OvmapError
+from ovmap.utils.params import Constraint, check_value, constraints_of
 
 CONF_DIR = Path(__file__).resolve().parents[2] / "conf"
 """The Hydra config folder of the checkout (top-level ``conf/``)."""
 
 _SIMPLE = (int, float, str, bool)
+
+_CONSTRAINTS: dict[str, tuple[Mapping[str, Constraint], dict[str, Mapping[str, Constraint]]]] = {}
+"""``_target_`` → the bounds and choices of its parameters (and of its nested records), as
+``schema_of`` read them from the signature: what ``check_composed`` enforces."""
 
 
 def _omegaconf_type(tp: Any) -> Any:
@@ -39,9 +45,14 @@ def _omegaconf_type(tp: Any) -> Any:
         return tp
     origin = typing.get_origin(tp)
     args = [a for a in typing.get_args(tp) if a is not type(None)]
+    if origin is typing.Literal:  # the choices are checked by check_composed
+        kinds = {type(a) for a in args}
+        return kinds.pop() if len(kinds) == 1 and next(iter(kinds)) in _SIMPLE else Any
     if origin in (typing.Union, types.UnionType):
-        if len(args) == 1 and args[0] in _SIMPLE:
-            return typing.Optional[args[0]]  # noqa: UP045 - OmegaConf wants typing.Optional
+        if len(args) == 1:
+            inner = _omegaconf_type(args[0])
+            if inner in _SIMPLE:
+                return typing.Optional[inner]  # noqa: UP045 - OmegaConf wants typing.Optional
         return Any
     if origin in (list, tuple, typing.Sequence) or tp in (list, tuple):
         inner = typing.get_args(tp)
@@ -78,6 +89,10 @@ def schema_of(
     hints = typing.get_type_hints(target.__init__ if inspect.isclass(target) else target)
     params = inspect.signature(target).parameters
     path = f"{target.__module__}.{target.__qualname__}"
+    _CONSTRAINTS[path] = (
+        constraints_of(target),
+        {name: constraints_of(cls) for name, cls in field_schemas.items()},
+    )
     fields: list[tuple] = [("_target_", str, field(default=path))]
     for name, p in params.items():
         if name in exclude or p.kind in (p.VAR_POSITIONAL, p.VAR_KEYWORD):
@@ -92,6 +107,12 @@ def schema_of(
         else:
             fields.append((name, tp, _default(p.default)))
     return dataclasses.make_dataclass(f"{target.__name__}Conf", fields)
+
+
+def register_constraints(target: type) -> None:
+    """Registers the bounds and choices of a config target that has no schema of its own (a
+    nested node's, e.g. ``embed.encoder``), so ``check_composed`` checks it too."""
+    _CONSTRAINTS[f"{target.__module__}.{target.__qualname__}"] = (constraints_of(target), {})
 
 
 def _mutable_schema(cls: type) -> type:
@@ -127,29 +148,76 @@ class EvalConf:
 
 def live_schema() -> type:
     """The schema of ``ovmap-live``'s ``live:`` node (``conf/live.yaml``): typos and wrong types
-    fail when the config is composed. ``cloud`` is ``VoxelCloud``'s own schema, ``mesh``
-    ``TSDFMesh``'s (null = no mesh grown beside the cloud)."""
+    fail when the config is composed. Its settings are ``ovmap.live.settings.LiveSettings``'s
+    fields; ``cloud`` is ``VoxelCloud``'s own schema, ``mesh`` ``TSDFMesh``'s (null = no mesh
+    grown beside the cloud)."""
+    from ovmap.live.settings import LiveSettings
     from ovmap.ops.tsdf import TSDFMesh
     from ovmap.ops.voxelmap import VoxelCloud
 
     cloud, mesh = schema_of(VoxelCloud), schema_of(TSDFMesh)
-    optional_str, optional_int = _omegaconf_type(str | None), _omegaconf_type(int | None)
-    optional_float = _omegaconf_type(float | None)
-    return dataclasses.make_dataclass(
-        "LiveConf",
-        [
-            ("scene", optional_str, field(default=None)),
-            ("prior", bool, field(default=True)),
-            ("max_frames", optional_int, field(default=None)),
-            ("snapshot_every", int, field(default=25)),
-            ("queries", list[str], field(default_factory=list)),
-            ("top_k", int, field(default=3)),
-            ("carry_distance", float, field(default=0.05)),
-            ("cloud", cloud, field(default_factory=cloud)),
-            ("mesh", typing.Optional[mesh], field(default=None)),  # noqa: UP045 - OmegaConf
-            ("mesh_carry", optional_float, field(default=None)),
-        ],
-    )
+    hints = typing.get_type_hints(LiveSettings)
+    fields = []
+    for f in dataclasses.fields(LiveSettings):
+        default = f.default_factory() if f.default is dataclasses.MISSING else f.default
+        fields.append((f.name, _omegaconf_type(hints[f.name]), _default(default)))
+    fields.insert(-1, ("cloud", cloud, field(default_factory=cloud)))
+    fields.insert(-1, ("mesh", typing.Optional[mesh], field(default=None)))  # noqa: UP045
+    return dataclasses.make_dataclass("LiveConf", fields)
+
+
+def check_composed(cfg: DictConfig, prefix: str = "") -> None:
+    """Checks a composed config against the bounds and choices its targets' signatures declare
+    (``Literal`` / ``Annotated[..., Range]``, ``ovmap.utils.params``), before anything is built:
+    a bad value fails naming its key (``merge.threshold must be in (0, 1]; got 2.0``), as a
+    typo'd key fails at compose. Every node whose ``_target_`` has a registered schema is
+    checked, nested records too; a value whose interpolation cannot resolve yet is left to
+    the constructor's own check (the same one).
+
+    Raises:
+        InputError: naming the key, the bound and the value.
+    """
+    from omegaconf import OmegaConf
+
+    if not OmegaConf.is_dict(cfg):
+        return
+    register_configs()
+    target = cfg.get("_target_") if "_target_" in cfg else None
+    own, nested = _CONSTRAINTS.get(target, ({}, {})) if isinstance(target, str) else ({}, {})
+    for key, value in _values(cfg, [str(k) for k in cfg]):
+        name = f"{prefix}.{key}" if prefix else key
+        if key in nested and OmegaConf.is_dict(value):
+            check_fields_of(value, nested[key], name)
+        elif OmegaConf.is_dict(value):
+            check_composed(value, name)
+        elif key in own:
+            check_value(name, own[key], value)
+
+
+def check_fields_of(node: DictConfig, constraints: Mapping[str, Constraint], prefix: str) -> None:
+    """Checks the keys of one config node against ``constraints`` (a record's fields; the
+    ``live:`` node's), naming each as ``<prefix>.<key>``."""
+    for key, value in _values(node, [k for k in constraints if k in node]):
+        check_value(f"{prefix}.{key}", constraints[key], value)
+
+
+def _values(node: DictConfig, keys: list[str]):
+    """(key, value) of ``node``'s set keys, lists as plain lists; a missing value (``???``) or
+    one whose interpolation only the running job resolves is left out."""
+    from omegaconf import OmegaConf
+    from omegaconf.errors import OmegaConfBaseException
+
+    for key in keys:
+        if OmegaConf.is_missing(node, key):
+            continue
+        try:
+            value = node[key]
+        except OmegaConfBaseException:
+            continue
+        yield (
+            key,
+            (OmegaConf.to_container(value, resolve=True) if OmegaConf.is_list(value) else value),
+        )
 
 
 def build(node: DictConfig, what: str):
@@ -245,3 +313,7 @@ def register_configs() -> None:
     cs.store(name="viz_none_schema", node=schema_of(NullLogger))
     cs.store(name="viz_rerun_schema", node=schema_of(RerunLogger))
     cs.store(name="live_schema", node=live_schema())
+    from ovmap.embed.simulated import SimulatedEncoder
+
+    # nested targets without a schema of their own: their bounds are still checked at compose
+    register_constraints(SimulatedEncoder)

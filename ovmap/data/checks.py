@@ -15,7 +15,6 @@ plausible-looking wrong map, so each failure is an error naming the file and the
 
 from __future__ import annotations
 
-import math
 from pathlib import Path
 
 import numpy as np
@@ -23,6 +22,7 @@ import torch
 from torch import Tensor
 
 from ovmap.errors import InputError
+from ovmap.utils.params import DepthScale, check
 
 ROTATION_TOL = 1e-3
 """Largest |RᵀR − I| entry accepted for a pose's rotation (ScanNet's text poses reach ~1e-6)."""
@@ -46,13 +46,7 @@ def check_depth_scale(depth_scale: object) -> float:
         >>> check_depth_scale(1000)
         1000.0
     """
-    ok = isinstance(depth_scale, int | float) and not isinstance(depth_scale, bool)
-    if not (ok and math.isfinite(depth_scale) and depth_scale > 0):
-        raise InputError(
-            "dataset.depth_scale (depth PNG units per metre) must be a finite number > 0; "
-            f"got {depth_scale!r}"
-        )
-    return float(depth_scale)
+    return float(check("dataset.depth_scale", DepthScale, depth_scale))
 
 
 def _as_numpy(m: Tensor | np.ndarray) -> np.ndarray:

@@ -26,7 +26,6 @@ from torch import Tensor
 
 from ovmap.data.base import Dataset
 from ovmap.data.checks import (
-    check_depth_scale,
     check_image_size,
     check_intrinsics,
 )
@@ -44,6 +43,7 @@ from ovmap.data.tsdf_cache import TSDF_MESH as TSDF_MESH  # the cache's name, fo
 from ovmap.data.tsdf_cache import cached_tsdf_mesh
 from ovmap.data.types import Scene, SceneStream
 from ovmap.errors import InputError
+from ovmap.utils.params import AtLeastOne, DepthScale, Metres, checked
 
 log = logging.getLogger(__name__)
 
@@ -148,30 +148,22 @@ class FolderDataset(Dataset):
 
     name = "folder"
 
+    @checked("dataset")
     def __init__(
         self,
         root: str,
         scenes: list[str] | None = None,
-        depth_scale: float = 1000.0,
-        frame_stride: int = 1,
-        max_frames: int | None = None,
-        tsdf_voxel: float = 0.02,
-        tsdf_trunc: float = 0.08,
-        max_depth: float = 4.0,
+        depth_scale: DepthScale = 1000.0,
+        frame_stride: AtLeastOne = 1,
+        max_frames: AtLeastOne | None = None,
+        tsdf_voxel: Metres = 0.02,
+        tsdf_trunc: Metres = 0.08,
+        max_depth: Metres = 4.0,
     ):
         self.root = Path(root)
         if not self.root.is_dir():
             raise InputError("folder dataset root does not exist", path=self.root)
-        if int(frame_stride) < 1:
-            raise InputError(f"frame_stride must be >= 1; got {frame_stride}")
-        if max_frames is not None and int(max_frames) < 1:
-            raise InputError(f"max_frames must be >= 1 or None; got {max_frames}")
-        self.depth_scale = check_depth_scale(depth_scale)
-        if not all(v > 0 for v in (tsdf_voxel, tsdf_trunc, max_depth)):  # NaN fails too
-            raise InputError(
-                "tsdf_voxel, tsdf_trunc and max_depth must be > 0; got "
-                f"{tsdf_voxel}, {tsdf_trunc}, {max_depth}"
-            )
+        self.depth_scale = float(depth_scale)
         self.frame_stride = int(frame_stride)
         self.max_frames = None if max_frames is None else int(max_frames)
         self.tsdf = {

@@ -18,7 +18,7 @@ import re
 from pathlib import Path
 
 from ovmap.data.base import Dataset
-from ovmap.data.checks import check_depth_scale, check_intrinsics
+from ovmap.data.checks import check_intrinsics
 from ovmap.data.image_folder import ImageFolderFrameSource, check_configured_size
 from ovmap.data.imageio import (
     image_size,
@@ -29,6 +29,7 @@ from ovmap.data.imageio import (
 )
 from ovmap.data.types import GroundTruth, Scene
 from ovmap.errors import InputError
+from ovmap.utils.params import AtLeastOne, DepthScale, checked
 
 log = logging.getLogger(__name__)
 
@@ -56,31 +57,25 @@ class ReplicaDataset(Dataset):
 
     name = "replica"
 
+    @checked("dataset")
     def __init__(
         self,
         root: str,
         scenes: list[str] | None = None,
-        frame_stride: int = 10,
-        max_frames: int | None = None,
-        width: int = 1200,
-        height: int = 680,
+        frame_stride: AtLeastOne = 10,
+        max_frames: AtLeastOne | None = None,
+        width: AtLeastOne = 1200,
+        height: AtLeastOne = 680,
         fx: float = 600.0,
         fy: float = 600.0,
         cx: float = 599.5,
         cy: float = 339.5,
-        depth_scale: float = 6553.5,
+        depth_scale: DepthScale = 6553.5,
         gt_dir: str | None = None,
     ):
         self.root = Path(root)
         if not self.root.is_dir():
             raise InputError("Replica root folder does not exist", path=self.root)
-        if int(frame_stride) < 1:
-            raise InputError(f"frame_stride must be >= 1; got {frame_stride}")
-        if max_frames is not None and int(max_frames) < 1:
-            raise InputError(f"max_frames must be >= 1 or None; got {max_frames}")
-        check_depth_scale(depth_scale)
-        if width < 1 or height < 1:
-            raise InputError(f"width and height must be > 0; got {width}, {height}")
         self.frame_stride = int(frame_stride)
         self.max_frames = None if max_frames is None else int(max_frames)
         self.size = (int(height), int(width))

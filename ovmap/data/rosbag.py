@@ -44,6 +44,7 @@ import threading
 import weakref
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Annotated, Literal
 
 import numpy as np
 import torch
@@ -65,6 +66,7 @@ from ovmap.data.tsdf_cache import cached_tsdf_mesh
 from ovmap.data.types import Frame, FrameSource, LazyImage, Scene, SceneStream
 from ovmap.errors import InputError
 from ovmap.utils.extras import require
+from ovmap.utils.params import AtLeastOne, DepthScale, Metres, Range, check_fields, checked, choices
 
 log = logging.getLogger(__name__)
 
@@ -76,7 +78,10 @@ POSE_TYPES = (
     "nav_msgs/msg/Odometry",
     "geometry_msgs/msg/TransformStamped",
 )
-CAMERA_AXES = ("optical", "body")
+CameraAxes = Literal["optical", "body"]
+CAMERA_AXES = choices(CameraAxes)
+
+Seconds = Annotated[float, Range(gt=0, finite=True, what="seconds")]
 
 
 @dataclass(frozen=True)
@@ -112,16 +117,16 @@ class RosbagOptions:
     pose_topic: str | None = None
     world_frame: str = "map"
     camera_frame: str = "camera_color_optical_frame"
-    camera_axes: str = "optical"
+    camera_axes: CameraAxes = "optical"
     tf_topic: str = "/tf"
     tf_static_topic: str = "/tf_static"
-    sync_tolerance: float = 0.02
-    pose_tolerance: float | None = None
+    sync_tolerance: Seconds = 0.02
+    pose_tolerance: Seconds | None = None
     use_header_stamps: bool = True
     use_projection_matrix: bool = False
-    depth_scale: float = 1000.0
-    frame_stride: int = 1
-    max_frames: int | None = None
+    depth_scale: DepthScale = 1000.0
+    frame_stride: AtLeastOne = 1
+    max_frames: AtLeastOne | None = None
 
     @property
     def pose_gap(self) -> float:
@@ -137,22 +142,7 @@ class RosbagOptions:
                 "poses from tf need world_frame and camera_frame (or set pose_topic); got "
                 f"{self.world_frame!r}, {self.camera_frame!r}"
             )
-        if self.camera_axes not in CAMERA_AXES:
-            raise InputError(f"camera_axes must be optical or body; got {self.camera_axes!r}")
-        if not (math.isfinite(self.sync_tolerance) and self.sync_tolerance > 0):
-            raise InputError(f"sync_tolerance must be > 0 seconds; got {self.sync_tolerance}")
-        if self.pose_tolerance is not None and not (
-            math.isfinite(self.pose_tolerance) and self.pose_tolerance > 0
-        ):
-            raise InputError(
-                f"pose_tolerance must be > 0 seconds or None; got {self.pose_tolerance}"
-            )
-        if not (math.isfinite(self.depth_scale) and self.depth_scale > 0):
-            raise InputError(f"depth_scale must be > 0; got {self.depth_scale}")
-        if isinstance(self.frame_stride, bool) or int(self.frame_stride) < 1:
-            raise InputError(f"frame_stride must be >= 1; got {self.frame_stride}")
-        if self.max_frames is not None and int(self.max_frames) < 1:
-            raise InputError(f"max_frames must be >= 1 or None; got {self.max_frames}")
+        check_fields(self, "dataset")
 
 
 def _stamp_ns(msg) -> int:
@@ -723,6 +713,7 @@ class RosbagDataset(Dataset):
 
     name = "rosbag"
 
+    @checked("dataset")
     def __init__(
         self,
         path: str,
@@ -733,22 +724,22 @@ class RosbagDataset(Dataset):
         pose_topic: str | None = None,
         world_frame: str = "map",
         camera_frame: str = "camera_color_optical_frame",
-        camera_axes: str = "optical",
+        camera_axes: CameraAxes = "optical",
         tf_topic: str = "/tf",
         tf_static_topic: str = "/tf_static",
-        sync_tolerance: float = 0.02,
-        pose_tolerance: float | None = None,
+        sync_tolerance: Seconds = 0.02,
+        pose_tolerance: Seconds | None = None,
         use_header_stamps: bool = True,
         use_projection_matrix: bool = False,
-        depth_scale: float = 1000.0,
-        frame_stride: int = 1,
-        max_frames: int | None = None,
+        depth_scale: DepthScale = 1000.0,
+        frame_stride: AtLeastOne = 1,
+        max_frames: AtLeastOne | None = None,
         cloud: str | None = None,
         work_dir: str | None = None,
         scene_name: str | None = None,
-        tsdf_voxel: float = 0.02,
-        tsdf_trunc: float = 0.08,
-        max_depth: float = 4.0,
+        tsdf_voxel: Metres = 0.02,
+        tsdf_trunc: Metres = 0.08,
+        max_depth: Metres = 4.0,
     ):
         self.path = Path(path)
         if not self.path.exists():
@@ -772,11 +763,6 @@ class RosbagDataset(Dataset):
             frame_stride=int(frame_stride),
             max_frames=None if max_frames is None else int(max_frames),
         )
-        if min(tsdf_voxel, tsdf_trunc, max_depth) <= 0:
-            raise InputError(
-                "tsdf_voxel, tsdf_trunc and max_depth must be > 0; got "
-                f"{tsdf_voxel}, {tsdf_trunc}, {max_depth}"
-            )
         self.tsdf = {"voxel": float(tsdf_voxel), "trunc": float(tsdf_trunc)}
         self.tsdf["max_depth"] = float(max_depth)
         self.cloud = None if cloud is None else Path(cloud)

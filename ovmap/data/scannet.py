@@ -21,6 +21,7 @@ import json
 import logging
 import math
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
 import torch
@@ -29,7 +30,6 @@ from torch import Tensor
 from eval.classes import scannet200_classes
 from ovmap.data.base import Dataset
 from ovmap.data.checks import (
-    check_depth_scale,
     check_image_size,
     check_intrinsics,
     check_pose,
@@ -42,10 +42,12 @@ from ovmap.data.segs import read_segs_json
 from ovmap.data.types import GroundTruth, Scene
 from ovmap.errors import InputError
 from ovmap.utils.io import read_text
+from ovmap.utils.params import AtLeastOne, DepthScale, checked, choices
 
 logger = logging.getLogger(__name__)
 
-SPLITS = ("train", "val", "test")
+Split = Literal["train", "val", "test"]
+SPLITS = choices(Split)
 _SCAN_DIRS = ("scans", "scans_test")
 
 
@@ -181,14 +183,6 @@ def _frame_ids(scene_dir: Path) -> list[str]:
     return sorted(color, key=_frame_key)
 
 
-def _check_positive_int(name: str, value: object, allow_none: bool = False) -> int | None:
-    if value is None and allow_none:
-        return None
-    if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-        raise InputError(f"{name} must be an int >= 1; got {value!r}")
-    return int(value)
-
-
 class ScanNetDataset(Dataset):
     """ScanNet v2 scenes from a dataset root (``dataset=scannet``).
 
@@ -211,20 +205,21 @@ class ScanNetDataset(Dataset):
 
     name = "scannet"
 
+    @checked("dataset")
     def __init__(
         self,
         root: str,
         scenes: list[str] | None = None,
-        split: str | None = None,
-        frame_stride: int = 10,
-        max_frames: int | None = None,
+        split: Split | None = None,
+        frame_stride: AtLeastOne = 10,
+        max_frames: AtLeastOne | None = None,
         load_gt: bool = True,
-        depth_scale: float = 1000.0,
+        depth_scale: DepthScale = 1000.0,
     ):
         self.root = Path(root)
-        self.frame_stride = _check_positive_int("frame_stride", frame_stride)
-        self.max_frames = _check_positive_int("max_frames", max_frames, allow_none=True)
-        self.depth_scale = check_depth_scale(depth_scale)
+        self.frame_stride = frame_stride
+        self.max_frames = max_frames
+        self.depth_scale = float(depth_scale)
         self.load_gt = bool(load_gt)
         if scenes is not None and split is not None:
             logger.info("ScanNet: scenes given, so split %r is ignored", split)
@@ -247,8 +242,6 @@ class ScanNetDataset(Dataset):
         self._label_map: dict[str, int] | None = None
 
     def _read_split(self, split: str) -> list[str]:
-        if split not in SPLITS:
-            raise InputError(f"split must be one of {list(SPLITS)}; got {split!r}")
         path = self.root / f"scannetv2_{split}.txt"
         names = read_text(path, "split file", f"split file for {split!r} not found").split()
         if not names:

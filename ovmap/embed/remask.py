@@ -122,7 +122,7 @@ def load_point_masker(
     """
     from ovmap.segment2d.sam import check_sam_args, load_sam_model
 
-    check_sam_args(model_type, checkpoint, random_weights or checkpoint is None)
+    check_sam_args(model_type, checkpoint, random_weights or checkpoint is None, "embed.sam")
     PointPromptMasker(None, rounds, points, seed)  # bad counts fail before the model loads
     if checkpoint is None and not random_weights:
         return None

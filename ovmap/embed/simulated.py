@@ -63,6 +63,7 @@ import math
 import re
 from collections.abc import Mapping, Sequence
 from functools import cached_property
+from typing import Annotated, Literal
 
 import numpy as np
 import torch
@@ -73,6 +74,9 @@ from ovmap.embed.clip import ClipEncoder
 from ovmap.errors import InputError
 from ovmap.ops.camera import unproject_depth
 from ovmap.ops.image import resample_labels
+from ovmap.utils.params import Metres, Range, checked, choices
+
+FiniteNonNegative = Annotated[float, Range(ge=0, finite=True)]
 
 TARGET = "ovmap.embed.simulated.SimulatedEncoder"
 """The ``_target_`` of ``embed=simulated``'s encoder node."""
@@ -80,7 +84,8 @@ TARGET = "ovmap.embed.simulated.SimulatedEncoder"
 PAD_CODE = 0xFFFFFF
 """The code of white (255, 255, 255): padding, not part of the crop (MaskClustering's squares)."""
 
-CLASS_LISTS = ("scannet200",)
+ClassList = Literal["scannet200"]
+CLASS_LISTS = choices(ClassList)
 """``classes=``: the vocabulary and the ids of the ground truth's labels (the synthetic and
 ScanNet-format scenes are labelled with ScanNet200 ids)."""
 
@@ -122,32 +127,20 @@ class SimulatedEncoder(ClipEncoder):
         device: where ``encode_*`` return their tensors.
     """
 
+    @checked("embed.encoder")
     def __init__(
         self,
-        classes: str = "scannet200",
-        dim: int = 512,
-        related: float = 0.5,
-        noise: float = 0.1,
-        small: float = 1.0,
-        small_pixels: int = 1024,
-        clutter: float = 2.0,
+        classes: ClassList = "scannet200",
+        dim: Annotated[int, Range(ge=8)] = 512,
+        related: Annotated[float, Range(ge=0, lt=1)] = 0.5,
+        noise: FiniteNonNegative = 0.1,
+        small: FiniteNonNegative = 1.0,
+        small_pixels: Annotated[int, Range(ge=1)] = 1024,
+        clutter: FiniteNonNegative = 2.0,
         seed: int = 0,
-        gt_radius: float = 0.05,
+        gt_radius: Metres = 0.05,
         device: str = "cpu",
     ):
-        if classes not in CLASS_LISTS:
-            raise InputError(f"classes must be one of {', '.join(CLASS_LISTS)}; got {classes!r}")
-        if isinstance(dim, bool) or not isinstance(dim, int) or dim < 8:
-            raise InputError(f"dim must be an int >= 8; got {dim!r}")
-        if not 0.0 <= related < 1.0:
-            raise InputError(f"related must be in [0, 1); got {related}")
-        for key, value in (("noise", noise), ("small", small), ("clutter", clutter)):
-            if not (isinstance(value, int | float) and math.isfinite(value) and value >= 0):
-                raise InputError(f"{key} must be a finite number >= 0; got {value!r}")
-        if not small_pixels >= 1:
-            raise InputError(f"small_pixels must be >= 1; got {small_pixels}")
-        if not gt_radius > 0:
-            raise InputError(f"gt_radius must be > 0 metres; got {gt_radius}")
         self.classes = classes
         self.dim = int(dim)
         self.related = float(related)

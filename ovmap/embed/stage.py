@@ -12,6 +12,7 @@ import logging
 from collections import deque
 from collections.abc import Iterator
 from concurrent.futures import Future, ThreadPoolExecutor
+from typing import Annotated, Literal
 
 import torch
 from torch import Tensor
@@ -20,10 +21,10 @@ from ovmap.data.types import Scene
 from ovmap.embed.clip import ClipEncoder
 from ovmap.embed.remask import PointPromptMasker
 from ovmap.embed.views import (
-    CROPS,
     DEPTH_TOLERANCE,
     REPRESENTATIVE_MASKS,
     VIS_THRESHOLD,
+    Crop,
     ViewCrops,
     best_view_crops,
     mask_view_crops,
@@ -34,10 +35,12 @@ from ovmap.errors import InputError
 from ovmap.map import InstanceMap
 from ovmap.ops.scatter import scatter_sum
 from ovmap.segment2d.base import Segmenter
+from ovmap.utils.params import AtLeastOne, Count, Metres, Range, checked, choices
 
 log = logging.getLogger(__name__)
 
-VIEWS = ("best", "topk", "masks")
+EmbedViews = Literal["best", "topk", "masks"]
+VIEWS = choices(EmbedViews)
 """``embed.views``: the paper's best view, the released OpenMask3D extractor, MaskClustering's."""
 
 
@@ -83,39 +86,25 @@ class EmbedStage:
     their similarity to every query is 0.
     """
 
+    @checked("embed")
     def __init__(
         self,
         encoder: ClipEncoder,
-        views: str = "best",
-        crop: str = "mask_box",
-        top_k: int = 5,
-        levels: int | None = None,
+        views: EmbedViews = "best",
+        crop: Crop = "mask_box",
+        top_k: AtLeastOne = 5,
+        levels: AtLeastOne | None = None,
         expand: float = 0.1,
-        batch_size: int = 64,
+        batch_size: AtLeastOne = 64,
         min_points: int = 5,
-        depth_tolerance: float | None = DEPTH_TOLERANCE,
-        vis_threshold: float = VIS_THRESHOLD,
+        depth_tolerance: Metres | None = DEPTH_TOLERANCE,
+        vis_threshold: Annotated[float, Range(ge=0, what="metres")] = VIS_THRESHOLD,
         sam: PointPromptMasker | None = None,
-        frame_batch: int = 8,
-        preprocess_workers: int = 0,
+        frame_batch: AtLeastOne = 8,
+        preprocess_workers: Count = 0,
     ):
-        if views not in VIEWS:
-            raise InputError(f"views must be one of {', '.join(VIEWS)}; got {views!r}")
-        if crop not in CROPS:
-            raise InputError(f"crop must be one of {', '.join(CROPS)}; got {crop!r}")
-        if isinstance(preprocess_workers, bool) or not (
-            isinstance(preprocess_workers, int) and preprocess_workers >= 0
-        ):
-            raise InputError(f"preprocess_workers must be an int >= 0; got {preprocess_workers!r}")
         if levels is None:
             levels = 1 if views == "best" else 3  # topk: OpenMask3D's; masks: CROP_SCALES
-        if batch_size < 1 or top_k < 1 or levels < 1 or frame_batch < 1:
-            raise InputError(
-                "batch_size, top_k, levels and frame_batch must be >= 1; got "
-                f"{batch_size}, {top_k}, {levels}, {frame_batch}"
-            )
-        if not vis_threshold >= 0:
-            raise InputError(f"vis_threshold must be >= 0 metres; got {vis_threshold}")
         self.encoder = encoder
         self.views = views
         self.crop = crop

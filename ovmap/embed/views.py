@@ -51,7 +51,7 @@ from __future__ import annotations
 import itertools
 import logging
 from collections.abc import Callable, Iterator, Sequence
-from typing import NamedTuple
+from typing import Literal, NamedTuple
 
 import torch
 from torch import Tensor
@@ -62,12 +62,14 @@ from ovmap.map import InstanceMap
 from ovmap.ops.camera import project_to_cameras
 from ovmap.ops.image import resample_labels
 from ovmap.ops.scatter import scatter_max, scatter_min
+from ovmap.utils.params import choices
 
 log = logging.getLogger(__name__)
 
 DEPTH_TOLERANCE = 0.25  # one-sided occlusion tolerance of the point boxes (metres)
 VIS_THRESHOLD = 0.3  # the released extractor's two-sided test (OV-MAP's config; OpenMask3D: 0.2)
-CROPS = ("mask_box", "mask_box_masked", "points")
+Crop = Literal["mask_box", "mask_box_masked", "points"]
+CROPS = choices(Crop)
 
 
 class ViewCrops(NamedTuple):

@@ -31,7 +31,7 @@ from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig, OmegaConf
 
 from eval import evaluate, get_benchmark
-from ovmap.config import CONF_DIR, register_configs
+from ovmap.config import CONF_DIR, check_composed, check_fields_of, register_configs
 from ovmap.data.types import Scene, SceneStream
 from ovmap.embed.stage import EmbedStage
 from ovmap.errors import InputError
@@ -39,9 +39,11 @@ from ovmap.job import build, eval_scene_of
 from ovmap.live.folder import LiveFolder
 from ovmap.live.mapper import LiveMapper, carry_to, observed_points
 from ovmap.live.rerun_log import LiveLogger, build_logger
+from ovmap.live.settings import LiveSettings
 from ovmap.map import InstanceMap
 from ovmap.segment2d.base import Segmenter
 from ovmap.utils.cli import guarded_main, report_hydra_errors
+from ovmap.utils.params import constraints_of
 from ovmap.utils.progress import progress
 from ovmap.utils.threads import thread_policy
 
@@ -197,12 +199,10 @@ def open_live(cfg: DictConfig, out: Path) -> LiveRun:
     Raises:
         InputError: bad ``live.*`` settings, an unknown scene, queries without CLIP features.
     """
+    check_composed(cfg)
+    check_fields_of(cfg.live, constraints_of(LiveSettings), "live")
     lc = cfg.live
     every = int(lc.snapshot_every)
-    if every < 0 or int(lc.top_k) < 1:
-        raise InputError(
-            f"live.snapshot_every must be >= 0 and live.top_k >= 1; got {every}, {lc.top_k}"
-        )
     dataset = build(cfg.dataset, "dataset")
     names = dataset.scene_names()
     name = lc.scene if lc.scene is not None else (names[0] if names else None)

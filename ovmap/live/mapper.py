@@ -56,6 +56,7 @@ from ovmap.pipeline import OVMapPipeline, instance_map
 from ovmap.query import QueryHit, TextEncoder, query_map
 from ovmap.segment2d.base import Segmenter
 from ovmap.utils.device import resolve_device
+from ovmap.utils.params import Metres, checked
 
 log = logging.getLogger(__name__)
 
@@ -120,6 +121,7 @@ class LiveMapper:
                 print(live.query(["a water purifier"])[0][:1])
     """
 
+    @checked("live")
     def __init__(
         self,
         pipeline: OVMapPipeline,
@@ -129,7 +131,7 @@ class LiveMapper:
         cloud: VoxelCloud | None = None,
         name: str = "live",
         mesh: TSDFMesh | None = None,
-        mesh_carry: float | None = None,
+        mesh_carry: Metres | None = None,
     ):
         if not isinstance(pipeline, OVMapPipeline):
             raise InputError(
@@ -170,10 +172,7 @@ class LiveMapper:
                 )
             self.cloud = cloud if cloud is not None else VoxelCloud(device=self.device)
             self.mesh = mesh
-            carry = 1.5 * self.cloud.voxel if mesh_carry is None else float(mesh_carry)
-            if not carry > 0:
-                raise InputError(f"live.mesh_carry must be > 0 metres; got {mesh_carry}")
-            self.mesh_carry = carry
+            self.mesh_carry = 1.5 * self.cloud.voxel if mesh_carry is None else float(mesh_carry)
             self.name = name
         # the offline pipeline's builder: with a prior it computes the superpoints and prepares
         # the depth on the scene; without one the cloud's points go to each step

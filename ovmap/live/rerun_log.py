@@ -26,7 +26,7 @@ from __future__ import annotations
 
 import logging
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Protocol, runtime_checkable
+from typing import TYPE_CHECKING, Any, Literal, Protocol, runtime_checkable
 
 import numpy as np
 import torch
@@ -36,6 +36,7 @@ from ovmap.data.types import Frame, Masks2D, check_tensor
 from ovmap.errors import InputError
 from ovmap.map import InstanceMap
 from ovmap.utils.extras import require
+from ovmap.utils.params import AtLeastOne, checked
 from ovmap.viz import instance_palette
 
 if TYPE_CHECKING:
@@ -58,6 +59,10 @@ UNASSIGNED = "world/map/unassigned"
 
 UNASSIGNED_GREY = (200, 200, 200)  # instance_palette's colour for points without an instance
 _MAX_CLASS_ID = 65535  # rerun's class ids are u16
+Up = Literal["+x", "-x", "+y", "-y", "+z", "-z"]
+"""``viz.up``: the world axis that points up."""
+
+
 _UP = {
     "+x": "RIGHT_HAND_X_UP",
     "-x": "RIGHT_HAND_X_DOWN",
@@ -198,35 +203,23 @@ class RerunLogger:
         logger.close()  # then: rerun live.rrd
     """
 
+    @checked("viz")
     def __init__(
         self,
         path: str | None = "live.rrd",
         connect: str | None = None,
         spawn: bool = False,
         app_id: str = "ovmap-live",
-        image_stride: int = 1,
-        downscale: int = 1,
-        max_points: int | None = 200_000,
+        image_stride: AtLeastOne = 1,
+        downscale: AtLeastOne = 1,
+        max_points: AtLeastOne | None = 200_000,
         show_unassigned: bool = True,
         point_radius: float = 0.01,
         image_plane_distance: float = 0.2,
-        up: str = "+z",
-        max_trajectory: int = 2000,
+        up: Up = "+z",
+        max_trajectory: AtLeastOne = 2000,
         flush_timeout: float = 10.0,
     ):
-        for name, value in [
-            ("image_stride", image_stride),
-            ("downscale", downscale),
-            ("max_trajectory", max_trajectory),
-        ]:
-            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-                raise InputError(f"RerunLogger: {name} must be an int >= 1; got {value!r}")
-        if max_points is not None and (not isinstance(max_points, int) or max_points < 1):
-            raise InputError(
-                f"RerunLogger: max_points must be an int >= 1 or None; got {max_points!r}"
-            )
-        if up not in _UP:
-            raise InputError(f"RerunLogger: up must be one of {sorted(_UP)}; got {up!r}")
         if path is None and connect is None and not spawn:
             raise InputError("RerunLogger has nowhere to write: give path, connect or spawn=true")
         if connect is not None and spawn:

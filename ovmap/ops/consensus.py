@@ -46,7 +46,7 @@ Memory: every frame's lifted masks are held until the end (not the tree's O(log 
 from __future__ import annotations
 
 from collections.abc import Sequence
-from typing import NamedTuple
+from typing import Literal, NamedTuple
 
 import numpy as np
 import scipy.sparse as sp
@@ -56,6 +56,7 @@ from torch import Tensor
 
 from ovmap.errors import InputError
 from ovmap.ops.groups import BestView, Groups, check_groups, fold_entries, groups_nbytes
+from ovmap.utils.params import Fraction, Int, Share, check, checked, choices
 
 
 class MaskObservations(NamedTuple):
@@ -75,19 +76,18 @@ class MaskObservations(NamedTuple):
     undersegmented: np.ndarray
 
 
-def _check_fraction(name: str, value: float, allow_zero: bool = True) -> float:
-    ok = (0 <= value <= 1) if allow_zero else (0 < value <= 1)
-    if not ok:
-        raise InputError(f"merge.{name} must be in {'[0' if allow_zero else '(0'}, 1]; got {value}")
-    return float(value)
+Evidence = Literal["all", "superpoint"]
+EVIDENCE = choices(Evidence)
+"""``merge.evidence`` options: which of a mask's points its observations read."""
 
 
+@checked("merge")
 def check_consensus_args(
-    visible_threshold: float = 0.3,
-    contained_threshold: float = 0.8,
-    undersegment_threshold: float = 0.3,
-    consensus_threshold: float = 0.9,
-    disappear_points: int = 500,
+    visible_threshold: Fraction = 0.3,
+    contained_threshold: Fraction = 0.8,
+    undersegment_threshold: Fraction = 0.3,
+    consensus_threshold: Share = 0.9,
+    disappear_points: Int = 500,
 ) -> tuple[float, float, float, float, int]:
     """Validates the clustering's settings (``InputError`` naming the ``merge.`` option);
     returns them in ``consensus_merge``'s order.
@@ -96,26 +96,18 @@ def check_consensus_args(
         >>> check_consensus_args()
         (0.3, 0.8, 0.3, 0.9, 500)
     """
-    if isinstance(disappear_points, bool) or not isinstance(disappear_points, int):
-        raise InputError(f"merge.disappear_points must be an int; got {disappear_points!r}")
     return (
-        _check_fraction("visible_threshold", visible_threshold),
-        _check_fraction("contained_threshold", contained_threshold),
-        _check_fraction("undersegment_threshold", undersegment_threshold),
-        _check_fraction("consensus_threshold", consensus_threshold, allow_zero=False),
+        float(visible_threshold),
+        float(contained_threshold),
+        float(undersegment_threshold),
+        float(consensus_threshold),
         disappear_points,
     )
 
 
-EVIDENCE = ("all", "superpoint")
-"""``merge.evidence`` options: which of a mask's points its observations read."""
-
-
 def check_evidence(evidence: str) -> str:
     """``evidence`` if it is one of ``EVIDENCE``; else an ``InputError`` naming the option."""
-    if evidence not in EVIDENCE:
-        raise InputError(f"merge.evidence must be one of {', '.join(EVIDENCE)}; got {evidence!r}")
-    return evidence
+    return check("merge.evidence", Evidence, evidence)
 
 
 def observe_masks(
@@ -315,7 +307,7 @@ def observer_thresholds(visible_frame: np.ndarray) -> list[float]:
 def cluster_masks(obs: MaskObservations, consensus_threshold: float = 0.9) -> list[np.ndarray]:
     """Step 4: the nodes (lists of mask ids, each sorted) after every threshold's pass, in the
     order of their smallest mask."""
-    consensus_threshold = _check_fraction("consensus_threshold", consensus_threshold, False)
+    consensus_threshold = float(check("merge.consensus_threshold", Share, consensus_threshold))
     nodes = np.nonzero(~obs.undersegmented)[0]
     members = [np.array([i]) for i in nodes]
     vf = sp.csr_matrix(obs.visible_frame[nodes].astype(np.float32))

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from typing import Literal
 
 import numpy as np
 import torch
@@ -11,6 +12,7 @@ from torch import Tensor
 
 from ovmap.errors import InputError
 from ovmap.ops.render import render_point_depth
+from ovmap.utils.params import choices
 
 
 def estimate_point_spacing(
@@ -147,7 +149,8 @@ def render_synthetic_depth(
     return render.depth
 
 
-SUPPLEMENT_RULES = ("paper", "fill_holes")
+SupplementRule = Literal["paper", "fill_holes"]
+SUPPLEMENT_RULES = choices(SupplementRule)
 """How ``supplement_depth`` combines raw and synthetic depth: eq. (1) as written, or the
 released code's ``np.where(raw == 0, synthetic, raw)``."""
 

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from typing import NamedTuple
+from typing import Annotated, Literal, NamedTuple
 
 import numpy as np
 import torch
@@ -26,19 +26,24 @@ from ovmap.ops.lift_numba import attach_visible, label_histogram
 from ovmap.ops.postprocess import dbscan_clusters, knn_others, vote_labelled
 from ovmap.ops.sam3d import voxelize as voxelize_by_hash
 from ovmap.ops.scatter import scatter_count, scatter_max, scatter_min
+from ovmap.utils.params import Range, check_fields, choices
 
-MEDIAN_OF = ("world_z", "depth")
+MedianOf = Literal["world_z", "depth"]
+MEDIAN_OF = choices(MedianOf)
 """What ``filter_frame_masks`` takes the median of: world z (the released code) or camera depth."""
 
-FRACTION_SCOPES = ("mask", "frame")
+FractionScope = Literal["mask", "frame"]
+FRACTION_SCOPES = choices(FractionScope)
 """Whose largest piece sets ``filter_frame_masks``' size cut: each mask's own, or (the released
 code's bug) the first mask of the frame that is clustered."""
 
-VOXEL_ORDERS = ("pixel", "hash")
+VoxelOrder = Literal["pixel", "hash"]
+VOXEL_ORDERS = choices(VoxelOrder)
 """The order ``voxelize_frame_cloud`` lists a frame's kept points in: pixel order (ours) or the
 released ``Voxelize``'s (ascending FNV hash of the voxel)."""
 
-PRECISIONS = ("float32", "float64")
+Precision = Literal["float32", "float64"]
+PRECISIONS = choices(Precision)
 """How ``unproject_labels`` computes: float32 tensor ops (ours) or float64 numpy arithmetic in
 the released code's order (``(u - cx) · d / fx``, then ``np.dot`` with the pose)."""
 
@@ -313,46 +318,18 @@ class MaskFilter:
         small_eps: DBSCAN radius of masks of at most ``SMALL_MASK_POINTS`` points (release 0.5).
     """
 
-    eps: float = 0.1
-    min_samples: int = 5
-    min_points: int = 50
-    max_median: float | None = 2.5
-    median_of: str = "world_z"
-    min_fraction: float = 0.6
-    fraction_scope: str = "mask"
+    eps: Annotated[float, Range(gt=0, what="metres")] = 0.1
+    min_samples: Annotated[int, Range(ge=1)] = 5
+    min_points: Annotated[int, Range(ge=0)] = 50
+    max_median: Annotated[float, Range(what="metres")] | None = 2.5
+    median_of: MedianOf = "world_z"
+    min_fraction: Annotated[float, Range(ge=0, le=1)] = 0.6
+    fraction_scope: FractionScope = "mask"
     noise_as_label: bool = True
-    small_eps: float | None = None
+    small_eps: Annotated[float, Range(gt=0, what="metres")] | None = None
 
     def __post_init__(self):
-        if not (_is_number(self.eps) and self.eps > 0) or not (
-            self.small_eps is None or (_is_number(self.small_eps) and self.small_eps > 0)
-        ):
-            raise InputError(
-                "lift.mask_filter.eps and small_eps must be > 0 metres (small_eps may be null); "
-                f"got {self.eps} and {self.small_eps}"
-            )
-        for name, low in (("min_samples", 1), ("min_points", 0)):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, int) or value < low:
-                raise InputError(f"lift.mask_filter.{name} must be an int >= {low}; got {value!r}")
-        if self.max_median is not None and not _is_number(self.max_median):
-            raise InputError(
-                f"lift.mask_filter.max_median must be metres or null; got {self.max_median!r}"
-            )
-        if self.median_of not in MEDIAN_OF:
-            raise InputError(
-                f"lift.mask_filter.median_of must be one of {', '.join(MEDIAN_OF)}; "
-                f"got {self.median_of!r}"
-            )
-        if not (_is_number(self.min_fraction) and 0 <= self.min_fraction <= 1):
-            raise InputError(
-                f"lift.mask_filter.min_fraction must be in [0, 1]; got {self.min_fraction}"
-            )
-        if self.fraction_scope not in FRACTION_SCOPES:
-            raise InputError(
-                f"lift.mask_filter.fraction_scope must be one of {', '.join(FRACTION_SCOPES)}; "
-                f"got {self.fraction_scope!r}"
-            )
+        check_fields(self, "lift.mask_filter")
         if not isinstance(self.noise_as_label, bool):
             raise InputError(
                 f"lift.mask_filter.noise_as_label must be true or false; got {self.noise_as_label!r}"
@@ -361,10 +338,6 @@ class MaskFilter:
     def asdict(self) -> dict:
         """The settings as ``filter_frame_masks``'s keyword arguments."""
         return dataclasses.asdict(self)
-
-
-def _is_number(value: object) -> bool:
-    return isinstance(value, (int, float)) and not isinstance(value, bool)
 
 
 class NearestFramePoint(NamedTuple):

@@ -77,13 +77,6 @@ OVERLAP = 0.8
 """Share of an object inside another that drops it (``overlapping_ratio``)."""
 
 
-def check_fraction(name: str, value: float) -> float:
-    """``value`` if in [0, 1], else an ``InputError`` naming the ``merge.`` option."""
-    if not (isinstance(value, int | float) and 0 <= value <= 1):
-        raise InputError(f"merge.{name} must be in [0, 1]; got {value!r}")
-    return float(value)
-
-
 def dbscan_open3d(points: np.ndarray, eps: float, min_points: int) -> np.ndarray:
     """(N,) int64 labels as Open3D's ``cluster_dbscan(eps, min_points)`` gives them: clusters
     0, 1, ... in the order of their lowest core point, a border point in the first cluster that

@@ -10,6 +10,8 @@ SAM3D's own merge, which works on per-frame point clouds instead, is ``ovmap.ops
 
 from __future__ import annotations
 
+from typing import Annotated, Literal
+
 import numba
 import numpy as np
 import torch
@@ -27,19 +29,31 @@ from ovmap.ops.groups import (
     make_groups,  # noqa: F401 - the doctests use it
 )
 from ovmap.ops.matching import greedy_match
-from ovmap.ops.overlap import RATIOS, as_numpy, overlap_ratio, overlaps_with_offsets, use_numba
+from ovmap.ops.overlap import (
+    OverlapRatio,
+    as_numpy,
+    overlap_ratio,
+    overlaps_with_offsets,
+    use_numba,
+)
 from ovmap.ops.scatter import scatter_count, scatter_sum
 from ovmap.ops.tree import PairwiseTree
+from ovmap.utils.params import Range, check, choices
 
-RULES = (*RATIOS, "none")
+MergeRule = Literal[OverlapRatio, "none"]
+RULES = choices(MergeRule)
 """Merge rules: an overlap ratio (``ovmap.ops.overlap.RATIOS``) or no merging."""
 
 DEFAULT_THRESHOLD = {"ovmap": 0.3, "min_ratio": 0.5, "iou": 0.3, "none": 0.3}
 """Threshold of each rule when none is given (the released OV-MAP evaluation uses 0.3)."""
 
-COMPARES = ("gt", "ge")
+Compare = Literal["gt", "ge"]
+COMPARES = choices(Compare)
 """How a ratio passes the threshold: ``gt`` = ratio > t (the paper's eq. 3), ``ge`` = ratio >= t
 (the released code; SAM3D)."""
+
+MergeThreshold = Annotated[float, Range(gt=0, le=1)]
+"""An overlap threshold: in (0, 1]."""
 
 
 def merge_frame_pair(
@@ -269,17 +283,11 @@ def check_merge_args(rule: str, threshold: float | None, compare: str = "gt") ->
             "(experiment=ovmap_with_sam3d_ratio); SAM3D as released is merge=sam3d with "
             "pipeline=sam3d (experiment=baseline_sam3d)"
         )
-    if rule not in RULES:
-        raise InputError(f"merge rule must be one of {'|'.join(RULES)}; got {rule!r}")
-    if compare not in COMPARES:
-        raise InputError(f"merge compare must be one of {'|'.join(COMPARES)}; got {compare!r}")
+    check("merge.rule", MergeRule, rule)
+    check("merge.compare", Compare, compare)
     if threshold is None:
         return DEFAULT_THRESHOLD[rule]
-    if isinstance(threshold, bool) or not isinstance(threshold, (int, float)):
-        raise InputError(f"merge threshold must be a number in (0, 1]; got {threshold!r}")
-    if not 0.0 < float(threshold) <= 1.0:
-        raise InputError(f"merge threshold must be in (0, 1]; got {threshold}")
-    return float(threshold)
+    return float(check("merge.threshold", MergeThreshold, threshold))
 
 
 def refine_voxel(groups: Groups, points: Tensor, voxel_size: float) -> Groups:

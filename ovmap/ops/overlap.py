@@ -7,7 +7,7 @@ entries, the point range and the shared-point pairs (no sort); on any other devi
 
 from __future__ import annotations
 
-from typing import NamedTuple
+from typing import Literal, NamedTuple
 
 import numba
 import numpy as np
@@ -16,8 +16,10 @@ from torch import Tensor
 
 from ovmap.errors import InputError
 from ovmap.ops.groups import Groups, group_offsets
+from ovmap.utils.params import choices
 
-RATIOS = ("ovmap", "min_ratio", "iou")
+OverlapRatio = Literal["ovmap", "min_ratio", "iou"]
+RATIOS = choices(OverlapRatio)
 """Overlap ratios: the paper's |a∩b| / max (eq. 2), SAM3D's |a∩b| / min, and IoU (the released
 code's ``overlap_criterion`` lo / so / iou)."""
 

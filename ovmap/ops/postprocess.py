@@ -6,6 +6,8 @@ device. Reductions go through ovmap.ops.scatter.
 
 from __future__ import annotations
 
+from typing import Literal
+
 import numpy as np
 import torch
 from scipy.sparse import coo_matrix
@@ -16,6 +18,7 @@ from torch import Tensor
 from ovmap.errors import InputError
 from ovmap.ops.dbscan_numba import dbscan_pieces
 from ovmap.ops.scatter import scatter_count, scatter_max, scatter_min
+from ovmap.utils.params import choices
 
 
 def relabel_instances(
@@ -242,7 +245,8 @@ def dbscan_clusters(
     return out
 
 
-KNN_RULES = ("majority", "released")
+KnnRule = Literal["majority", "released"]
+KNN_RULES = choices(KnnRule)
 """kNN smoothing rules: ours (self and unassigned neighbours vote) and the released code's."""
 
 

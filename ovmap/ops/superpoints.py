@@ -48,7 +48,7 @@ Reading and writing ScanNet's ``segs.json`` format is file I/O and lives in ``ov
 from __future__ import annotations
 
 import math
-from typing import NamedTuple
+from typing import Literal, NamedTuple
 
 import numba
 import numpy as np
@@ -59,8 +59,10 @@ from torch import Tensor
 from ovmap.errors import InputError
 from ovmap.ops.scatter import scatter_min
 from ovmap.ops.stdsort import stable_argsort, std_sort_order
+from ovmap.utils.params import choices
 
-TIE_ORDERS = ("stable", "std_sort")
+TieOrder = Literal["stable", "std_sort"]
+TIE_ORDERS = choices(TieOrder)
 
 _NO_FACES = (
     "superpoints=felzenszwalb needs a mesh with faces; this scene has a bare cloud (no faces)"

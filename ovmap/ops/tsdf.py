@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import logging
 from collections.abc import Sequence
-from typing import NamedTuple, Protocol
+from typing import Annotated, NamedTuple, Protocol
 
 import numpy as np
 import torch
@@ -17,6 +17,7 @@ from torch import Tensor
 
 from ovmap.errors import InputError
 from ovmap.ops.stdsort import float_order_key, stable_argsort_u32
+from ovmap.utils.params import Metres, NonNegative, Range, checked
 
 log = logging.getLogger(__name__)
 
@@ -254,26 +255,18 @@ class TSDFMesh:
         (True, 1)
     """
 
+    @checked("tsdf")  # live.mesh, or a dataset's own TSDF (dataset.tsdf_*)
     def __init__(
         self,
-        voxel: float = 0.02,
-        trunc: float = 0.06,
-        max_depth: float = 4.0,
-        stride: int = 1,
-        min_weight: float = 0.5,
-        block_count: int = 4096,
+        voxel: Metres = 0.02,
+        trunc: Metres = 0.06,
+        max_depth: Metres = 4.0,
+        stride: Annotated[int, Range(ge=1)] = 1,
+        min_weight: NonNegative = 0.5,
+        block_count: Annotated[int, Range(ge=1)] = 4096,
     ):
-        if not (0 < float(voxel) <= float(trunc)) or not float(max_depth) > 0:
-            raise InputError(
-                f"the TSDF needs 0 < voxel <= trunc and max_depth > 0; got voxel {voxel}, "
-                f"trunc {trunc}, max_depth {max_depth}"
-            )
-        if isinstance(stride, bool) or not isinstance(stride, int) or stride < 1:
-            raise InputError(f"the TSDF's stride must be an int >= 1; got {stride!r}")
-        if not float(min_weight) >= 0:
-            raise InputError(f"the TSDF's min_weight must be >= 0; got {min_weight}")
-        if isinstance(block_count, bool) or not isinstance(block_count, int) or block_count < 1:
-            raise InputError(f"the TSDF's block_count must be an int >= 1; got {block_count!r}")
+        if not float(voxel) <= float(trunc):
+            raise InputError(f"the TSDF's voxel must be <= its trunc; got {voxel} > {trunc}")
         import open3d as o3d
 
         self.voxel, self.trunc, self.max_depth = float(voxel), float(trunc), float(max_depth)

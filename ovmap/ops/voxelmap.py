@@ -13,14 +13,18 @@ add, divide and square root of a sample in the same order, unfused.
 
 from __future__ import annotations
 
+from typing import Annotated, Literal
+
 import numpy as np
 import torch
 from torch import Tensor
 
 from ovmap.errors import InputError
 from ovmap.ops import voxelmap_numba as _nb
+from ovmap.utils.params import Metres, Range, checked, choices
 
-BACKENDS = ("auto", "numba", "torch")
+CloudBackend = Literal["auto", "numba", "torch"]
+BACKENDS = choices(CloudBackend)
 """Implementations of ``VoxelCloud.integrate``: ``auto`` (numba on the CPU, else torch)."""
 
 _BITS = 21
@@ -85,30 +89,21 @@ class VoxelCloud:
         (torch.Size([9, 3]), [2, 2, 2, 2, 2, 2, 2, 2, 2])
     """
 
+    @checked("live.cloud")
     def __init__(
         self,
-        voxel: float = 0.03,
-        stride: int = 2,
-        max_depth: float = 4.0,
+        voxel: Metres = 0.03,
+        stride: Annotated[int, Range(ge=1)] = 2,
+        max_depth: Metres = 4.0,
         device: torch.device | str = "cpu",
-        surface_tol: float | None = 0.05,
-        backend: str = "auto",
+        surface_tol: Annotated[float, Range(ge=0, what="metres")] | None = 0.05,
+        backend: CloudBackend = "auto",
     ):
-        if not voxel > 0:
-            raise InputError(f"voxel must be > 0 metres; got {voxel}")
-        if isinstance(stride, bool) or not isinstance(stride, int) or stride < 1:
-            raise InputError(f"stride must be an int >= 1; got {stride!r}")
-        if not max_depth > 0:
-            raise InputError(f"max_depth must be > 0 metres; got {max_depth}")
         self.voxel = float(voxel)
         self.stride = stride
         self.max_depth = float(max_depth)
-        if surface_tol is not None and not surface_tol >= 0:
-            raise InputError(f"surface_tol must be >= 0 metres or None; got {surface_tol}")
         self.surface_tol = None if surface_tol is None else float(surface_tol)
         self.device = torch.device(device)
-        if backend not in BACKENDS:
-            raise InputError(f"unknown cloud backend {backend!r}; valid: {', '.join(BACKENDS)}")
         if backend == "numba" and self.device.type != "cpu":
             raise InputError(f"backend='numba' grows a cloud on the CPU; got device {self.device}")
         if backend == "auto":

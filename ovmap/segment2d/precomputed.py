@@ -7,6 +7,7 @@ import logging
 import math
 import threading
 from pathlib import Path
+from typing import Annotated, Literal
 
 import numpy as np
 import torch
@@ -17,6 +18,7 @@ from ovmap.errors import InputError
 from ovmap.segment2d.base import Segmenter, format_cache_key
 from ovmap.segment2d.filters import filter_masks
 from ovmap.utils.io import atomic_path, write_json_atomic
+from ovmap.utils.params import Fraction, Range, check, checked, choices
 
 _LAYOUT = (
     "masks are expected as <scene folder>/{folder}/<frame stem>.png (a 16- or 8-bit "
@@ -24,7 +26,10 @@ _LAYOUT = (
     '<frame stem>.json {{"scores": [...]}} (index i ↔ id i+1)'
 )
 _MAX_ID = 65535  # a 16-bit PNG holds ids up to this
-ID_ORDERS = ("descending", "ascending")  # how a segmenter numbers its masks by score
+IdOrder = Literal["descending", "ascending"]
+BorderFrac = Annotated[float, Range(ge=0, le=0.5)]
+"""``segmenter.border_frac``: the image border band, a share of its side."""
+ID_ORDERS = choices(IdOrder)  # how a segmenter numbers its masks by score
 
 logger = logging.getLogger(__name__)
 
@@ -66,28 +71,22 @@ class PrecomputedSegmenter(Segmenter):
     cacheable = False  # the masks are files already
     threadsafe = True  # file reads; the per-scene count below is kept under a lock
 
+    @checked("segmenter")
     def __init__(
         self,
         root: str | None = None,
         folder: str = "masks2d",
-        min_score: float = 0.0,
-        border_frac: float = 0.0,
-        max_border_ratio: float = 0.7,
-        id_order: str = "descending",
+        min_score: Annotated[float, Range(finite=True)] = 0.0,
+        border_frac: BorderFrac = 0.0,
+        max_border_ratio: Fraction = 0.7,
+        id_order: IdOrder = "descending",
     ):
-        self.id_order = check_id_order(id_order)
+        self.id_order = id_order
         if not folder or Path(folder).is_absolute():
             raise InputError(f"folder must be a relative sub-folder name; got {folder!r}")
-        if not math.isfinite(min_score):
-            raise InputError(f"min_score must be a finite number; got {min_score}")
         self.root = None if root is None else str(root)
         self.folder = str(folder)
         self.min_score = float(min_score)
-        if not 0.0 <= border_frac <= 0.5 or not 0.0 <= max_border_ratio <= 1.0:
-            raise InputError(
-                "segmenter.border_frac must be in [0, 0.5] and max_border_ratio in [0, 1]; got "
-                f"{border_frac} and {max_border_ratio}"
-            )
         self.border_frac = float(border_frac)
         self.max_border_ratio = float(max_border_ratio)
         self._mask_dir: Path | None = None
@@ -163,11 +162,7 @@ class PrecomputedSegmenter(Segmenter):
 
 def check_id_order(id_order: str) -> str:
     """``id_order`` if it is one of ``ID_ORDERS``; else ``InputError`` naming the valid ones."""
-    if id_order not in ID_ORDERS:
-        raise InputError(
-            f"segmenter.id_order must be one of {', '.join(ID_ORDERS)}; got {id_order!r}"
-        )
-    return id_order
+    return check("segmenter.id_order", IdOrder, id_order)
 
 
 class IdOrdered(Segmenter):

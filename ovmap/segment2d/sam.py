@@ -10,6 +10,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from pathlib import Path
+from typing import Annotated, Literal
 
 import numpy as np
 import torch
@@ -18,17 +19,21 @@ from ovmap.data.types import Frame, Masks2D
 from ovmap.errors import InputError
 from ovmap.segment2d.base import Segmenter, format_cache_key
 from ovmap.segment2d.filters import filter_masks
-from ovmap.segment2d.precomputed import check_id_order, sort_by_score
+from ovmap.segment2d.precomputed import BorderFrac, IdOrder, check_id_order, sort_by_score
 from ovmap.utils.device import resolve_device
 from ovmap.utils.extras import require
+from ovmap.utils.params import Fraction, Range, check, checked, choices
 
-MODEL_TYPES = ("vit_h", "vit_l", "vit_b")
+ModelType = Literal["vit_h", "vit_l", "vit_b"]
+MODEL_TYPES = choices(ModelType)
 
 
-def check_sam_args(model_type: str, checkpoint: str | None, random_weights: bool) -> None:
-    """Raises ``InputError`` for an unknown model type or a missing local checkpoint."""
-    if model_type not in MODEL_TYPES:
-        raise InputError(f"unknown SAM model_type {model_type!r}; valid: {', '.join(MODEL_TYPES)}")
+def check_sam_args(
+    model_type: str, checkpoint: str | None, random_weights: bool, key: str = "segmenter"
+) -> None:
+    """Raises ``InputError`` for an unknown model type (named ``<key>.model_type``) or a
+    missing local checkpoint."""
+    check(f"{key}.model_type", ModelType, model_type)
     if checkpoint is None and not random_weights:
         raise InputError(
             "SAM needs a local checkpoint: set checkpoint=/path/sam_vit_h_4b8939.pth "
@@ -106,20 +111,21 @@ class SamSegmenter(Segmenter):
 
     name = "sam"
 
+    @checked("segmenter")
     def __init__(
         self,
-        model_type: str = "vit_h",
+        model_type: ModelType = "vit_h",
         checkpoint: str | None = None,
-        points_per_side: int = 32,
-        points_per_batch: int = 64,
-        pred_iou_thresh: float = 0.88,
-        stability_score_thresh: float = 0.95,
-        min_score: float = 0.7,
-        border_frac: float = 0.02,
-        max_border_ratio: float = 0.7,
+        points_per_side: Annotated[int, Range(ge=1)] = 32,
+        points_per_batch: Annotated[int, Range(ge=1)] = 64,
+        pred_iou_thresh: Fraction = 0.88,
+        stability_score_thresh: Fraction = 0.95,
+        min_score: Annotated[float, Range(finite=True)] = 0.7,
+        border_frac: BorderFrac = 0.02,
+        max_border_ratio: Fraction = 0.7,
         device: str = "cpu",
         random_weights: bool = False,
-        id_order: str = "descending",
+        id_order: IdOrder = "descending",
     ):
         if model_type in MODEL_TYPES and checkpoint is None and not random_weights:
             raise InputError(
@@ -137,7 +143,7 @@ class SamSegmenter(Segmenter):
         self.filters = dict(
             min_score=min_score, border_frac=border_frac, max_border_ratio=max_border_ratio
         )
-        if check_id_order(id_order) != "descending":  # the default keeps earlier cache keys
+        if id_order != "descending":  # the default keeps earlier cache keys
             self.filters["id_order"] = id_order
         self._generator = None
 

@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import hashlib
 import logging
-import math
 from pathlib import Path
+from typing import Annotated, Literal
 
 import torch
 from torch import Tensor
@@ -14,16 +14,19 @@ from ovmap.data.types import Frame, Scene
 from ovmap.errors import InputError
 from ovmap.ops.dense_cloud import fuse_dense_cloud, render_points_one_pixel, round_depth_mm
 from ovmap.ops.depth import (
-    SUPPLEMENT_RULES,
+    SupplementRule,
     estimate_point_spacing,
     render_synthetic_depth,
     supplement_depth,
 )
 from ovmap.ops.geometry import vertex_normals
-from ovmap.ops.render import BACKENDS
+from ovmap.ops.render import RenderBackend
+from ovmap.utils.params import Range, checked, choices
 
-MODES = ("raw", "synthetic", "supplemented")
-SOURCES = ("splat", "release_cloud")
+DepthMode = Literal["raw", "synthetic", "supplemented"]
+MODES = choices(DepthMode)
+DepthSource = Literal["splat", "release_cloud"]
+SOURCES = choices(DepthSource)
 """Where synthetic depth comes from: the scene cloud splatted (``render_synthetic_depth``) or
 the released code's dense cloud of filtered raw depth, one pixel per point
 (``ovmap.ops.dense_cloud``)."""
@@ -92,61 +95,32 @@ class DepthStage:
         torch.Size([2, 2, 2])
     """
 
+    @checked("depth")
     def __init__(
         self,
-        mode: str = "supplemented",
-        spacing: float | None = None,
-        splat_scale: float = 1.0,
+        mode: DepthMode = "supplemented",
+        spacing: Annotated[float, Range(gt=0, what="metres")] | None = None,
+        splat_scale: Annotated[float, Range(gt=0)] = 1.0,
         close: bool = True,
         use_normals: bool = True,
-        max_radius_px: int = 64,
+        max_radius_px: Annotated[int, Range(ge=1)] = 64,
         cache_dir: str | None = None,
-        rule: str = "paper",
-        backend: str = "auto",
-        source: str = "splat",
-        cloud_stride: int = 10,
-        cloud_max_z: float = 3.0,
-        cloud_distance: float = 0.08,
+        rule: SupplementRule = "paper",
+        backend: RenderBackend = "auto",
+        source: DepthSource = "splat",
+        cloud_stride: Annotated[int, Range(ge=1)] = 10,
+        cloud_max_z: Annotated[float, Range(what="of metres (inf = no cut)")] = 3.0,
+        cloud_distance: Annotated[float, Range(gt=0, what="metres")] = 0.08,
         round_mm: bool = False,
-        cloud_depth_scale: float | None = None,
+        cloud_depth_scale: Annotated[float, Range(gt=0)] | None = None,
     ):
-        if mode not in MODES:
-            raise InputError(f"unknown depth mode {mode!r}; valid modes: {', '.join(MODES)}")
-        if spacing is not None and not spacing > 0:
-            raise InputError(f"depth.spacing must be > 0 metres or None; got {spacing}")
-        if not splat_scale > 0:
-            raise InputError(f"depth.splat_scale must be > 0; got {splat_scale}")
-        if rule not in SUPPLEMENT_RULES:
-            raise InputError(
-                f"unknown depth.rule {rule!r}; valid rules: {', '.join(SUPPLEMENT_RULES)}"
-            )
-        if int(max_radius_px) < 1:
-            raise InputError(f"depth.max_radius_px must be >= 1; got {max_radius_px}")
-        if backend not in BACKENDS:
-            raise InputError(f"unknown depth.backend {backend!r}; valid: {', '.join(BACKENDS)}")
-        if source not in SOURCES:
-            raise InputError(f"unknown depth.source {source!r}; valid: {', '.join(SOURCES)}")
-        if isinstance(cloud_stride, bool) or not isinstance(cloud_stride, int) or cloud_stride < 1:
-            raise InputError(f"depth.cloud_stride must be an int >= 1; got {cloud_stride!r}")
-        max_z = _number(cloud_max_z)
-        if math.isnan(max_z):
-            raise InputError(
-                f"depth.cloud_max_z must be a number of metres (inf = no cut); got {cloud_max_z!r}"
-            )
-        distance = _number(cloud_distance)
-        if not distance > 0:
-            raise InputError(f"depth.cloud_distance must be > 0 metres; got {cloud_distance!r}")
-        if cloud_depth_scale is not None and not _number(cloud_depth_scale) > 0:
-            raise InputError(
-                f"depth.cloud_depth_scale must be > 0 or null; got {cloud_depth_scale!r}"
-            )
-        self.cloud_depth_scale = None if cloud_depth_scale is None else float(cloud_depth_scale)
         if not isinstance(round_mm, bool):
             raise InputError(f"depth.round_mm must be true or false; got {round_mm!r}")
+        self.cloud_depth_scale = None if cloud_depth_scale is None else float(cloud_depth_scale)
         self.source = source
         self.cloud_stride = cloud_stride
-        self.cloud_max_z = max_z
-        self.cloud_distance = distance
+        self.cloud_max_z = float(cloud_max_z)
+        self.cloud_distance = float(cloud_distance)
         self.round_mm = round_mm
         self.backend = backend
         self.mode = mode
@@ -433,14 +407,6 @@ class _CloudFrames:
         if dense.shape[0] == 0:
             log.warning("depth.source=release_cloud: the dense cloud is empty (no raw depth kept)")
         return dense
-
-
-def _number(value: object) -> float:
-    """``value`` as a float; NaN for what is not a number (a bool, a string), so the caller's
-    check names the setting."""
-    if isinstance(value, bool) or not isinstance(value, int | float):
-        return math.nan
-    return float(value)
 
 
 def same_cloud(a: Tensor | None, b: Tensor) -> bool:

@@ -10,9 +10,9 @@ into the merge tree's leaves, each group carrying its mask's ``BestView``.
 from __future__ import annotations
 
 import dataclasses
-import math
 from collections.abc import Mapping
 from dataclasses import dataclass
+from typing import Annotated, Literal
 
 import torch
 from torch import Tensor
@@ -22,15 +22,18 @@ from ovmap.errors import InputError
 from ovmap.ops.groups import BestView, Groups, make_groups
 from ovmap.ops.image import resample_labels
 from ovmap.ops.lift import (
-    PRECISIONS,
-    VOXEL_ORDERS,
     LiftedMasks,
     MaskFilter,
+    Precision,
+    VoxelOrder,
     keep_masks,
     lift_masks_by_projection,
     lift_masks_by_unprojection,
     mask_scores,
 )
+from ovmap.utils.params import DepthScale, Metres, Range, checked
+
+LiftBackend = Literal["auto", "numba", "torch"]
 
 
 def labels_on_depth_grid(masks: Masks2D, frame: Frame) -> Tensor:
@@ -166,18 +169,15 @@ class LiftStage(_BatchLift):
             ``torch`` (``ovmap.ops.lift.lift_masks_by_projection``).
     """
 
+    @checked("lift")
     def __init__(
         self,
-        depth_tolerance: float = 0.03,
+        depth_tolerance: Metres = 0.03,
         alpha: float = 1.0,
         beta: float = 1.0,
         min_points: int = 1,
-        backend: str = "auto",
+        backend: LiftBackend = "auto",
     ):
-        if depth_tolerance <= 0:
-            raise InputError(f"lift.depth_tolerance must be > 0 metres; got {depth_tolerance}")
-        if backend not in ("auto", "numba", "torch"):
-            raise InputError(f"unknown lift.backend {backend!r}; valid: auto, numba, torch")
         self.backend = backend
         self.depth_tolerance = depth_tolerance
         self.alpha = alpha
@@ -258,40 +258,25 @@ class UnprojectLiftStage(_BatchLift):
             points in the mask filter). Only with ``voxel_size``.
     """
 
+    @checked("lift")
     def __init__(
         self,
-        radius: float = 0.03,
+        radius: Metres = 0.03,
         alpha: float = 1.0,
         beta: float = 1.0,
         min_points: int = 1,
-        voxel_size: float | None = None,
-        smooth_k: int = 0,
+        voxel_size: Metres | None = None,
+        smooth_k: Annotated[int, Range(ge=0, what="(0 = off)")] = 0,
         drop_unlabelled: bool = False,
         dbscan: bool = False,
         mask_filter: MaskFilter | Mapping | None = None,
-        precision: str = "float32",
-        depth_scale: float | None = None,
-        voxel_order: str = "pixel",
+        precision: Precision = "float32",
+        depth_scale: DepthScale | None = None,
+        voxel_order: VoxelOrder = "pixel",
     ):
-        if voxel_order not in VOXEL_ORDERS:
-            raise InputError(
-                f"lift.voxel_order must be one of {', '.join(VOXEL_ORDERS)}; got {voxel_order!r}"
-            )
         self.voxel_order = voxel_order
-        if precision not in PRECISIONS:
-            raise InputError(
-                f"lift.precision must be one of {', '.join(PRECISIONS)}; got {precision!r}"
-            )
-        if depth_scale is not None and not (math.isfinite(depth_scale) and depth_scale > 0):
-            raise InputError(f"lift.depth_scale must be > 0 or null; got {depth_scale!r}")
         self.precision = precision
         self.depth_scale = None if depth_scale is None else float(depth_scale)
-        if not radius > 0:
-            raise InputError(f"lift.radius must be > 0 metres; got {radius}")
-        if voxel_size is not None and not voxel_size > 0:
-            raise InputError(f"lift.voxel_size must be > 0 metres or null; got {voxel_size}")
-        if isinstance(smooth_k, bool) or not isinstance(smooth_k, int) or smooth_k < 0:
-            raise InputError(f"lift.smooth_k must be an int >= 0 (0 = off); got {smooth_k!r}")
         self.radius = float(radius)
         self.alpha = alpha
         self.beta = beta

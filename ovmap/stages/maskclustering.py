@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Annotated, Literal
 
 import numpy as np
 import torch
@@ -14,8 +15,12 @@ from ovmap.ops import maskclustering as mc
 from ovmap.ops.consensus import check_consensus_args, cluster_masks, observe_masks
 from ovmap.ops.groups import BestView, Groups
 from ovmap.stages.lift import labels_on_depth_grid
+from ovmap.utils.params import DepthScale, Fraction, Int, Range, Share, checked, choices
 
-MASK_GRIDS = ("released", "intrinsics")
+FiniteMetres = Annotated[float, Range(gt=0, finite=True, what="metres")]
+
+MaskGrid = Literal["released", "intrinsics"]
+MASK_GRIDS = choices(MaskGrid)
 """``merge.mask_grid``: how a colour-grid mask reaches the depth grid."""
 
 
@@ -97,21 +102,22 @@ class MaskClusteringStage:
             ``intrinsics`` (through both intrinsics, pixel centres: ovmap's lift).
     """
 
+    @checked("merge")
     def __init__(
         self,
-        visible_threshold: float = 0.3,
-        contained_threshold: float = 0.8,
-        undersegment_threshold: float = 0.3,
-        consensus_threshold: float = 0.9,
-        disappear_points: int = 500,
-        point_filter: float = mc.POINT_FILTER,
-        coverage: float = mc.COVERAGE,
-        radius: float = mc.RADIUS,
-        few_points: int = mc.FEW_POINTS,
-        depth_trunc: float = mc.DEPTH_TRUNC,
-        overlap: float = mc.OVERLAP,
-        depth_scale: float | None = 1000.0,
-        mask_grid: str = "released",
+        visible_threshold: Fraction = 0.3,
+        contained_threshold: Fraction = 0.8,
+        undersegment_threshold: Fraction = 0.3,
+        consensus_threshold: Share = 0.9,
+        disappear_points: Int = 500,
+        point_filter: Fraction = mc.POINT_FILTER,
+        coverage: Fraction = mc.COVERAGE,
+        radius: FiniteMetres = mc.RADIUS,
+        few_points: Annotated[int, Range(ge=1)] = mc.FEW_POINTS,
+        depth_trunc: FiniteMetres = mc.DEPTH_TRUNC,
+        overlap: Fraction = mc.OVERLAP,
+        depth_scale: DepthScale | None = 1000.0,
+        mask_grid: MaskGrid = "released",
     ):
         args = check_consensus_args(
             visible_threshold,
@@ -123,20 +129,9 @@ class MaskClusteringStage:
         self.visible_threshold, self.contained_threshold = args[0], args[1]
         self.undersegment_threshold, self.consensus_threshold = args[2], args[3]
         self.disappear_points = args[4]
-        self.point_filter = mc.check_fraction("point_filter", point_filter)
-        self.coverage = mc.check_fraction("coverage", coverage)
-        self.overlap = mc.check_fraction("overlap", overlap)
-        for name, value in (("radius", radius), ("depth_trunc", depth_trunc)):
-            if not (isinstance(value, int | float) and np.isfinite(value) and value > 0):
-                raise InputError(f"merge.{name} must be a finite number > 0; got {value!r}")
-        if isinstance(few_points, bool) or not isinstance(few_points, int) or few_points < 1:
-            raise InputError(f"merge.few_points must be an int >= 1; got {few_points!r}")
-        if depth_scale is not None and not (np.isfinite(depth_scale) and depth_scale > 0):
-            raise InputError(f"merge.depth_scale must be > 0 or null; got {depth_scale!r}")
-        if mask_grid not in MASK_GRIDS:
-            raise InputError(
-                f"merge.mask_grid must be one of {', '.join(MASK_GRIDS)}; got {mask_grid!r}"
-            )
+        self.point_filter = float(point_filter)
+        self.coverage = float(coverage)
+        self.overlap = float(overlap)
         self.radius, self.few_points, self.depth_trunc = float(radius), few_points, depth_trunc
         self.depth_scale, self.mask_grid = depth_scale, mask_grid
         self._frames: list[tuple[int, mc.FrameClaims]] = []

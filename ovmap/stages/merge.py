@@ -11,11 +11,19 @@ from torch import Tensor
 from ovmap.errors import InputError
 from ovmap.ops.consensus import (
     ConsensusMerger,
+    Evidence,
     check_consensus_args,
-    check_evidence,
 )
 from ovmap.ops.groups import BestView, Groups
-from ovmap.ops.merge import TreeMerger, check_merge_args, refine_voxel
+from ovmap.ops.merge import (
+    Compare,
+    MergeRule,
+    MergeThreshold,
+    TreeMerger,
+    check_merge_args,
+    refine_voxel,
+)
+from ovmap.utils.params import Fraction, Int, Metres, Share, checked
 
 
 @dataclass
@@ -63,13 +71,6 @@ class MergedGroups:
         return counts if groups is None else counts[groups.to(counts.device)]
 
 
-def _check_refine_voxel(refine_voxel: float | None) -> float | None:
-    """``refine_voxel`` if it is None or > 0 metres; else an ``InputError`` naming the option."""
-    if refine_voxel is not None and not refine_voxel > 0:
-        raise InputError(f"merge.refine_voxel must be > 0 metres or None; got {refine_voxel}")
-    return refine_voxel
-
-
 class MergeStage:
     """Merges frames' groups pairwise (2t, 2t+1) level by level, then optionally refines them.
 
@@ -93,19 +94,20 @@ class MergeStage:
             filtered cloud is empty); False = they stay as empty leaves (pairing by frame order).
     """
 
+    @checked("merge")
     def __init__(
         self,
-        rule: str = "ovmap",
-        threshold: float | None = None,
-        refine_voxel: float | None = None,
-        compare: str = "gt",
+        rule: MergeRule = "ovmap",
+        threshold: MergeThreshold | None = None,
+        refine_voxel: Metres | None = None,
+        compare: Compare = "gt",
         skip_empty_frames: bool = False,
     ):
         self.threshold = check_merge_args(rule, threshold, compare)
         self.rule = rule
         self.compare = compare
         self.skip_empty_frames = bool(skip_empty_frames)
-        self.refine_voxel = _check_refine_voxel(refine_voxel)
+        self.refine_voxel = refine_voxel
 
     def start(self) -> TreeMerger:
         """A streaming merger (push one frame's groups at a time, then ``finish()``)."""
@@ -174,18 +176,19 @@ class ConsensusMergeStage:
             ``finish`` and the stage's call then take the superpoints).
     """
 
+    @checked("merge")
     def __init__(
         self,
-        visible_threshold: float = 0.3,
-        contained_threshold: float = 0.8,
-        undersegment_threshold: float = 0.3,
-        consensus_threshold: float = 0.9,
-        disappear_points: int = 500,
-        refine_voxel: float | None = None,
+        visible_threshold: Fraction = 0.3,
+        contained_threshold: Fraction = 0.8,
+        undersegment_threshold: Fraction = 0.3,
+        consensus_threshold: Share = 0.9,
+        disappear_points: Int = 500,
+        refine_voxel: Metres | None = None,
         skip_empty_frames: bool = False,
-        evidence: str = "all",
+        evidence: Evidence = "all",
     ):
-        self.evidence = check_evidence(evidence)
+        self.evidence = evidence
         self.args = check_consensus_args(
             visible_threshold,
             contained_threshold,
@@ -193,7 +196,7 @@ class ConsensusMergeStage:
             consensus_threshold,
             disappear_points,
         )
-        self.refine_voxel = _check_refine_voxel(refine_voxel)
+        self.refine_voxel = refine_voxel
         self.skip_empty_frames = bool(skip_empty_frames)
 
     def start(self) -> ConsensusMerger:

@@ -3,17 +3,18 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Annotated, Literal
 
 from torch import Tensor
 
-from ovmap.errors import InputError
 from ovmap.ops.postprocess import (
-    KNN_RULES,
+    KnnRule,
     instance_source,
     knn_smooth,
     relabel_instances,
     split_disconnected,
 )
+from ovmap.utils.params import Count, Metres, Range, Share, checked
 
 
 @dataclass
@@ -53,44 +54,23 @@ class PostprocessStage:
             radius search; ``ovmap.ops.postprocess.split_disconnected``): the same clusters.
     """
 
+    @checked("postprocess")
     def __init__(
         self,
-        dbscan_eps: float | None = 0.1,
-        dbscan_min_samples: int = 5,
-        dbscan_min_fraction: float | None = None,
-        min_points: int = 50,
-        knn_smoothing_k: int = 0,
-        knn_rule: str = "majority",
-        dbscan_backend: str = "auto",
+        dbscan_eps: Metres | None = 0.1,
+        dbscan_min_samples: Annotated[int, Range(ge=1)] = 5,
+        dbscan_min_fraction: Share | None = None,
+        min_points: Count = 50,
+        knn_smoothing_k: Count = 0,
+        knn_rule: KnnRule = "majority",
+        dbscan_backend: Literal["auto", "numba", "kdtree"] = "auto",
     ):
-        if dbscan_eps is not None and not dbscan_eps > 0:
-            raise InputError(f"postprocess.dbscan_eps must be > 0 metres or None; got {dbscan_eps}")
-        if dbscan_min_samples < 1:
-            raise InputError(
-                f"postprocess.dbscan_min_samples must be >= 1; got {dbscan_min_samples}"
-            )
-        if dbscan_min_fraction is not None and not 0 < dbscan_min_fraction <= 1:
-            raise InputError(
-                f"postprocess.dbscan_min_fraction must be in (0, 1] or None; got {dbscan_min_fraction}"
-            )
-        if min_points < 0:
-            raise InputError(f"postprocess.min_points must be >= 0; got {min_points}")
-        if knn_smoothing_k < 0:
-            raise InputError(f"postprocess.knn_smoothing_k must be >= 0; got {knn_smoothing_k}")
         self.dbscan_eps = dbscan_eps
         self.dbscan_min_samples = dbscan_min_samples
         self.dbscan_min_fraction = dbscan_min_fraction
         self.min_points = min_points
-        if knn_rule not in KNN_RULES:
-            raise InputError(
-                f"postprocess.knn_rule must be one of {'|'.join(KNN_RULES)}; got {knn_rule!r}"
-            )
         self.knn_smoothing_k = knn_smoothing_k
         self.knn_rule = knn_rule
-        if dbscan_backend not in ("auto", "numba", "kdtree"):
-            raise InputError(
-                f"unknown postprocess.dbscan_backend {dbscan_backend!r}; valid: auto, numba, kdtree"
-            )
         self.dbscan_backend = dbscan_backend
 
     def run(self, points: Tensor, point_group: Tensor) -> PostprocessResult:

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import math
 from collections.abc import Sequence
 
 from torch import Tensor
@@ -19,6 +18,7 @@ from ovmap.ops.sam3d import (
     renumber_groups,
     transfer_labels,
 )
+from ovmap.utils.params import Count, DepthScale, Positive, Share, checked
 
 
 class SAM3DMergeStage:
@@ -65,39 +65,20 @@ class SAM3DMergeStage:
         [0, -1]
     """
 
+    @checked("merge")
     def __init__(
         self,
-        voxel_size: float = 0.05,
-        match_radius: float = 1.5,
-        ratio: float = 0.5,
-        min_group_points: int = 50,
-        transfer_radius: float = 0.6,
+        voxel_size: Positive = 0.05,
+        match_radius: Positive = 1.5,
+        ratio: Share = 0.5,
+        min_group_points: Count = 50,
+        transfer_radius: Positive = 0.6,
         ensemble: bool = False,
-        ensemble_min_points: int = 20,
-        ensemble_ratio: float = 0.5,
-        depth_scale: float | None = None,
+        ensemble_min_points: Count = 20,
+        ensemble_ratio: Share = 0.5,
+        depth_scale: DepthScale | None = None,
     ):
-        if depth_scale is not None and not (
-            isinstance(depth_scale, int | float) and math.isfinite(depth_scale) and depth_scale > 0
-        ):
-            raise InputError(f"merge.depth_scale must be > 0 or null; got {depth_scale!r}")
         self.depth_scale = None if depth_scale is None else float(depth_scale)
-        for name, value in (
-            ("voxel_size", voxel_size),
-            ("match_radius", match_radius),
-            ("transfer_radius", transfer_radius),
-        ):
-            if isinstance(value, bool) or not isinstance(value, int | float) or not value > 0:
-                raise InputError(f"merge.{name} must be a number > 0; got {value!r}")
-        for name, value in (("ratio", ratio), ("ensemble_ratio", ensemble_ratio)):
-            if isinstance(value, bool) or not isinstance(value, int | float) or not 0 < value <= 1:
-                raise InputError(f"merge.{name} must be a number in (0, 1]; got {value!r}")
-        for name, value in (
-            ("min_group_points", min_group_points),
-            ("ensemble_min_points", ensemble_min_points),
-        ):
-            if isinstance(value, bool) or not isinstance(value, int) or value < 0:
-                raise InputError(f"merge.{name} must be an int >= 0; got {value!r}")
         self.voxel_size = float(voxel_size)
         self.match_radius = float(match_radius)
         self.ratio = float(ratio)

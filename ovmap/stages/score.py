@@ -36,6 +36,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Literal
 
 import numpy as np
 import torch
@@ -46,8 +47,9 @@ from ovmap.errors import InputError
 from ovmap.ops.groups import BestView
 from ovmap.ops.lift import depth_visible
 from ovmap.ops.scatter import scatter_sum
+from ovmap.utils.params import Int, Metres, Share, check, checked, choices
 
-SCORE_METHODS = (
+ScoreMethod = Literal[
     "uniform",
     "eq5",
     "detection",
@@ -57,7 +59,8 @@ SCORE_METHODS = (
     "support",
     "retention",
     "support_retention",
-)
+]
+SCORE_METHODS = choices(ScoreMethod)
 """The ``score.method`` options (``ScoreStage.method``)."""
 
 _NEEDS_FRAMES = ("detection",)
@@ -145,26 +148,17 @@ class ScoreStage:
         InputError: an unknown method (the message lists the valid ones) or bad parameters.
     """
 
+    @checked("score")
     def __init__(
         self,
-        method: str = "eq5",
-        seen_fraction: float = 0.2,
-        min_seen_points: int = 20,
-        depth_tolerance: float | None = None,
+        method: ScoreMethod = "eq5",
+        seen_fraction: Share = 0.2,
+        min_seen_points: Int = 20,
+        depth_tolerance: Metres | None = None,
     ):
-        if method not in SCORE_METHODS:
-            raise InputError(
-                f"score.method must be one of {', '.join(SCORE_METHODS)}; got {method!r}"
-            )
-        if not 0 < seen_fraction <= 1:
-            raise InputError(f"score.seen_fraction must be in (0, 1]; got {seen_fraction}")
-        if isinstance(min_seen_points, bool) or not isinstance(min_seen_points, int):
-            raise InputError(f"score.min_seen_points must be an int; got {min_seen_points!r}")
         self.follows_lift = depth_tolerance is None
         if depth_tolerance is None:
             depth_tolerance = DEFAULT_DEPTH_TOLERANCE
-        if not depth_tolerance > 0:
-            raise InputError(f"score.depth_tolerance must be > 0 metres; got {depth_tolerance}")
         self.method = method
         self.last_support: InstanceSupport | None = None  # the last call's evidence (experiments)
         self.seen_fraction = float(seen_fraction)
@@ -275,8 +269,7 @@ def scores_of(support: InstanceSupport, method: str) -> Tensor:
         >>> scores_of(s, "views").tolist(), scores_of(s, "support").tolist()
         ([4.0, 1.0], [2.0, 0.5])
     """
-    if method not in SCORE_METHODS:
-        raise InputError(f"score.method must be one of {', '.join(SCORE_METHODS)}; got {method!r}")
+    check("score.method", ScoreMethod, method)
     k = support.eq5.shape[0]
     if method == "uniform":
         return torch.ones(k)

@@ -2,17 +2,19 @@
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
+from typing import Annotated, Literal
 
 import torch
 from torch import Tensor
 
 from ovmap.data.types import Scene
 from ovmap.errors import InputError
-from ovmap.ops.superpoints import TIE_ORDERS, relabel_segments, segment_cloud, segment_mesh
+from ovmap.ops.superpoints import TieOrder, relabel_segments, segment_cloud, segment_mesh
+from ovmap.utils.params import Count, Range, checked, choices
 
-SUPERPOINT_METHODS = ("felzenszwalb", "felzenszwalb_cloud", "precomputed", "none")
+SuperpointMethod = Literal["felzenszwalb", "felzenszwalb_cloud", "precomputed", "none"]
+SUPERPOINT_METHODS = choices(SuperpointMethod)
 
 
 @dataclass
@@ -68,43 +70,16 @@ class SuperpointStage:
         [0, 1, 2, 3]
     """
 
+    @checked("superpoints")
     def __init__(
         self,
-        method: str = "felzenszwalb",
-        k_thresh: float = 0.05,
-        seg_min_verts: int = 20,
-        knn: int = 16,
-        color_weight: float = 0.0,
-        tie_order: str = "stable",
+        method: SuperpointMethod = "felzenszwalb",
+        k_thresh: Annotated[float, Range(ge=0, finite=True)] = 0.05,
+        seg_min_verts: Count = 20,
+        knn: Annotated[int, Range(ge=2)] = 16,
+        color_weight: Annotated[float, Range(ge=0, finite=True)] = 0.0,
+        tie_order: TieOrder = "stable",
     ):
-        if method not in SUPERPOINT_METHODS:
-            raise InputError(
-                f"superpoints.method must be one of {', '.join(SUPERPOINT_METHODS)}; got {method!r}"
-            )
-        if not (isinstance(k_thresh, int | float) and math.isfinite(k_thresh) and k_thresh >= 0):
-            raise InputError(f"superpoints.k_thresh must be a finite number >= 0; got {k_thresh!r}")
-        if (
-            isinstance(seg_min_verts, bool)
-            or not isinstance(seg_min_verts, int)
-            or seg_min_verts < 0
-        ):
-            raise InputError(
-                f"superpoints.seg_min_verts must be an int >= 0; got {seg_min_verts!r}"
-            )
-        if isinstance(knn, bool) or not isinstance(knn, int) or knn < 2:
-            raise InputError(f"superpoints.knn must be an int >= 2; got {knn!r}")
-        if not (
-            isinstance(color_weight, int | float)
-            and math.isfinite(color_weight)
-            and color_weight >= 0
-        ):
-            raise InputError(
-                f"superpoints.color_weight must be a finite number >= 0; got {color_weight!r}"
-            )
-        if tie_order not in TIE_ORDERS:
-            raise InputError(
-                f"superpoints.tie_order must be one of {', '.join(TIE_ORDERS)}; got {tie_order!r}"
-            )
         self.color_weight = float(color_weight)
         self.tie_order = tie_order
         self.method = method

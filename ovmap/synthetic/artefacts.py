@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 from collections.abc import Mapping
 from dataclasses import dataclass
+from typing import Annotated
 
 import numpy as np
 import torch
@@ -13,6 +14,7 @@ from torch import Tensor
 
 from ovmap.data.types import check_tensor
 from ovmap.errors import InputError
+from ovmap.utils.params import Fraction, Metres, NonNegative, Positive, Range, check_fields
 
 _FLAGS = ("reflective_holes", "depth_noise", "max_range", "grazing_dropout", "boundary_dropout")
 
@@ -40,18 +42,18 @@ class SensorArtefacts:
     """
 
     reflective_holes: bool = True
-    reflective_hole_prob: float = 1.0
+    reflective_hole_prob: Fraction = 1.0
     depth_noise: bool = True
-    noise_sigma_1m: float = 0.0015
+    noise_sigma_1m: NonNegative = 0.0015
     max_range: bool = True
-    max_depth: float = 4.0
+    max_depth: Metres = 4.0
     grazing_dropout: bool = True
-    grazing_cos: float = 0.2
-    grazing_prob: float = 0.7
+    grazing_cos: Fraction = 0.2
+    grazing_prob: Fraction = 0.7
     boundary_dropout: bool = True
-    boundary_width: int = 2
-    boundary_prob: float = 0.5
-    boundary_jump: float = 0.05
+    boundary_width: Annotated[int, Range(ge=1, le=3)] = 2
+    boundary_prob: Fraction = 0.5
+    boundary_jump: Positive = 0.05
 
     def __post_init__(self) -> None:
         for name in _FLAGS:
@@ -59,19 +61,7 @@ class SensorArtefacts:
                 raise InputError(
                     f"SensorArtefacts.{name} must be a bool; got {getattr(self, name)!r}"
                 )
-        for name in ("reflective_hole_prob", "grazing_prob", "boundary_prob", "grazing_cos"):
-            value = float(getattr(self, name))
-            if not 0.0 <= value <= 1.0:
-                raise InputError(f"SensorArtefacts.{name} must be in [0, 1]; got {value}")
-        if self.noise_sigma_1m < 0 or self.max_depth <= 0 or self.boundary_jump <= 0:
-            raise InputError(
-                "SensorArtefacts: noise_sigma_1m must be >= 0, max_depth and boundary_jump > 0; got "
-                f"{self.noise_sigma_1m}, {self.max_depth}, {self.boundary_jump}"
-            )
-        if not 1 <= int(self.boundary_width) <= 3:
-            raise InputError(
-                f"SensorArtefacts.boundary_width must be 1..3; got {self.boundary_width}"
-            )
+        check_fields(self, "dataset.artefacts")
 
     @classmethod
     def none(cls) -> SensorArtefacts:

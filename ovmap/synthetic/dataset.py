@@ -22,6 +22,7 @@ from ovmap.synthetic.reconstruct import (
     SEGMENT_MIN_VERTS,
     TRUNCATION,
     VOXEL,
+    MeshKind,
     check_mesh_kind,
     label_tolerance,
     reconstruct_mesh,
@@ -266,7 +267,7 @@ class SyntheticDataset(Dataset):
         seeds: tuple[int, ...] = (0,),
         artefacts: dict | None = None,
         preset_overrides: dict | None = None,
-        mesh: str = "exact",
+        mesh: MeshKind = "exact",
         **overrides,
     ):
         self.mesh = check_mesh_kind(mesh)

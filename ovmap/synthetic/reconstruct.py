@@ -39,7 +39,7 @@ from __future__ import annotations
 import dataclasses
 import math
 from collections.abc import Sequence
-from typing import NamedTuple
+from typing import Literal, NamedTuple
 
 import numpy as np
 import torch
@@ -50,6 +50,7 @@ from ovmap.errors import InputError
 from ovmap.ops.superpoints import segment_mesh
 from ovmap.ops.tsdf import FusedMesh, fuse_tsdf_blocks
 from ovmap.synthetic.mesh import SyntheticMesh
+from ovmap.utils.params import check, choices
 
 VOXEL = 0.02
 """TSDF voxel size in metres (ScanNet-like ≈ 2 cm vertex spacing)."""
@@ -64,7 +65,8 @@ SEGMENT_K_THRESH, SEGMENT_MIN_VERTS = 0.01, 20
 """The Segmentator settings of ScanNet's ``*.0.010000.segs.json`` files."""
 DRIFT_DEG_PER_M = 0.5 / 0.02
 """Rotation drift per metre of translation drift (0.5° at 2 cm)."""
-MESH_KINDS = ("exact", "reconstructed")
+MeshKind = Literal["exact", "reconstructed"]
+MESH_KINDS = choices(MeshKind)
 
 
 class Reconstruction(NamedTuple):
@@ -92,9 +94,7 @@ class Reconstruction(NamedTuple):
 
 def check_mesh_kind(mesh: object) -> str:
     """``mesh`` if it is ``exact`` or ``reconstructed``; else an ``InputError`` naming both."""
-    if mesh not in MESH_KINDS:
-        raise InputError(f"synthetic mesh must be one of {', '.join(MESH_KINDS)}; got {mesh!r}")
-    return str(mesh)
+    return str(check("dataset.mesh", MeshKind, mesh))
 
 
 def label_tolerance(drift: float, trunc: float = TRUNCATION) -> float:

@@ -5,7 +5,7 @@ from __future__ import annotations
 import math
 import zlib
 from dataclasses import dataclass, field
-from typing import NamedTuple
+from typing import Annotated, Literal, NamedTuple
 
 import numpy as np
 import torch
@@ -16,10 +16,11 @@ from ovmap.data.types import Frame, Masks2D, Scene, SceneStream
 from ovmap.errors import InputError
 from ovmap.ops.image import resample_labels
 from ovmap.segment2d.base import Segmenter, format_cache_key
-from ovmap.segment2d.precomputed import check_id_order, sort_by_score
+from ovmap.segment2d.precomputed import IdOrder, sort_by_score
 from ovmap.synthetic.dataset import make_synthetic_layout
 from ovmap.synthetic.objects import class_ids, part_pieces
 from ovmap.synthetic.presets import SyntheticPreset
+from ovmap.utils.params import Count, Fraction, NonNegative, Positive, Range, checked
 
 PER_FRAME_DEFAULTS = {
     "iid": {"spurious_rate": 1.0, "boundary_prob": 0.5, "boundary_px_max": 3},
@@ -72,7 +73,7 @@ class SimulatedSegmenter(Segmenter):
     1. missed small objects: instances under ``small_frac`` × H·W pixels dropped with
        ``miss_small_prob``;
     2. under-segmentation: pairs of instances that touch in the image (4-neighbour pixel pairs
-       whose valid depths differ by < ``merge_depth_tol`` m) merged with ``under_prob``; each
+       whose valid depths differ by < ``merge_depth_tolerance`` m) merged with ``under_prob``; each
        instance joins at most one merge;
     3. over-segmentation: a mask of at least ``over_min_frac`` × H·W pixels split with
        ``over_prob`` into 2..``over_max_parts`` parts, cut perpendicular to a random direction
@@ -117,7 +118,7 @@ class SimulatedSegmenter(Segmenter):
         over_min_frac: smallest mask that may be split, as a fraction of H·W.
         split_score_drop: largest score drop of a part.
         under_prob: probability that a touching, similar-depth pair is merged.
-        merge_depth_tol: metres; touching pixels must differ by less in depth.
+        merge_depth_tolerance: metres; touching pixels must differ by less in depth.
         merge_score_drop: largest score drop of a merged mask.
         boundary_prob: probability of eroding or dilating a mask; ``None``: the error model's
             own (``PER_FRAME_DEFAULTS``).
@@ -167,123 +168,75 @@ class SimulatedSegmenter(Segmenter):
 
     name = "simulated"
 
+    @checked("segmenter")
     def __init__(
         self,
-        noise: float = 1.0,
-        seed: int = 0,
-        min_area: int = 10,
-        score_min: float = 0.75,
-        over_prob: float = 0.1,
-        over_max_parts: int = 3,
-        over_min_frac: float = 0.01,
-        split_score_drop: float = 0.15,
-        under_prob: float = 0.15,
-        merge_depth_tol: float = 0.05,
-        merge_score_drop: float = 0.15,
-        boundary_prob: float | None = None,
-        boundary_px_min: int = 1,
-        boundary_px_max: int | None = None,
-        boundary_score_drop: float = 0.05,
-        miss_small_prob: float = 0.5,
-        small_frac: float = 0.003,
-        spurious_rate: float | None = None,
-        spurious_score_min: float = 0.3,
-        spurious_score_max: float = 0.8,
-        spurious_size_min: float = 0.03,
-        spurious_size_max: float = 0.15,
-        errors: str = "iid",
-        split_prob: float = 0.25,
-        split_min_size: float = 0.3,
-        merge_neighbour_prob: float = 0.3,
-        merge_support_prob: float = 0.15,
-        flip_base: float = 0.05,
-        flip_angle: float = 0.35,
-        flip_distance: float = 0.15,
-        flip_occlusion: float = 0.25,
-        view_scale_deg: float = 40.0,
-        view_scale_log_distance: float = 0.7,
-        view_scale_visible: float = 0.5,
-        miss_max: float = 0.9,
-        miss_half_frac: float = 0.0015,
-        miss_slope: float = 1.5,
-        score_top: float = 0.9,
-        score_iou_slope: float = 0.5,
-        score_sigma: float = 0.2,
-        id_order: str = "descending",
+        noise: NonNegative = 1.0,
+        seed: Count = 0,
+        min_area: Annotated[int, Range(ge=1)] = 10,
+        score_min: Fraction = 0.75,
+        over_prob: Fraction = 0.1,
+        over_max_parts: Annotated[int, Range(ge=2)] = 3,
+        over_min_frac: NonNegative = 0.01,
+        split_score_drop: Fraction = 0.15,
+        under_prob: Fraction = 0.15,
+        merge_depth_tolerance: NonNegative = 0.05,
+        merge_score_drop: Fraction = 0.15,
+        boundary_prob: Fraction | None = None,
+        boundary_px_min: Annotated[int, Range(ge=1)] = 1,
+        boundary_px_max: Annotated[int, Range(ge=1)] | None = None,
+        boundary_score_drop: Fraction = 0.05,
+        miss_small_prob: Fraction = 0.5,
+        small_frac: NonNegative = 0.003,
+        spurious_rate: NonNegative | None = None,
+        spurious_score_min: Fraction = 0.3,
+        spurious_score_max: Fraction = 0.8,
+        spurious_size_min: Fraction = 0.03,
+        spurious_size_max: Fraction = 0.15,
+        errors: Literal["iid", "consistent"] = "iid",
+        split_prob: Fraction = 0.25,
+        split_min_size: NonNegative = 0.3,
+        merge_neighbour_prob: Fraction = 0.3,
+        merge_support_prob: Fraction = 0.15,
+        flip_base: Fraction = 0.05,
+        flip_angle: Fraction = 0.35,
+        flip_distance: NonNegative = 0.15,
+        flip_occlusion: Fraction = 0.25,
+        view_scale_deg: Positive = 40.0,
+        view_scale_log_distance: Positive = 0.7,
+        view_scale_visible: Positive = 0.5,
+        miss_max: Fraction = 0.9,
+        miss_half_frac: Fraction = 0.0015,
+        miss_slope: Positive = 1.5,
+        score_top: Fraction = 0.9,
+        score_iou_slope: NonNegative = 0.5,
+        score_sigma: NonNegative = 0.2,
+        id_order: IdOrder = "descending",
     ):
-        where = "SimulatedSegmenter"
-        self.id_order = check_id_order(id_order)
-        if errors not in ("iid", "consistent"):
-            raise InputError(f"{where}: errors must be 'iid' or 'consistent'; got {errors!r}")
+        self.id_order = id_order
         per_frame = PER_FRAME_DEFAULTS[errors]
         spurious_rate = per_frame["spurious_rate"] if spurious_rate is None else spurious_rate
         boundary_prob = per_frame["boundary_prob"] if boundary_prob is None else boundary_prob
         if boundary_px_max is None:
             boundary_px_max = per_frame["boundary_px_max"]
-        for key, value in {
-            "noise": noise,
-            "merge_depth_tol": merge_depth_tol,
-            "spurious_rate": spurious_rate,
-            "over_min_frac": over_min_frac,
-            "small_frac": small_frac,
-            "split_min_size": split_min_size,
-            "flip_distance": flip_distance,
-            "score_iou_slope": score_iou_slope,
-            "score_sigma": score_sigma,
-        }.items():
-            if not float(value) >= 0:
-                raise InputError(f"{where}: {key} must be >= 0; got {value}")
+        if not boundary_px_min <= boundary_px_max:
+            raise InputError(
+                "segmenter: expected boundary_px_min <= boundary_px_max; "
+                f"got {boundary_px_min} and {boundary_px_max}"
+            )
         unit = {
-            "score_min": score_min,
-            "over_prob": over_prob,
-            "split_score_drop": split_score_drop,
-            "under_prob": under_prob,
-            "merge_score_drop": merge_score_drop,
-            "boundary_prob": boundary_prob,
-            "boundary_score_drop": boundary_score_drop,
-            "miss_small_prob": miss_small_prob,
             "spurious_score_min": spurious_score_min,
             "spurious_score_max": spurious_score_max,
             "spurious_size_min": spurious_size_min,
             "spurious_size_max": spurious_size_max,
-            "split_prob": split_prob,
-            "merge_neighbour_prob": merge_neighbour_prob,
-            "merge_support_prob": merge_support_prob,
-            "flip_base": flip_base,
-            "flip_angle": flip_angle,
-            "flip_occlusion": flip_occlusion,
-            "miss_max": miss_max,
-            "miss_half_frac": miss_half_frac,
-            "score_top": score_top,
         }
-        for key, value in unit.items():
-            if not 0.0 <= float(value) <= 1.0:
-                raise InputError(f"{where}: {key} must be in [0, 1]; got {value}")
-        if int(seed) < 0 or int(min_area) < 1 or int(over_max_parts) < 2:
-            raise InputError(
-                f"{where}: expected seed >= 0, min_area >= 1, over_max_parts >= 2; "
-                f"got seed={seed}, min_area={min_area}, over_max_parts={over_max_parts}"
-            )
-        if not 1 <= int(boundary_px_min) <= int(boundary_px_max):
-            raise InputError(
-                f"{where}: expected 1 <= boundary_px_min <= boundary_px_max; "
-                f"got {boundary_px_min} and {boundary_px_max}"
-            )
-        for key, value in {
-            "view_scale_deg": view_scale_deg,
-            "view_scale_log_distance": view_scale_log_distance,
-            "view_scale_visible": view_scale_visible,
-            "miss_slope": miss_slope,
-        }.items():
-            if not float(value) > 0:
-                raise InputError(f"{where}: {key} must be > 0; got {value}")
         for low, high in (
             ("spurious_score_min", "spurious_score_max"),
             ("spurious_size_min", "spurious_size_max"),
         ):
             if unit[low] > unit[high]:
                 raise InputError(
-                    f"{where}: {low} must be <= {high}; got {unit[low]} > {unit[high]}"
+                    f"segmenter.{low} must be <= segmenter.{high}; got {unit[low]} > {unit[high]}"
                 )
         self.noise = float(noise)
         self.seed = int(seed)
@@ -294,7 +247,7 @@ class SimulatedSegmenter(Segmenter):
         self.over_min_frac = float(over_min_frac)
         self.split_score_drop = float(split_score_drop)
         self.under_prob = float(under_prob)
-        self.merge_depth_tol = float(merge_depth_tol)
+        self.merge_depth_tolerance = float(merge_depth_tolerance)
         self.merge_score_drop = float(merge_score_drop)
         self.boundary_prob = float(boundary_prob)
         self.boundary_px_min = int(boundary_px_min)
@@ -337,7 +290,7 @@ class SimulatedSegmenter(Segmenter):
         "over_min_frac",
         "split_score_drop",
         "under_prob",
-        "merge_depth_tol",
+        "merge_depth_tolerance",
         "merge_score_drop",
         "boundary_prob",
         "boundary_px_min",
@@ -469,7 +422,7 @@ class SimulatedSegmenter(Segmenter):
 
         # Under-segmentation: each instance joins at most one merge with a touching neighbour.
         partner = torch.full((num_inst,), -1, dtype=torch.int64)
-        pairs = _touching_pairs(native, frame.depth, self.merge_depth_tol)  # (P, 2) GT ids
+        pairs = _touching_pairs(native, frame.depth, self.merge_depth_tolerance)  # (P, 2) GT ids
         merge_gen = gens["merge"]
         if pairs.numel() and num_inst:
             pairs = pairs.to(device)
@@ -827,15 +780,17 @@ class SimulatedSegmenter(Segmenter):
         return masks, scores.to(torch.float32)
 
 
-def _touching_pairs(ids: Tensor, depth: Tensor, depth_tol: float) -> Tensor:
+def _touching_pairs(ids: Tensor, depth: Tensor, depth_tolerance: float) -> Tensor:
     """Unique (P, 2) int64 pairs (a < b) of instance ids that are 4-neighbours in ``ids`` (h, w)
-    with both depths valid (> 0) and differing by less than ``depth_tol`` metres."""
+    with both depths valid (> 0) and differing by less than ``depth_tolerance`` metres."""
     found = []
     for a, b, da, db in (
         (ids[:, :-1], ids[:, 1:], depth[:, :-1], depth[:, 1:]),
         (ids[:-1, :], ids[1:, :], depth[:-1, :], depth[1:, :]),
     ):
-        ok = (a > 0) & (b > 0) & (a != b) & (da > 0) & (db > 0) & ((da - db).abs() < depth_tol)
+        ok = (
+            (a > 0) & (b > 0) & (a != b) & (da > 0) & (db > 0) & ((da - db).abs() < depth_tolerance)
+        )
         found.append(torch.stack([torch.minimum(a[ok], b[ok]), torch.maximum(a[ok], b[ok])], 1))
     pairs = torch.cat(found)  # (Q, 2)
     if pairs.numel() == 0:

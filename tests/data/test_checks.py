@@ -209,7 +209,7 @@ def test_replica_configured_intrinsics_checked(tmp_path):
 def test_depth_scale_is_refused_naming_the_option(bad):
     from ovmap.data.checks import check_depth_scale
 
-    with pytest.raises(InputError, match=r"^dataset\.depth_scale .* must be a finite number > 0"):
+    with pytest.raises(InputError, match=r"^dataset\.depth_scale must be a finite number > 0"):
         check_depth_scale(bad)
 
 

@@ -446,9 +446,11 @@ def test_unsupported_encodings(source, tmp_path):
 
 
 def test_bad_options():
-    with pytest.raises(InputError, match="camera_axes must be optical or body"):
+    with pytest.raises(InputError, match=r"dataset.camera_axes must be one of optical, body"):
         RosbagOptions(camera_axes="ned")
-    with pytest.raises(InputError, match="sync_tolerance must be > 0"):
+    with pytest.raises(
+        InputError, match=r"dataset.sync_tolerance must be a finite number > 0 seconds"
+    ):
         RosbagOptions(sync_tolerance=0)
     with pytest.raises(InputError, match="frame_stride"):
         RosbagOptions(frame_stride=0)

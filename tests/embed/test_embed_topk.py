@@ -422,7 +422,9 @@ def test_masker_arguments_and_loader():
     assert load_point_masker(checkpoint=None) is None  # no SAM: the pixels' box
     with pytest.raises(InputError, match="checkpoint not found"):
         load_point_masker(checkpoint="/nonexistent/sam_vit_h.pth")
-    with pytest.raises(InputError, match="unknown SAM model_type"):
+    with pytest.raises(
+        InputError, match=r"embed.sam.model_type must be one of vit_h, vit_l, vit_b"
+    ):
         load_point_masker(model_type="vit_x")
     with pytest.raises(InputError, match="rounds and points"):
         load_point_masker(rounds=0)

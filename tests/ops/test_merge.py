@@ -410,22 +410,22 @@ def test_tree_merger_pairing_follows_frames():
 
 def test_errors():
     a = _frames(0, 1)[0]
-    with pytest.raises(InputError, match="ovmap\\|min_ratio\\|iou\\|none"):
+    with pytest.raises(InputError, match=r"merge.rule must be one of ovmap, min_ratio, iou, none"):
         merge_frame_pair(a, a, rule="dice")
     with pytest.raises(InputError, match=r"rule=min_ratio.*baseline_sam3d"):
         merge_frame_pair(a, a, rule="sam3d")
-    with pytest.raises(InputError, match="gt\\|ge"):
+    with pytest.raises(InputError, match=r"merge.compare must be one of gt, ge"):
         merge_frame_pair(a, a, compare=">")
     for bad in (0.0, 1.5, -0.1):
-        with pytest.raises(InputError, match="\\(0, 1\\]"):
+        with pytest.raises(InputError, match=r"merge.threshold must be in \(0, 1\]"):
             TreeMerger(threshold=bad)
     with pytest.raises(InputError, match="at least one"):
         MergeStage()([])
     with pytest.raises(InputError, match="no frame was pushed"):
         TreeMerger().finish()
-    with pytest.raises(InputError, match="ovmap\\|min_ratio\\|iou\\|none"):
+    with pytest.raises(InputError, match=r"merge.rule must be one of ovmap, min_ratio, iou, none"):
         MergeStage(rule="max")
-    with pytest.raises(InputError, match="\\(0, 1\\]"):
+    with pytest.raises(InputError, match=r"merge.threshold must be in \(0, 1\]"):
         MergeStage(threshold=2.0)
 
 

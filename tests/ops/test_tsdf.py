@@ -111,7 +111,7 @@ def test_strided_depth_keeps_the_surface_and_colour():
 
 
 def test_grown_mesh_bad_arguments_and_no_surface():
-    with pytest.raises(InputError, match="voxel <= trunc"):
+    with pytest.raises(InputError, match="voxel must be <= its trunc"):
         TSDFMesh(voxel=0.05, trunc=0.02)
     with pytest.raises(InputError, match="stride must be an int >= 1"):
         TSDFMesh(stride=0)

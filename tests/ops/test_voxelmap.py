@@ -110,7 +110,9 @@ def test_far_points_are_refused_by_both_backends(backend):
 
 
 def test_backend_is_checked():
-    with pytest.raises(InputError, match="unknown cloud backend 'fast'"):
+    with pytest.raises(
+        InputError, match=r"live.cloud.backend must be one of auto, numba, torch; got 'fast'"
+    ):
         VoxelCloud(backend="fast")
     with pytest.raises(InputError, match="backend='numba' grows a cloud on the CPU"):
         VoxelCloud(device="cuda", backend="numba")

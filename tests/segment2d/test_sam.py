@@ -39,7 +39,9 @@ def test_errors():
         SamSegmenter()
     with pytest.raises(InputError, match="checkpoint not found"):
         SamSegmenter(checkpoint="/nonexistent/sam_vit_h.pth")
-    with pytest.raises(InputError, match="unknown SAM model_type"):
+    with pytest.raises(
+        InputError, match=r"segmenter.model_type must be one of vit_h, vit_l, vit_b"
+    ):
         SamSegmenter(model_type="vit_x", random_weights=True)
 
 

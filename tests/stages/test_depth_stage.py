@@ -204,14 +204,14 @@ def test_release_cloud_needs_a_prepared_scene():
 @pytest.mark.parametrize(
     "kw, message",
     [
-        ({"source": "mesh"}, r"unknown depth.source 'mesh'; valid: splat, release_cloud"),
+        ({"source": "mesh"}, r"depth.source must be one of splat, release_cloud; got 'mesh'"),
         ({"cloud_stride": 0}, "depth.cloud_stride must be an int >= 1; got 0"),
         ({"cloud_stride": 2.5}, "depth.cloud_stride must be an int >= 1; got 2.5"),
         ({"cloud_stride": True}, "depth.cloud_stride must be an int >= 1; got True"),
         ({"cloud_max_z": float("nan")}, "depth.cloud_max_z must be a number of metres"),
         ({"cloud_max_z": "high"}, "depth.cloud_max_z must be a number of metres"),
         ({"cloud_distance": 0.0}, "depth.cloud_distance must be > 0 metres; got 0.0"),
-        ({"cloud_distance": None}, "depth.cloud_distance must be > 0 metres; got None"),
+        ({"cloud_distance": None}, "depth.cloud_distance must be a number > 0 metres; got None"),
         ({"round_mm": "yes"}, "depth.round_mm must be true or false; got 'yes'"),
     ],
 )
@@ -233,5 +233,8 @@ def test_the_depth_configs_carry_the_new_keys():
         )
         stage = instantiate(cfg.depth)
         assert stage.source == "release_cloud" and stage.cloud_max_z == float("inf")
-        with pytest.raises(InstantiationException, match=r"unknown depth.source 'splats'"):
+        with pytest.raises(
+            InstantiationException,
+            match=r"depth.source must be one of splat, release_cloud; got 'splats'",
+        ):
             instantiate(compose("config", ["depth=synthetic", "depth.source=splats"]).depth)

@@ -414,7 +414,7 @@ def test_fuse_tsdf_blocks_is_order_canonical():
     assert (a.colors.int() - 100).abs().max() <= 1
     order = np.lexsort(a.points.numpy().T[::-1])
     assert np.array_equal(order, np.arange(a.points.shape[0]))
-    with pytest.raises(InputError, match="voxel <= trunc"):
+    with pytest.raises(InputError, match="voxel must be <= its trunc"):
         fuse_tsdf_blocks(frames, 0.05, 0.02, 3.0)
     blank = frames[0]._replace(depth=torch.zeros(24, 32))
     with pytest.raises(InputError, match="no surface"):

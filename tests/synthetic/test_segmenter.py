@@ -280,11 +280,12 @@ def test_missing_instance_ids_raises():
 @pytest.mark.parametrize(
     "kwargs, message",
     [
-        ({"noise": -1.0}, "noise must be >= 0"),
-        ({"over_prob": 1.5}, r"over_prob must be in \[0, 1\]"),
+        ({"noise": -1.0}, "segmenter.noise must be >= 0; got -1.0"),
+        ({"over_prob": 1.5}, r"segmenter.over_prob must be in \[0, 1\]; got 1.5"),
         ({"boundary_px_min": 3, "boundary_px_max": 1}, "boundary_px_min <= boundary_px_max"),
-        ({"spurious_score_min": 0.9}, "spurious_score_min must be <= spurious_score_max"),
-        ({"over_max_parts": 1}, "over_max_parts >= 2"),
+        ({"spurious_score_min": 0.9}, "spurious_score_min must be <= segmenter.spurious_score_max"),
+        ({"over_max_parts": 1}, "segmenter.over_max_parts must be an int >= 2; got 1"),
+        ({"errors": "mixed"}, "segmenter.errors must be one of iid, consistent; got 'mixed'"),
     ],
 )
 def test_bad_hyperparameters_raise(kwargs, message):
