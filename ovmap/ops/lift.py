@@ -26,7 +26,7 @@ from ovmap.ops.lift_numba import attach_visible, label_histogram
 from ovmap.ops.postprocess import dbscan_clusters, knn_others, vote_labelled
 from ovmap.ops.sam3d import voxelize as voxelize_by_hash
 from ovmap.ops.scatter import scatter_count, scatter_max, scatter_min
-from ovmap.utils.params import Range, check_fields, choices
+from ovmap.utils.params import Backend, Range, check, check_fields, choices
 
 MedianOf = Literal["world_z", "depth"]
 MEDIAN_OF = choices(MedianOf)
@@ -120,8 +120,7 @@ def lift_masks_by_projection(
         raise InputError(
             f"labels and depth must both be (B, H, W); got {tuple(labels.shape)} and {tuple(depth.shape)}"
         )
-    if backend not in ("auto", "torch", "numba"):
-        raise InputError(f"unknown lift backend {backend!r}; valid: auto, torch, numba")
+    check("lift.backend", Backend, backend)
     numba_ok = points.device.type == "cpu" and points.dtype == depth.dtype == torch.float32
     if backend == "numba" and not numba_ok:
         raise InputError("backend='numba' lifts float32 CPU points and depth")

@@ -22,7 +22,7 @@ overhang while gaps inside a surface stay filled.
 from __future__ import annotations
 
 from concurrent.futures import ThreadPoolExecutor
-from typing import Literal, NamedTuple
+from typing import NamedTuple
 
 import numpy as np
 import torch
@@ -30,13 +30,12 @@ from torch import Tensor
 
 from ovmap.errors import InputError
 from ovmap.ops.splat_numba import splat_frame
-from ovmap.utils.params import choices
+from ovmap.utils.params import Backend, choices
 
 _CHUNK_PIXELS = 640 * 480  # frames are splatted in chunks of about this many pixels
 _NO_ROWS = np.zeros((1, 3), dtype=np.float32)  # the kernel's stand-in for absent normals/points
 
-RenderBackend = Literal["auto", "torch", "numba"]
-BACKENDS = choices(RenderBackend)
+BACKENDS = choices(Backend)
 """Implementations of ``render_point_depth``: tensor ops (any device) or the numba CPU kernel."""
 
 

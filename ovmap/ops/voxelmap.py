@@ -13,7 +13,7 @@ add, divide and square root of a sample in the same order, unfused.
 
 from __future__ import annotations
 
-from typing import Annotated, Literal
+from typing import Annotated
 
 import numpy as np
 import torch
@@ -21,11 +21,7 @@ from torch import Tensor
 
 from ovmap.errors import InputError
 from ovmap.ops import voxelmap_numba as _nb
-from ovmap.utils.params import Metres, Range, checked, choices
-
-CloudBackend = Literal["auto", "numba", "torch"]
-BACKENDS = choices(CloudBackend)
-"""Implementations of ``VoxelCloud.integrate``: ``auto`` (numba on the CPU, else torch)."""
+from ovmap.utils.params import Backend, Metres, Range, checked
 
 _BITS = 21
 _OFFSET = 1 << (_BITS - 1)  # voxel coordinates in [-2^20, 2^20) (±20 km at 2 cm voxels)
@@ -97,7 +93,7 @@ class VoxelCloud:
         max_depth: Metres = 4.0,
         device: torch.device | str = "cpu",
         surface_tol: Annotated[float, Range(ge=0, what="metres")] | None = 0.05,
-        backend: CloudBackend = "auto",
+        backend: Backend = "auto",
     ):
         self.voxel = float(voxel)
         self.stride = stride

@@ -20,8 +20,7 @@ from ovmap.ops.depth import (
     supplement_depth,
 )
 from ovmap.ops.geometry import vertex_normals
-from ovmap.ops.render import RenderBackend
-from ovmap.utils.params import Range, checked, choices
+from ovmap.utils.params import Backend, Range, checked, choices
 
 DepthMode = Literal["raw", "synthetic", "supplemented"]
 MODES = choices(DepthMode)
@@ -106,7 +105,7 @@ class DepthStage:
         max_radius_px: Annotated[int, Range(ge=1)] = 64,
         cache_dir: str | None = None,
         rule: SupplementRule = "paper",
-        backend: RenderBackend = "auto",
+        backend: Backend = "auto",
         source: DepthSource = "splat",
         cloud_stride: Annotated[int, Range(ge=1)] = 10,
         cloud_max_z: Annotated[float, Range(what="of metres (inf = no cut)")] = 3.0,

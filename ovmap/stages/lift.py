@@ -12,7 +12,7 @@ from __future__ import annotations
 import dataclasses
 from collections.abc import Mapping
 from dataclasses import dataclass
-from typing import Annotated, Literal
+from typing import Annotated
 
 import torch
 from torch import Tensor
@@ -31,9 +31,7 @@ from ovmap.ops.lift import (
     lift_masks_by_unprojection,
     mask_scores,
 )
-from ovmap.utils.params import DepthScale, Metres, Range, checked
-
-LiftBackend = Literal["auto", "numba", "torch"]
+from ovmap.utils.params import Backend, DepthScale, Metres, Range, checked
 
 
 def labels_on_depth_grid(masks: Masks2D, frame: Frame) -> Tensor:
@@ -176,7 +174,7 @@ class LiftStage(_BatchLift):
         alpha: float = 1.0,
         beta: float = 1.0,
         min_points: int = 1,
-        backend: LiftBackend = "auto",
+        backend: Backend = "auto",
     ):
         self.backend = backend
         self.depth_tolerance = depth_tolerance

@@ -35,6 +35,7 @@ from ovmap.errors import InputError
 
 __all__ = [
     "AtLeastOne",
+    "Backend",
     "Constraint",
     "Count",
     "DepthScale",
@@ -126,6 +127,10 @@ Share = Annotated[float, Range(gt=0, le=1)]
 DepthScale = Annotated[float, Range(gt=0, finite=True)]
 """Depth image units per metre (ScanNet 1000)."""
 
+Backend = Literal["auto", "numba", "torch"]
+"""How an op with a numba kernel runs: ``auto`` (the kernel on the CPU, tensor ops on a GPU),
+``numba`` or ``torch`` (the tensor ops on the CPU too)."""
+
 
 def _fmt(bound: float) -> str:
     return str(int(bound)) if float(bound).is_integer() else str(bound)
@@ -146,9 +151,9 @@ class Constraint:
         if value is None and self.optional:
             return None
         if self.choices is not None:
-            if isinstance(value, bool) != any(isinstance(c, bool) for c in self.choices):
-                return f"must be one of {', '.join(map(str, self.choices))}"
-            if value not in self.choices:
+            # True == 1: a bool passes only among bool choices
+            kind_differs = isinstance(value, bool) != any(isinstance(c, bool) for c in self.choices)
+            if kind_differs or value not in self.choices:
                 return f"must be one of {', '.join(map(str, self.choices))}"
             return None
         if self.bounds is None:
