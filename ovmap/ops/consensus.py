@@ -76,6 +76,17 @@ class MaskObservations(NamedTuple):
     undersegmented: np.ndarray
 
 
+VISIBLE_THRESHOLD = 0.3
+"""The release's share of a mask's points a frame must label to see it."""
+CONTAINED_THRESHOLD = 0.8
+"""The release's share of those one mask must hold to contain it."""
+UNDERSEGMENT_THRESHOLD = 0.3
+"""The release's share of its visible frames in which a mask may be split."""
+CONSENSUS_THRESHOLD = 0.9
+"""The release's view consensus rate that joins two nodes."""
+DISAPPEAR_POINTS = 500
+"""The release's hard-coded point count that makes a frame see a mask whatever the share."""
+
 Evidence = Literal["all", "superpoint"]
 EVIDENCE = choices(Evidence)
 """``merge.evidence`` options: which of a mask's points its observations read."""
@@ -83,11 +94,11 @@ EVIDENCE = choices(Evidence)
 
 @checked("merge")
 def check_consensus_args(
-    visible_threshold: Fraction = 0.3,
-    contained_threshold: Fraction = 0.8,
-    undersegment_threshold: Fraction = 0.3,
-    consensus_threshold: Share = 0.9,
-    disappear_points: Int = 500,
+    visible_threshold: Fraction = VISIBLE_THRESHOLD,
+    contained_threshold: Fraction = CONTAINED_THRESHOLD,
+    undersegment_threshold: Fraction = UNDERSEGMENT_THRESHOLD,
+    consensus_threshold: Share = CONSENSUS_THRESHOLD,
+    disappear_points: Int = DISAPPEAR_POINTS,
 ) -> tuple[float, float, float, float, int]:
     """Validates the clustering's settings (``InputError`` naming the ``merge.`` option);
     returns them in ``consensus_merge``'s order.
@@ -112,10 +123,10 @@ def check_evidence(evidence: str) -> str:
 
 def observe_masks(
     frames: Sequence[Groups],
-    visible_threshold: float = 0.3,
-    contained_threshold: float = 0.8,
-    undersegment_threshold: float = 0.3,
-    disappear_points: int = 500,
+    visible_threshold: float = VISIBLE_THRESHOLD,
+    contained_threshold: float = CONTAINED_THRESHOLD,
+    undersegment_threshold: float = UNDERSEGMENT_THRESHOLD,
+    disappear_points: int = DISAPPEAR_POINTS,
 ) -> MaskObservations:
     """Steps 1–3: every mask's visible frames, the masks containing it, and whether it is
     under-segmented.
@@ -139,7 +150,11 @@ def observe_masks(
     """
     visible_threshold, contained_threshold, undersegment_threshold, _, disappear_points = (
         check_consensus_args(
-            visible_threshold, contained_threshold, undersegment_threshold, 0.9, disappear_points
+            visible_threshold,
+            contained_threshold,
+            undersegment_threshold,
+            CONSENSUS_THRESHOLD,
+            disappear_points,
         )
     )
     for i, f in enumerate(frames):
@@ -304,7 +319,9 @@ def observer_thresholds(visible_frame: np.ndarray) -> list[float]:
     return out
 
 
-def cluster_masks(obs: MaskObservations, consensus_threshold: float = 0.9) -> list[np.ndarray]:
+def cluster_masks(
+    obs: MaskObservations, consensus_threshold: float = CONSENSUS_THRESHOLD
+) -> list[np.ndarray]:
     """Step 4: the nodes (lists of mask ids, each sorted) after every threshold's pass, in the
     order of their smallest mask."""
     consensus_threshold = float(check("merge.consensus_threshold", Share, consensus_threshold))
@@ -344,11 +361,11 @@ def cluster_masks(obs: MaskObservations, consensus_threshold: float = 0.9) -> li
 
 def consensus_merge(
     frames: Sequence[Groups],
-    visible_threshold: float = 0.3,
-    contained_threshold: float = 0.8,
-    undersegment_threshold: float = 0.3,
-    consensus_threshold: float = 0.9,
-    disappear_points: int = 500,
+    visible_threshold: float = VISIBLE_THRESHOLD,
+    contained_threshold: float = CONTAINED_THRESHOLD,
+    undersegment_threshold: float = UNDERSEGMENT_THRESHOLD,
+    consensus_threshold: float = CONSENSUS_THRESHOLD,
+    disappear_points: int = DISAPPEAR_POINTS,
     evidence_superpoint: Tensor | None = None,
 ) -> Groups:
     """The scene's groups by view consensus (steps 1–5 of the module doc).
@@ -432,11 +449,11 @@ class ConsensusMerger:
 
     def __init__(
         self,
-        visible_threshold: float = 0.3,
-        contained_threshold: float = 0.8,
-        undersegment_threshold: float = 0.3,
-        consensus_threshold: float = 0.9,
-        disappear_points: int = 500,
+        visible_threshold: float = VISIBLE_THRESHOLD,
+        contained_threshold: float = CONTAINED_THRESHOLD,
+        undersegment_threshold: float = UNDERSEGMENT_THRESHOLD,
+        consensus_threshold: float = CONSENSUS_THRESHOLD,
+        disappear_points: int = DISAPPEAR_POINTS,
         skip_empty: bool = False,
         evidence: str = "all",
     ):

@@ -12,7 +12,16 @@ from torch import Tensor
 from ovmap.data.types import Frame, Masks2D
 from ovmap.errors import InputError
 from ovmap.ops import maskclustering as mc
-from ovmap.ops.consensus import check_consensus_args, cluster_masks, observe_masks
+from ovmap.ops.consensus import (
+    CONSENSUS_THRESHOLD,
+    CONTAINED_THRESHOLD,
+    DISAPPEAR_POINTS,
+    UNDERSEGMENT_THRESHOLD,
+    VISIBLE_THRESHOLD,
+    check_consensus_args,
+    cluster_masks,
+    observe_masks,
+)
 from ovmap.ops.groups import BestView, Groups
 from ovmap.stages.lift import labels_on_depth_grid
 from ovmap.utils.params import DepthScale, Fraction, Int, Range, Share, checked, choices
@@ -105,11 +114,11 @@ class MaskClusteringStage:
     @checked("merge")
     def __init__(
         self,
-        visible_threshold: Fraction = 0.3,
-        contained_threshold: Fraction = 0.8,
-        undersegment_threshold: Fraction = 0.3,
-        consensus_threshold: Share = 0.9,
-        disappear_points: Int = 500,
+        visible_threshold: Fraction = VISIBLE_THRESHOLD,
+        contained_threshold: Fraction = CONTAINED_THRESHOLD,
+        undersegment_threshold: Fraction = UNDERSEGMENT_THRESHOLD,
+        consensus_threshold: Share = CONSENSUS_THRESHOLD,
+        disappear_points: Int = DISAPPEAR_POINTS,
         point_filter: Fraction = mc.POINT_FILTER,
         coverage: Fraction = mc.COVERAGE,
         radius: FiniteMetres = mc.RADIUS,

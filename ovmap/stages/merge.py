@@ -10,6 +10,11 @@ from torch import Tensor
 
 from ovmap.errors import InputError
 from ovmap.ops.consensus import (
+    CONSENSUS_THRESHOLD,
+    CONTAINED_THRESHOLD,
+    DISAPPEAR_POINTS,
+    UNDERSEGMENT_THRESHOLD,
+    VISIBLE_THRESHOLD,
     ConsensusMerger,
     Evidence,
     check_consensus_args,
@@ -179,11 +184,11 @@ class ConsensusMergeStage:
     @checked("merge")
     def __init__(
         self,
-        visible_threshold: Fraction = 0.3,
-        contained_threshold: Fraction = 0.8,
-        undersegment_threshold: Fraction = 0.3,
-        consensus_threshold: Share = 0.9,
-        disappear_points: Int = 500,
+        visible_threshold: Fraction = VISIBLE_THRESHOLD,
+        contained_threshold: Fraction = CONTAINED_THRESHOLD,
+        undersegment_threshold: Fraction = UNDERSEGMENT_THRESHOLD,
+        consensus_threshold: Share = CONSENSUS_THRESHOLD,
+        disappear_points: Int = DISAPPEAR_POINTS,
         refine_voxel: Metres | None = None,
         skip_empty_frames: bool = False,
         evidence: Evidence = "all",
